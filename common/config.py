@@ -1,0 +1,352 @@
+"""The one config system: a dataclass per section, loaded from TOML, overridden by ``--set section.key=value``.
+
+Every process parses its command line with :func:`build_arg_parser` + :func:`load_config`; the resolved
+config is written to ``<run_dir>/config.<service>.toml`` by :func:`save_resolved`. Unknown settings and values
+of the wrong type fail at start with a :class:`ConfigError` that names the setting.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import tomllib
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+
+
+class ConfigError(ValueError):
+    """A setting is unknown or has a bad value; the message names the setting."""
+
+
+@dataclass
+class RunConfig:
+    name: str = "hppg"            # run name: every Zenoh key lives under hppg/<name>/
+    run_dir: str = "runs/latest"  # where metrics, checkpoints, databases and summary.json go
+    seed: int = 0                 # base seed; each process derives its own from it
+
+
+@dataclass
+class TransportConfig:
+    mode: str = "client"            # zenoh mode of service sessions: client | peer
+    connect: list[str] = field(default_factory=list)   # router endpoints, e.g. ["tcp/10.0.0.5:7447"]
+    listen: list[str] = field(default_factory=list)    # endpoints to listen on (router / peer mode)
+    multicast_scouting: bool = False  # zenoh multicast discovery; off so runs never join strangers
+    user: str = ""                  # zenoh user/password authentication (optional)
+    password: str = ""
+    block_timeout_s: float = 60.0   # how long a BLOCK put may wait on a stalled receiver before the link closes
+    stats_every_s: float = 2.0      # period of stats/<service>/<id> publications
+
+    def validate(self) -> None:
+        if self.mode not in ("client", "peer", "router"):
+            raise ConfigError(f"transport.mode: expected client|peer|router, got {self.mode!r}")
+        for ep in self.connect + self.listen:
+            if "/" not in ep:
+                raise ConfigError(f"transport endpoint {ep!r}: expected PROTO/HOST:PORT, e.g. tcp/127.0.0.1:7447")
+
+
+@dataclass
+class EnvConfig:
+    spec: str = "crafter"   # crafter | minerl:<BASALT id> | any gymnasium id with pixel observations
+    size: int = 64          # model-input frame side (crafter: 64)
+    view_size: int = 256    # side of frames rendered for people (segments' viewing clips)
+    max_episode_steps: int = 10000  # episode cap (crafter's own default)
+
+    def validate(self) -> None:
+        if self.size < 8 or self.view_size < 8:
+            raise ConfigError("env.size / env.view_size must be >= 8")
+
+
+@dataclass
+class PolicyConfig:
+    arch: str = "vpt_small"     # policy family member: vpt_small (Crafter default) | vpt (sized by a .model file)
+    model_file: str = ""        # OpenAI .model file (arch=vpt)
+    weights_file: str = ""      # OpenAI .weights file to start from (BC or foundation); also the KL prior
+
+
+@dataclass
+class ActorConfig:
+    num_actors: int = 2          # actor processes `launch.py all` starts
+    envs_per_actor: int = 1      # environments stepped in lockstep by one actor
+    chunk_len: int = 64          # steps per trajectory chunk sent to the learner
+    segment_len: int = 25        # steps per clip offered for labelling
+    segment_every: int = 100     # offer one segment every this many steps per env (rate limit)
+    weights_poll_s: float = 0.0  # 0: check for new weights between every chunk
+    deterministic: bool = False  # argmax actions (evaluation)
+    max_env_steps: int = 0       # stop after this many steps (0 = until told to stop)
+
+    def validate(self) -> None:
+        for name in ("num_actors", "envs_per_actor", "chunk_len", "segment_len", "segment_every"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"actor.{name} must be >= 1, got {getattr(self, name)}")
+
+
+@dataclass
+class LearnerConfig:
+    max_env_steps: int = 0       # stop once this many env steps were trained on (0 = run until stopped)
+    max_policy_lag: int = 4      # chunks older than this many policy versions are dropped and counted
+    reward: str = "model"        # model (reward service) | env (true reward; baselines only)
+    batch_chunks: int = 16       # chunks per policy-phase iteration (one new policy version each)
+    minibatch_chunks: int = 4    # whole chunks per minibatch (never flattened steps)
+    lr: float = 2e-5             # policy Adam lr (thesis §3.3.1 text and VPT; table 3.2 prints 2e-6)
+    critic_lr: float = 2e-5      # disjoint critic's Adam lr
+    aux_lr: float = 2e-5         # aux-phase Adam lr (its own optimiser, as official PPG)
+    weight_decay: float = 0.0    # Adam weight decay (VPT RL used 0.04)
+    gamma: float = 0.99          # discount γ (table 3.2)
+    gae_lambda: float = 0.95     # GAE λ (table 3.2)
+    clip_eps: float = 0.2        # PPO ratio clip ε (table 3.2)
+    value_clip_eps: float = 0.2  # value clip ε around V_old (table 3.2); 0 = unclipped
+    entropy_coef: float = 0.01   # β_s entropy bonus (table 3.2)
+    kl_prior_coef: float = 0.2   # λ of λ·KL(π_prior ‖ π) (VPT: 0.2)
+    kl_prior_decay: float = 0.9995  # λ multiplied by this after every iteration (VPT: 0.9995)
+    beta_clone: float = 1.0      # β_clone of the aux phase's KL(π_before_aux ‖ π) (PPG: 1)
+    policy_epochs: int = 1       # E_π (table 3.2)
+    value_epochs: int = 1        # E_V
+    aux_epochs: int = 5          # E_aux (table 3.2)
+    aux_every: int = 2           # N_π: policy iterations per aux phase (table 3.2 "wake cycles pr. auxiliary")
+    max_grad_norm: float = 5.0   # gradient-norm clip (table 3.2)
+    normalize_advantages: bool = True  # advantages to mean 0 / std 1 over each batch
+    normalize_rewards: bool = True     # divide rewards by the running std of discounted returns (official PPG)
+    wait_for_labels: int = 0     # seed mode: block before each aux phase until this many new labels (0 = never)
+    checkpoint_every: int = 50   # iterations between checkpoints (also on SIGTERM)
+    keep_checkpoints: int = 3    # newest checkpoints kept
+    device: str = "cpu"          # torch device of the learner
+    log_every: int = 1           # iterations between metric lines
+
+    def validate(self) -> None:
+        if self.reward not in ("model", "env"):
+            raise ConfigError(f"learner.reward: expected model|env, got {self.reward!r}")
+        for name in ("batch_chunks", "minibatch_chunks", "policy_epochs", "aux_every", "checkpoint_every",
+                     "keep_checkpoints", "log_every"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"learner.{name} must be >= 1, got {getattr(self, name)}")
+        for name in ("value_epochs", "aux_epochs", "wait_for_labels", "max_policy_lag", "max_env_steps"):
+            if getattr(self, name) < 0:
+                raise ConfigError(f"learner.{name} must be >= 0, got {getattr(self, name)}")
+        if not 0.0 <= self.gamma <= 1.0 or not 0.0 <= self.gae_lambda <= 1.0:
+            raise ConfigError("learner.gamma and learner.gae_lambda must be in [0, 1]")
+
+
+@dataclass
+class RewardConfig:
+    arch: str = "small"          # reward network: small (for the env's resolution) | thesis (§3.3.3, 256×256)
+
+
+@dataclass
+class PreferenceConfig:
+    selection: str = "random"    # pair selection: random | disagreement
+
+
+@dataclass
+class LabelConfig:
+    synthetic: str = ""          # "" = human (browser client); oracle|noisy|mistake|skip|equal|myopic
+
+
+@dataclass
+class BCConfig:
+    data: str = ""               # directory of demonstrations
+    format: str = "auto"         # demo format: auto (from the first jsonl line) | basalt | crafter
+    frame_size: int = 0          # model-input side; 0 = 128 for BASALT (VPT), env.size for Crafter
+    seq_len: int = 64            # steps per training sequence; memory carried across sequences (detached)
+    batch_size: int = 32         # sequences per batch = parallel episode lanes (thesis table 3.1)
+    lr: float = 1e-6             # Adam learning rate (table 3.1)
+    weight_decay: float = 0.01   # Adam (L2) weight decay (table 3.1)
+    kl_weight: float = 0.5       # λ of NLL + λ·KL(π_θ ‖ π_original) (thesis eq. in §3.2, table 3.1)
+    max_grad_norm: float = 5.0   # gradient-norm clip (table 3.1)
+    epochs: int = 1              # passes over the training episodes (table 3.1)
+    max_batches: int = 0         # stop after this many batches (0 = the whole epochs)
+    scheduler: bool = True       # ReduceLROnPlateau on the mean training loss (thesis §3.2)
+    scheduler_factor: float = 0.1    # LR multiplier on a plateau
+    scheduler_patience: int = 50     # scheduler steps without improvement before reducing
+    scheduler_min_lr: float = 1e-7   # LR floor
+    scheduler_every: int = 100       # batches per scheduler step
+    freeze: bool = False         # train only the parameters under trainable_prefixes (the thesis' best run)
+    trainable_prefixes: list[str] = field(default_factory=lambda: ["pi_head.", "net.lastlayer."])  # kept with freeze
+    val_fraction: float = 0.2    # share of episodes held out for validation (split by episode)
+    split_seed: int = 0          # seed of the train/validation split and of the episode order
+    val_every: int = 500         # batches between validation passes (0 = only at the end)
+    val_max_batches: int = 20    # cap on batches per validation pass (0 = all validation data)
+    num_workers: int = 2         # background decoding workers
+    worker_kind: str = "process" # process | thread
+    prefetch: int = 4            # decoded sequences queued ahead per lane
+    skip_null_actions: bool = True   # drop json-level null actions (VPT's loader)
+    skip_agent_null: bool = True     # also drop steps that are null in agent space (BASALT baseline)
+    cursor_png: str = ""         # cursor image drawn on GUI frames ("" = the built-in 16×16 white arrow)
+    checkpoint_every: int = 1000 # batches between resumable checkpoints
+
+    def validate(self) -> None:
+        if self.format not in ("auto", "basalt", "crafter"):
+            raise ConfigError(f"bc.format: expected auto|basalt|crafter, got {self.format!r}")
+        if self.worker_kind not in ("process", "thread"):
+            raise ConfigError(f"bc.worker_kind: expected process|thread, got {self.worker_kind!r}")
+        if not 0.0 <= self.val_fraction < 1.0:
+            raise ConfigError(f"bc.val_fraction must be in [0, 1), got {self.val_fraction}")
+        for name in ("seq_len", "batch_size", "epochs", "scheduler_every", "prefetch", "checkpoint_every"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"bc.{name} must be >= 1, got {getattr(self, name)}")
+        if self.num_workers < 0:
+            raise ConfigError(f"bc.num_workers must be >= 0, got {self.num_workers}")
+
+
+@dataclass
+class Config:
+    run: RunConfig = field(default_factory=RunConfig)
+    transport: TransportConfig = field(default_factory=TransportConfig)
+    env: EnvConfig = field(default_factory=EnvConfig)
+    policy: PolicyConfig = field(default_factory=PolicyConfig)
+    actor: ActorConfig = field(default_factory=ActorConfig)
+    learner: LearnerConfig = field(default_factory=LearnerConfig)
+    reward: RewardConfig = field(default_factory=RewardConfig)
+    preference: PreferenceConfig = field(default_factory=PreferenceConfig)
+    label: LabelConfig = field(default_factory=LabelConfig)
+    bc: BCConfig = field(default_factory=BCConfig)
+
+    def validate(self) -> None:
+        for f in dataclasses.fields(self):
+            section = getattr(self, f.name)
+            if hasattr(section, "validate"):
+                section.validate()
+
+
+# ---------------------------------------------------------------- value coercion
+
+def _coerce(path: str, value, annotation):
+    """Convert ``value`` (TOML value or CLI string) to the field's declared type, or raise ConfigError."""
+    hint = annotation if not isinstance(annotation, str) else eval(annotation, vars(typing) | {"list": list})
+    origin = typing.get_origin(hint)
+    try:
+        if hint is bool:
+            if isinstance(value, bool):
+                return value
+            if isinstance(value, str) and value.lower() in ("true", "1", "yes", "on", "false", "0", "no", "off"):
+                return value.lower() in ("true", "1", "yes", "on")
+            raise ValueError
+        if hint is int:
+            if isinstance(value, bool) or (isinstance(value, float) and not value.is_integer()):
+                raise ValueError
+            return int(value)
+        if hint is float:
+            if isinstance(value, bool):
+                raise ValueError
+            out = float(value)
+            if out != out:
+                raise ValueError
+            return out
+        if hint is str:
+            if not isinstance(value, (str, int, float)) or isinstance(value, bool):
+                raise ValueError
+            return str(value)
+        if origin is list:
+            (item_type,) = typing.get_args(hint)
+            if isinstance(value, str):
+                value = json.loads(value) if value.strip().startswith("[") else [v for v in value.split(",") if v]
+            if not isinstance(value, list):
+                raise ValueError
+            return [_coerce(path, v, item_type) for v in value]
+    except (ValueError, TypeError, json.JSONDecodeError):
+        raise ConfigError(f"setting {path}: expected {getattr(hint, '__name__', hint)}, got {value!r}") from None
+    raise ConfigError(f"setting {path}: unsupported type {hint}")
+
+
+def _section_hints(section_cls) -> dict:
+    return typing.get_type_hints(section_cls)
+
+
+def apply_setting(cfg: Config, path: str, value) -> None:
+    """Set ``section.key`` on ``cfg`` from a TOML value or a CLI string."""
+    section_name, _, key = path.partition(".")
+    if not key or not hasattr(cfg, section_name):
+        sections = ", ".join(f.name for f in dataclasses.fields(cfg))
+        raise ConfigError(f"unknown setting {path!r}: sections are {sections}")
+    section = getattr(cfg, section_name)
+    hints = _section_hints(type(section))
+    if key not in hints:
+        known = ", ".join(hints)
+        raise ConfigError(f"unknown setting {path!r}: {section_name} has {known}")
+    setattr(section, key, _coerce(path, value, hints[key]))
+
+
+def config_from_dict(data: dict, base: Config | None = None) -> Config:
+    cfg = base or Config()
+    for section_name, values in data.items():
+        if not isinstance(values, dict):
+            raise ConfigError(f"config file: [{section_name}] must be a table of settings")
+        for key, value in values.items():
+            apply_setting(cfg, f"{section_name}.{key}", value)
+    return cfg
+
+
+def config_to_dict(cfg: Config) -> dict:
+    return dataclasses.asdict(cfg)
+
+
+def _toml_value(value) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, (int, float)):
+        return repr(value)
+    if isinstance(value, list):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    return json.dumps(str(value))
+
+
+def dump_toml(cfg: Config) -> str:
+    lines = []
+    for section_name, values in config_to_dict(cfg).items():
+        lines.append(f"[{section_name}]")
+        lines += [f"{k} = {_toml_value(v)}" for k, v in values.items()]
+        lines.append("")
+    return "\n".join(lines)
+
+
+# ---------------------------------------------------------------- command line
+
+def build_arg_parser(prog: str, description: str) -> argparse.ArgumentParser:
+    """A parser with the flags every HPPG process takes; add service-specific flags to it."""
+    parser = argparse.ArgumentParser(prog=prog, description=description,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--config", metavar="FILE.toml", help="TOML config file ([section] key = value)")
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                        help="override one setting, e.g. --set learner.max_policy_lag=2 (repeatable)")
+    parser.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",
+                        help="Zenoh router to connect to, e.g. tcp/10.0.0.5:7447 (repeatable)")
+    parser.add_argument("--run-dir", default=None, help="run directory (run.run_dir)")
+    parser.add_argument("--run-name", default=None, help="run name; keys live under hppg/<name>/ (run.name)")
+    return parser
+
+
+def load_config(args: argparse.Namespace) -> Config:
+    """File, then ``--set`` overrides, then the dedicated flags; validated. Raises ConfigError."""
+    cfg = Config()
+    if getattr(args, "config", None):
+        path = Path(args.config)
+        if not path.is_file():
+            raise ConfigError(f"--config: no such file {path}")
+        try:
+            data = tomllib.loads(path.read_text())
+        except tomllib.TOMLDecodeError as exc:
+            raise ConfigError(f"--config {path}: {exc}") from None
+        config_from_dict(data, cfg)
+    for item in getattr(args, "overrides", []) or []:
+        key, sep, value = item.partition("=")
+        if not sep:
+            raise ConfigError(f"--set {item!r}: expected SECTION.KEY=VALUE")
+        apply_setting(cfg, key.strip(), value.strip())
+    if getattr(args, "connect", None):
+        cfg.transport.connect = list(args.connect)
+    if getattr(args, "run_dir", None):
+        cfg.run.run_dir = args.run_dir
+    if getattr(args, "run_name", None):
+        cfg.run.name = args.run_name
+    cfg.validate()
+    return cfg
+
+
+def save_resolved(cfg: Config, run_dir: str | Path, service: str = "") -> Path:
+    """Write the resolved config to ``<run_dir>/config[.<service>].toml``; returns the path."""
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    path = run_dir / (f"config.{service}.toml" if service else "config.toml")
+    path.write_text(dump_toml(cfg))
+    return path
+

@@ -1,0 +1,87 @@
+"""Reward networks: one scalar reward per frame, r̂(o), from uint8 RGB frames [N,H,W,C].
+
+Two architectures, chosen by ``reward.arch``:
+
+* ``thesis`` — the thesis' ``RewardPredictorCore`` (§3.3.3; exact layers in vpt-notes §3.4): four convolutions,
+  each followed by BatchNorm2d, Dropout2d(0.5) and ReLU, on 256×256 input, then Linear(20736 → 64) → ReLU →
+  Linear(64 → 1).  Frames of any size are resized to 256×256 inside the model.
+* ``small`` (the default) — a stronger network for 64×64 Crafter frames: four stride-2 3×3 convolutions
+  (no BatchNorm, so a frame's reward never depends on the rest of its batch), then an MLP head with dropout.
+
+Both are ordinary ``nn.Module``s; callers must put them in ``eval()`` mode for inference (the thesis never did,
+so its rewards were stochastic — vpt-notes §3.7 bug 5).  Every network is rebuilt from ``(arch, kwargs)``
+alone: :func:`build_reward_net` is what the weights blob's metadata feeds.
+"""
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+
+def _frames_to_input(frames_nhwc: torch.Tensor, input_hw: int) -> torch.Tensor:
+    """uint8 [N,H,W,C] -> float [N,C,input_hw,input_hw] in [0, 1] (resized only when the size differs)."""
+    if frames_nhwc.dim() != 4 or frames_nhwc.shape[-1] != 3:
+        raise ValueError(f"reward net expects frames [N,H,W,3], got shape {tuple(frames_nhwc.shape)}")
+    x_nchw = frames_nhwc.permute(0, 3, 1, 2).float().div_(255.0)
+    if x_nchw.shape[-2:] != (input_hw, input_hw):
+        x_nchw = F.interpolate(x_nchw, size=(input_hw, input_hw), mode="bilinear", align_corners=False,
+                               antialias=x_nchw.shape[-1] > input_hw)
+    return x_nchw
+
+
+class ThesisRewardNet(nn.Module):
+    """The thesis' reward predictor (§3.3.3), layer for layer (vpt-notes §3.4)."""
+
+    def __init__(self, input_hw: int = 256, batchnorm: bool = True, dropout: float = 0.5):
+        super().__init__()
+        self.input_hw = input_hw
+        layers: list[nn.Module] = []
+        in_ch = 3
+        for kernel, stride in ((7, 3), (5, 2), (3, 1), (3, 1)):
+            layers += [nn.Conv2d(in_ch, 16, kernel_size=kernel, stride=stride),
+                       nn.BatchNorm2d(16) if batchnorm else nn.Identity(),
+                       nn.Dropout2d(dropout), nn.ReLU()]
+            in_ch = 16
+        self.feature_extractor = nn.Sequential(*layers)
+        with torch.no_grad():  # the thesis sizes the classifier by a dummy forward (256 -> 36: 16*36*36 = 20736)
+            n_features = self.feature_extractor(torch.zeros(1, 3, input_hw, input_hw)).numel()
+        self.classifier = nn.Sequential(nn.Linear(n_features, 64), nn.ReLU(), nn.Linear(64, 1))
+
+    def forward(self, frames_nhwc: torch.Tensor) -> torch.Tensor:
+        x = _frames_to_input(frames_nhwc, self.input_hw)
+        return self.classifier(self.feature_extractor(x).flatten(1)).view(-1)
+
+
+class SmallRewardNet(nn.Module):
+    """Default for low-resolution envs (Crafter 64×64): stride-2 convs -> MLP with dropout -> one reward."""
+
+    def __init__(self, input_hw: int = 64, channels: tuple[int, ...] | list[int] = (32, 64, 64, 64),
+                 hidden: int = 256, dropout: float = 0.2):
+        super().__init__()
+        self.input_hw = input_hw
+        layers: list[nn.Module] = []
+        in_ch, side = 3, input_hw
+        for out_ch in channels:
+            layers += [nn.Conv2d(in_ch, out_ch, kernel_size=3, stride=2, padding=1), nn.ReLU()]
+            in_ch, side = out_ch, (side + 1) // 2
+        self.features = nn.Sequential(*layers)
+        self.head = nn.Sequential(nn.Flatten(), nn.Linear(in_ch * side * side, hidden), nn.ReLU(),
+                                  nn.Dropout(dropout), nn.Linear(hidden, 1))
+
+    def forward(self, frames_nhwc: torch.Tensor) -> torch.Tensor:
+        x = _frames_to_input(frames_nhwc, self.input_hw) - 0.5
+        return self.head(self.features(x)).view(-1)
+
+
+REWARD_NETS: dict[str, type[nn.Module]] = {"thesis": ThesisRewardNet, "small": SmallRewardNet}
+
+
+def build_reward_net(arch: str, **kwargs) -> nn.Module:
+    """The reward network ``arch`` (``thesis`` | ``small``) built with ``kwargs``; ValueError names a bad arch."""
+    if arch not in REWARD_NETS:
+        raise ValueError(f"reward.arch: unknown reward network {arch!r}; choose one of {sorted(REWARD_NETS)}")
+    try:
+        return REWARD_NETS[arch](**kwargs)
+    except TypeError as exc:
+        raise ValueError(f"reward network {arch!r}: bad arguments {kwargs}: {exc}") from None

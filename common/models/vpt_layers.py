@@ -1,0 +1,132 @@
+"""Image encoder of the VPT policy: the ImpalaCNN and its building block, state_dict-compatible with OpenAI's.
+
+Module names follow OpenAI's ``lib/util.py`` / ``lib/impala_cnn.py`` / ``lib/policy.py`` so that their
+``.weights`` load with ``strict=True``:
+
+    img_process.cnn.stacks.{i}.firstconv.{norm,layer}   img_process.cnn.stacks.{i}.n
+    img_process.cnn.stacks.{i}.blocks.{j}.conv{0,1}.{norm,layer}
+    img_process.cnn.dense.{norm,layer}                  img_process.linear.{norm,layer}
+
+Norms sit on each layer's *input* (pre-norm) and a layer has a bias only when it has no norm
+(vpt-notes §1.2, §5 item 2).
+"""
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+
+class FanInInitReLULayer(nn.Module):
+    """norm(x) -> conv/linear -> ReLU, with fan-in init (each output row scaled to norm ``init_scale``)."""
+
+    def __init__(self, inchan: int, outchan: int, *, layer_type: str = "conv", init_scale: float = 1.0,
+                 group_norm_groups: int | None = None, layer_norm: bool = False, batch_norm: bool = False,
+                 use_activation: bool = True, **layer_kwargs):
+        super().__init__()
+        if batch_norm:
+            self.norm = nn.BatchNorm2d(inchan)
+        elif group_norm_groups is not None:
+            self.norm = nn.GroupNorm(group_norm_groups, inchan)
+        elif layer_norm:
+            self.norm = nn.LayerNorm(inchan)
+        else:
+            self.norm = None
+        layer_cls = {"conv": nn.Conv2d, "linear": nn.Linear}[layer_type]
+        self.layer = layer_cls(inchan, outchan, bias=self.norm is None, **layer_kwargs)
+        self.use_activation = use_activation
+        with torch.no_grad():
+            weight = self.layer.weight
+            weight.mul_(init_scale / weight.norm(dim=tuple(range(1, weight.ndim)), p=2, keepdim=True))
+            if self.layer.bias is not None:
+                self.layer.bias.zero_()
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if self.norm is not None:
+            x = self.norm(x)
+        x = self.layer(x)
+        return F.relu(x) if self.use_activation else x
+
+
+def _conv_norm_kwargs(init_norm_kwargs: dict) -> dict:
+    return {k: v for k, v in init_norm_kwargs.items() if k in ("group_norm_groups", "batch_norm", "layer_norm")}
+
+
+class CnnBasicBlock(nn.Module):
+    """Residual block: x + conv1(conv0(x)), each conv 3×3 pre-normed."""
+
+    def __init__(self, chans: int, init_scale: float, init_norm_kwargs: dict):
+        super().__init__()
+        s = math.sqrt(init_scale)
+        kw = _conv_norm_kwargs(init_norm_kwargs)
+        self.conv0 = FanInInitReLULayer(chans, chans, kernel_size=3, padding=1, init_scale=s, **kw)
+        self.conv1 = FanInInitReLULayer(chans, chans, kernel_size=3, padding=1, init_scale=s, **kw)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return x + self.conv1(self.conv0(x))
+
+
+class CnnDownStack(nn.Module):
+    """firstconv -> max-pool 3/2/1 -> GroupNorm (post_pool_groups) -> nblock residual blocks."""
+
+    def __init__(self, inchan: int, outchan: int, nblock: int, init_scale: float, init_norm_kwargs: dict,
+                 first_conv_norm: bool, post_pool_groups: int | None):
+        super().__init__()
+        first_kw = _conv_norm_kwargs(init_norm_kwargs)
+        if not first_conv_norm:
+            first_kw.update(group_norm_groups=None, batch_norm=False)
+        self.firstconv = FanInInitReLULayer(inchan, outchan, kernel_size=3, padding=1, **first_kw)
+        self.post_pool_groups = post_pool_groups
+        if post_pool_groups is not None:
+            self.n = nn.GroupNorm(post_pool_groups, outchan)
+        self.blocks = nn.ModuleList(
+            CnnBasicBlock(outchan, init_scale / math.sqrt(nblock), init_norm_kwargs) for _ in range(nblock))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x = self.firstconv(x)
+        x = F.max_pool2d(x, kernel_size=3, stride=2, padding=1)
+        if self.post_pool_groups is not None:
+            x = self.n(x)
+        for block in self.blocks:
+            x = block(x)
+        return x
+
+
+class ImpalaCNN(nn.Module):
+    """(B,T,H,W,C) float -> (B,T,outsize); the conv output is flattened in C,H,W order."""
+
+    def __init__(self, img_shape: tuple[int, int, int], chans: tuple[int, ...], outsize: int, nblock: int,
+                 init_norm_kwargs: dict, dense_init_norm_kwargs: dict, first_conv_norm: bool = False,
+                 post_pool_groups: int | None = None):
+        super().__init__()
+        h, w, c = img_shape
+        self.stacks = nn.ModuleList()
+        for i, outchan in enumerate(chans):
+            self.stacks.append(CnnDownStack(c, outchan, nblock, math.sqrt(len(chans)), init_norm_kwargs,
+                                            first_conv_norm=first_conv_norm if i == 0 else True,
+                                            post_pool_groups=post_pool_groups))
+            c, h, w = outchan, (h + 1) // 2, (w + 1) // 2
+        self.dense = FanInInitReLULayer(c * h * w, outsize, layer_type="linear", init_scale=1.4,
+                                        **_conv_norm_kwargs(dense_init_norm_kwargs))
+
+    def forward(self, x_bthwc: torch.Tensor) -> torch.Tensor:
+        b, t = x_bthwc.shape[:2]
+        x = x_bthwc.reshape(b * t, *x_bthwc.shape[2:]).permute(0, 3, 1, 2)
+        for stack in self.stacks:
+            x = stack(x)
+        return self.dense(x.reshape(b, t, -1))
+
+
+class ImgObsProcess(nn.Module):
+    """ImpalaCNN followed by a pre-normed linear layer to the transformer width."""
+
+    def __init__(self, cnn_outsize: int, output_size: int, dense_init_norm_kwargs: dict, **cnn_kwargs):
+        super().__init__()
+        self.cnn = ImpalaCNN(outsize=cnn_outsize, dense_init_norm_kwargs=dense_init_norm_kwargs, **cnn_kwargs)
+        self.linear = FanInInitReLULayer(cnn_outsize, output_size, layer_type="linear",
+                                         **_conv_norm_kwargs(dense_init_norm_kwargs))
+
+    def forward(self, x_bthwc: torch.Tensor) -> torch.Tensor:
+        return self.linear(self.cnn(x_bthwc))

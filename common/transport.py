@@ -1,0 +1,369 @@
+"""Zenoh session helpers every service shell uses (no service calls zenoh directly).
+
+Traps handled here (reference/zenoh-notes.md): multicast scouting off unless asked for; BLOCK congestion
+control on every key where loss is not allowed (DROP is zenoh's default); a long BLOCK wait before a link
+is closed; callbacks only decode and enqueue; sessions are always closed (a process that exits with a
+callback subscriber declared hangs); never fork after a session is open (launch.py uses spawn).
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import queue
+import signal
+import socket
+import threading
+import time
+from collections import defaultdict
+from typing import Callable
+
+import zenoh
+
+from common.config import TransportConfig
+from common.wire import Keys, Message, Stats, WeightsAnnounce, WeightsBlob, WireError, decode, encode
+
+log = logging.getLogger("hppg.transport")
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that is free right now."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def zenoh_config(tc: TransportConfig, mode: str | None = None, listen: list[str] | None = None,
+                 connect: list[str] | None = None) -> zenoh.Config:
+    cfg = zenoh.Config()
+    cfg.insert_json5("mode", json.dumps(mode or tc.mode))
+    cfg.insert_json5("scouting/multicast/enabled", json.dumps(bool(tc.multicast_scouting)))
+    if not tc.multicast_scouting:
+        cfg.insert_json5("scouting/gossip/enabled", "false")
+    endpoints = tc.connect if connect is None else connect
+    if endpoints:
+        cfg.insert_json5("connect/endpoints", json.dumps(list(endpoints)))
+    listen = tc.listen if listen is None else listen
+    if listen:
+        cfg.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    # a receiver that stalls must not close links after zenoh's default 5 s
+    cfg.insert_json5("transport/link/tx/queue/congestion_control/block/wait_before_close",
+                     str(int(tc.block_timeout_s * 1e6)))
+    if tc.user:
+        cfg.insert_json5("transport/auth/usrpwd/user", json.dumps(tc.user))
+        cfg.insert_json5("transport/auth/usrpwd/password", json.dumps(tc.password))
+    return cfg
+
+
+def open_session(tc: TransportConfig, **kw) -> zenoh.Session:
+    try:
+        return zenoh.open(zenoh_config(tc, **kw))
+    except zenoh.ZError as exc:
+        where = ", ".join(kw.get("connect") or tc.connect) or "(no --connect given)"
+        raise ConnectionError(f"cannot reach the Zenoh router at {where}: {exc}") from None
+
+
+def open_router(tc: TransportConfig, listen: list[str], users_file: str = "") -> zenoh.Session:
+    """A real Zenoh router inside this Python process (no zenohd needed)."""
+    cfg = zenoh_config(tc, mode="router", listen=listen, connect=[])
+    if users_file:
+        cfg.insert_json5("transport/auth/usrpwd/dictionary_file", json.dumps(users_file))
+    return zenoh.open(cfg)
+
+
+def digest_of(blob: bytes) -> str:
+    return hashlib.blake2b(blob, digest_size=16).hexdigest()
+
+
+class Counters:
+    """Thread-safe named counters (``rejected/traj/actor-0``, ``env_steps`` ...)."""
+
+    def __init__(self):
+        self._lock = threading.Lock()
+        self._values: dict[str, float] = defaultdict(float)
+
+    def inc(self, name: str, amount: float = 1.0) -> None:
+        with self._lock:
+            self._values[name] += amount
+
+    def set(self, name: str, value: float) -> None:
+        with self._lock:
+            self._values[name] = float(value)
+
+    def get(self, name: str) -> float:
+        with self._lock:
+            return self._values.get(name, 0.0)
+
+    def snapshot(self) -> dict[str, float]:
+        with self._lock:
+            return dict(self._values)
+
+
+class Inbox:
+    """Messages of one type from one key expression, decoded and validated off the zenoh thread.
+
+    ``when_full="block"`` applies backpressure (with BLOCK publishers the sender waits);
+    ``"drop_oldest"`` keeps the newest ``capacity`` messages and counts what it drops.
+    """
+
+    def __init__(self, node: "Node", key: str, msg_type, capacity: int, when_full: str):
+        self._queue: queue.Queue = queue.Queue(maxsize=capacity)
+        self._node, self._type, self._when_full = node, msg_type, when_full
+        self.key = key
+        self._sub = node.session.declare_subscriber(key, self._on_sample)
+
+    def _on_sample(self, sample) -> None:
+        short = self._node.keys.short(str(sample.key_expr))
+        msg = self._node.decode_or_count(self._type, sample.payload.to_bytes(), short)
+        if msg is None:
+            return
+        if self._when_full == "block":
+            while not self._node.stop.is_set():
+                try:
+                    self._queue.put((short, msg), timeout=0.5)
+                    return
+                except queue.Full:
+                    continue
+            return
+        while True:
+            try:
+                self._queue.put_nowait((short, msg))
+                return
+            except queue.Full:
+                try:
+                    self._queue.get_nowait()
+                    self._node.counters.inc(f"dropped/{short}")
+                except queue.Empty:
+                    pass
+
+    def get(self, timeout: float | None = None) -> tuple[str, Message] | None:
+        """(short key, message) or None after ``timeout`` seconds."""
+        try:
+            return self._queue.get(timeout=timeout)
+        except queue.Empty:
+            return None
+
+    def drain(self, limit: int = 1 << 30) -> list[tuple[str, Message]]:
+        out = []
+        while len(out) < limit:
+            try:
+                out.append(self._queue.get_nowait())
+            except queue.Empty:
+                break
+        return out
+
+    def qsize(self) -> int:
+        return self._queue.qsize()
+
+    def close(self) -> None:
+        self._sub.undeclare()
+
+
+class Publisher:
+    """Encodes messages onto one key; ``reliable`` = BLOCK congestion control (never silently dropped)."""
+
+    def __init__(self, node: "Node", key: str, reliable: bool):
+        cc = zenoh.CongestionControl.BLOCK if reliable else zenoh.CongestionControl.DROP
+        self._pub = node.session.declare_publisher(key, congestion_control=cc)
+        self._node, self.key = node, key
+
+    def put(self, msg: Message) -> int:
+        payload = encode(msg)
+        self._pub.put(payload)
+        self._node.counters.inc(f"sent/{self._node.keys.short(self.key)}")
+        return len(payload)
+
+    def close(self) -> None:
+        self._pub.undeclare()
+
+
+class Node:
+    """One service process on the bus: session, keys, counters, liveliness, stats, clean close.
+
+    ``node.stop`` is set by SIGTERM/SIGINT (when ``handle_signals``) so service loops end cleanly.
+    """
+
+    def __init__(self, cfg, service: str, node_id: str, handle_signals: bool = True,
+                 extra_stats: Callable[[], dict] | None = None):
+        self.cfg, self.service, self.node_id = cfg, service, node_id
+        self.keys = Keys(cfg.run.name)
+        self.counters = Counters()
+        self.stop = threading.Event()
+        self._warned: set[str] = set()
+        self._closers: list[Callable[[], None]] = []
+        self.extra_stats = extra_stats
+        if handle_signals and threading.current_thread() is threading.main_thread():
+            signal.signal(signal.SIGTERM, lambda *_: self.stop.set())
+            signal.signal(signal.SIGINT, lambda *_: self.stop.set())
+        self.session = open_session(cfg.transport)
+        self._token = self.session.liveliness().declare_token(self.keys.alive(service, node_id))
+        self._stats_pub = self.publisher(self.keys.stats(service, node_id), reliable=False)
+        self._stats_thread = threading.Thread(target=self._stats_loop, daemon=True, name="stats")
+        self._stats_thread.start()
+
+    # ---- decoding with counting
+    def decode_or_count(self, msg_type, raw: bytes, short_key: str):
+        try:
+            return decode(msg_type, raw)
+        except WireError as exc:
+            self.counters.inc(f"rejected/{short_key}")
+            kind = short_key.split("/")[0]
+            if kind not in self._warned:
+                self._warned.add(kind)
+                log.warning("%s/%s: rejected a message on %s: %s", self.service, self.node_id, short_key, exc)
+            return None
+
+    # ---- entities
+    def publisher(self, key: str, reliable: bool = True) -> Publisher:
+        pub = Publisher(self, key, reliable)
+        self._closers.append(pub.close)
+        return pub
+
+    def subscribe(self, key: str, msg_type, capacity: int = 256, when_full: str = "block") -> Inbox:
+        inbox = Inbox(self, key, msg_type, capacity, when_full)
+        self._closers.append(inbox.close)
+        return inbox
+
+    def serve(self, key: str, request_type, handler: Callable, complete: bool = True):
+        """Queryable on ``key``: ``handler(request_msg_or_None, short_key)`` returns a Message or a list.
+
+        ``request_type=None`` means the query carries no payload. A malformed request is counted and
+        answered with an error reply; so is a handler exception (logged), the service keeps running.
+        """
+        def on_query(query):
+            with query:
+                short = self.keys.short(str(query.key_expr))
+                request = None
+                if request_type is not None:
+                    raw = query.payload.to_bytes() if query.payload is not None else b""
+                    request = self.decode_or_count(request_type, raw, short)
+                    if request is None:
+                        query.reply_err(b"malformed request")
+                        return
+                try:
+                    replies = handler(request, short)
+                except Exception as exc:  # a bad request must never take the service down
+                    self.counters.inc(f"errors/{short}")
+                    log.exception("%s: handler for %s failed", self.service, short)
+                    query.reply_err(f"{type(exc).__name__}: {exc}".encode())
+                    return
+                for reply in (replies if isinstance(replies, list) else [replies]):
+                    query.reply(query.key_expr, encode(reply))
+        queryable = self.session.declare_queryable(key, on_query, complete=complete)
+        self._closers.append(queryable.undeclare)
+        return queryable
+
+    def query(self, key: str, request: Message | None, reply_type, timeout: float = 5.0) -> list[Message]:
+        """All valid replies of one query (malformed ones counted under ``rejected/<key>``)."""
+        payload = encode(request) if request is not None else None
+        out = []
+        short = self.keys.short(key)
+        for reply in self.session.get(key, payload=payload, timeout=timeout):
+            if reply.ok is not None:
+                msg = self.decode_or_count(reply_type, reply.ok.payload.to_bytes(), short)
+                if msg is not None:
+                    out.append(msg)
+            else:
+                self.counters.inc(f"error_replies/{short}")
+                log.debug("error reply on %s: %s", short, reply.err.payload.to_bytes()[:200])
+        return out
+
+    # ---- stats
+    def stats_message(self, final: bool = False) -> Stats:
+        counters = self.counters.snapshot()
+        if self.extra_stats is not None:
+            counters.update({k: float(v) for k, v in self.extra_stats().items()})
+        return Stats(service=self.service, node_id=self.node_id, counters=counters, final=final)
+
+    def publish_stats(self, final: bool = False) -> None:
+        try:
+            self._stats_pub.put(self.stats_message(final))
+        except Exception:  # stats are best-effort; never crash a service over them
+            log.debug("stats publish failed", exc_info=True)
+
+    def _stats_loop(self) -> None:
+        while not self.stop.wait(self.cfg.transport.stats_every_s):
+            self.publish_stats()
+
+    def close(self) -> None:
+        self.stop.set()
+        self.publish_stats(final=True)
+        time.sleep(0.05)
+        for closer in reversed(self._closers):
+            try:
+                closer()
+            except Exception:
+                pass
+        self._token.undeclare()
+        self.session.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+class WeightsPublisher:
+    """Announces versioned weights on ``weights/<kind>`` and serves the newest blob on ``.../latest``."""
+
+    def __init__(self, node: Node, kind: str):
+        self.node, self.kind = node, kind
+        self._latest: WeightsBlob | None = None
+        self._lock = threading.Lock()
+        self._announce = node.publisher(node.keys.weights(kind), reliable=True)
+        node.serve(node.keys.weights_latest(kind), None, self._on_latest)
+
+    def _on_latest(self, _request, _key):
+        with self._lock:
+            return [] if self._latest is None else self._latest  # no reply until the first version
+
+    def publish(self, version: int, blob: bytes) -> None:
+        digest = digest_of(blob)
+        with self._lock:
+            self._latest = WeightsBlob(kind=self.kind, version=version, digest=digest, blob=blob)
+        self._announce.put(WeightsAnnounce(kind=self.kind, version=version, digest=digest, size=len(blob)))
+        self.node.counters.set(f"{self.kind}_version", version)
+
+
+class WeightsFollower:
+    """Keeps track of the newest announced version of ``kind`` and fetches blobs newer than we hold."""
+
+    def __init__(self, node: Node, kind: str):
+        self.node, self.kind = node, kind
+        self.held_version = -1
+        self._announced = -1
+        self._inbox = node.subscribe(node.keys.weights(kind), WeightsAnnounce, capacity=8, when_full="drop_oldest")
+
+    def poll(self, force_query: bool = False, timeout: float = 5.0) -> WeightsBlob | None:
+        """A blob newer than the held one, or None. Late joiners call with ``force_query=True``."""
+        for _key, ann in self._inbox.drain():
+            self._announced = max(self._announced, ann.version)
+        if not force_query and self._announced <= self.held_version:
+            return None
+        replies = self.node.query(self.node.keys.weights_latest(self.kind), None, WeightsBlob, timeout=timeout)
+        best = max(replies, key=lambda b: b.version, default=None)
+        if best is None or best.version <= self.held_version:
+            return None
+        if digest_of(best.blob) != best.digest:
+            self.node.counters.inc(f"rejected/{self.node.keys.short(self.node.keys.weights_latest(self.kind))}")
+            return None
+        self.held_version = best.version
+        self._announced = max(self._announced, best.version)
+        return best
+
+
+def wait_for(predicate: Callable[[], bool], timeout: float, interval: float = 0.05) -> bool:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(interval)
+    return predicate()
+
+
+def alive_nodes(session: zenoh.Session, keys: Keys, timeout: float = 1.0) -> list[str]:
+    """Short keys ``alive/<service>/<id>`` of every node present now."""
+    return sorted({keys.short(str(r.ok.key_expr)) for r in session.liveliness().get(keys.alive_all(), timeout=timeout)
+                  if r.ok is not None})
+

@@ -1,0 +1,389 @@
+"""The pure PPG learner core (thesis §3.3, algorithm 3.1, table 3.2): no Zenoh, plain inputs and outputs.
+
+One *iteration* = ``prepare`` a batch of whole chunks (critic values, rewards, GAE) → ``policy_phase``
+(E_π epochs of the clipped surrogate + entropy bonus + λ·KL(π_prior ‖ π) on the policy, E_V epochs of the
+clipped value loss on the disjoint critic) → every N_π iterations ``aux_phase`` over the buffer B
+(L_joint on the policy, value loss on the critic, E_aux epochs) → a new policy version.
+
+Models: ``policy`` is the actor's network; its own value head is PPG's *auxiliary* value head and is
+trained only in the aux phase. ``critic`` is a second instance of the same architecture whose value
+head is the critic (V_θV); only its value output is used. ``prior`` is a frozen copy of the policy
+training started from (BC or foundation weights). See :mod:`learner.replay` for how recurrent states
+are replayed.
+"""
+from __future__ import annotations
+
+import collections
+import copy
+import math
+from dataclasses import dataclass
+from typing import Callable, Iterable
+
+import numpy as np
+import torch
+from torch import nn
+
+from common.models.policy_api import action_logp, cat_states, entropy, state_from_arrays
+from learner import losses
+from learner.gae import dones_from_first, gae_advantages
+from learner.replay import Chunk, ChunkBatch, ReplayBuffer, StateCarry, minibatch_indices
+
+ADAM_BETAS = (0.9, 0.999)  # table 3.2
+
+
+class RewardNormalizer:
+    """Divide rewards by the running std of the discounted return (official PPG's reward normaliser).
+
+    The thesis never normalises rewards (vpt-notes §3.7 bug 5). Returns are tracked per actor stream in
+    chunk order and reset at episode starts.
+    """
+
+    def __init__(self, gamma: float, eps: float = 1e-8):
+        self.gamma, self.eps = gamma, eps
+        self.count, self.mean, self.var = 0, 0.0, 1.0
+        self._returns: dict[str, float] = {}
+
+    def __call__(self, stream: str, reward_t: np.ndarray, first_t: np.ndarray) -> np.ndarray:
+        ret = self._returns.get(stream, 0.0)
+        returns_t = np.empty(len(reward_t), np.float64)
+        for t, (r, first) in enumerate(zip(reward_t, first_t)):
+            ret = (0.0 if first else ret * self.gamma) + float(r)
+            returns_t[t] = ret
+        self._returns[stream] = ret
+        self._update(returns_t)
+        return (reward_t / math.sqrt(self.var + self.eps)).astype(np.float32)
+
+    def _update(self, x: np.ndarray) -> None:  # Chan et al. parallel mean/variance
+        n, mean, var = len(x), float(x.mean()), float(x.var())
+        total = self.count + n
+        delta = mean - self.mean
+        m2 = self.var * self.count + var * n + delta ** 2 * self.count * n / total
+        self.mean, self.var, self.count = self.mean + delta * n / total, m2 / total, total
+
+    def state_dict(self) -> dict:
+        return {"count": self.count, "mean": self.mean, "var": self.var}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.count, self.mean, self.var = int(state["count"]), float(state["mean"]), float(state["var"])
+
+
+@dataclass
+class Counters:
+    policy_version: int = 0     # version of the weights the policy holds now (published after each iteration)
+    iterations: int = 0         # policy phases done (= learner_updates)
+    aux_phases: int = 0
+    optimizer_steps: int = 0
+    env_steps: int = 0          # steps trained on (dropped chunks not counted)
+    chunks_dropped: int = 0     # chunks older than max_policy_lag
+    kl_prior_coef: float = 0.0  # λ now (decays per iteration)
+
+
+def _trainable(module: nn.Module) -> list[nn.Parameter]:
+    return [p for p in module.parameters() if p.requires_grad]
+
+
+class PPGLearner:
+    def __init__(self, policy: nn.Module, critic: nn.Module, cfg, prior: nn.Module | None = None,
+                 device: str | torch.device = "cpu", seed: int = 0):
+        """``cfg`` is a :class:`common.config.LearnerConfig`; ``prior`` defaults to a frozen copy of ``policy``."""
+        if policy is critic:
+            raise ValueError("the critic must be a separate model instance (PPG's disjoint value network)")
+        self.cfg = cfg
+        self.device = torch.device(device)
+        self.policy = policy.to(self.device)
+        self.critic = critic.to(self.device)
+        self.prior = (prior if prior is not None else copy.deepcopy(policy)).to(self.device)
+        self.prior.eval()
+        for p in self.prior.parameters():
+            p.requires_grad_(False)
+        self.policy_optim = torch.optim.Adam(_trainable(policy), lr=cfg.lr, betas=ADAM_BETAS,
+                                             weight_decay=cfg.weight_decay)
+        self.aux_optim = torch.optim.Adam(_trainable(policy), lr=cfg.aux_lr, betas=ADAM_BETAS,
+                                          weight_decay=cfg.weight_decay)
+        self.critic_optim = torch.optim.Adam(_trainable(critic), lr=cfg.critic_lr, betas=ADAM_BETAS,
+                                             weight_decay=cfg.weight_decay)
+        self.counters = Counters(kl_prior_coef=cfg.kl_prior_coef)
+        self.reward_normalizer = RewardNormalizer(cfg.gamma)
+        self.critic_carry, self.prior_carry = StateCarry(), StateCarry()
+        self.buffer = ReplayBuffer()
+        self.lag_histogram: collections.Counter[int] = collections.Counter()
+        self.generator = torch.Generator().manual_seed(seed)
+
+    # ------------------------------------------------------------ intake
+
+    def filter_stale(self, chunks: Iterable[Chunk]) -> list[Chunk]:
+        """Keep chunks at most ``max_policy_lag`` versions behind; count the rest, histogram every lag."""
+        kept = []
+        for chunk in chunks:
+            lag = self.counters.policy_version - chunk.policy_version
+            self.lag_histogram[lag] += 1
+            if lag > self.cfg.max_policy_lag:
+                self.counters.chunks_dropped += 1
+            else:
+                kept.append(chunk)
+        return kept
+
+    @torch.no_grad()
+    def prepare(self, chunks: list[Chunk], rewards_t: list[np.ndarray]) -> ChunkBatch:
+        """Stack chunks, compute V_old with the critic, π_prior, (normalised) rewards, GAE.
+
+        ``rewards_t[i]`` is chunk i's reward per step (reward model scores or env reward).
+        """
+        if not chunks or len(chunks) != len(rewards_t):
+            raise ValueError(f"prepare: need one reward array per chunk, got {len(chunks)} chunks / "
+                             f"{len(rewards_t)} rewards")
+        lengths = {c.length for c in chunks}
+        if len(lengths) != 1:
+            raise ValueError(f"prepare: chunks of different lengths {sorted(lengths)}")
+        # Per-actor order matters for the critic/prior state carry and the reward normaliser.
+        order = sorted(range(len(chunks)), key=lambda i: (chunks[i].actor_id, chunks[i].seq))
+        chunks = [chunks[i] for i in order]
+        rewards_t = [np.asarray(rewards_t[i], np.float32) for i in order]
+        if self.cfg.normalize_rewards:
+            rewards_t = [self.reward_normalizer(c.actor_id, r, c.first_t) for c, r in zip(chunks, rewards_t)]
+
+        dev = self.device
+        obs = torch.from_numpy(np.stack([c.obs_thwc for c in chunks]))
+        first = torch.from_numpy(np.stack([c.first_t for c in chunks]).astype(bool))
+        next_obs = torch.from_numpy(np.stack([c.next_obs_hwc for c in chunks]))
+        next_first = torch.tensor([bool(c.next_first) for c in chunks])
+        tensors = {
+            "obs": obs, "first": first,
+            "behaviour_logp": torch.from_numpy(np.stack([c.behaviour_logp_t for c in chunks]).astype(np.float32)),
+            "reward": torch.from_numpy(np.stack(rewards_t)),
+            "policy_version": torch.tensor([c.policy_version for c in chunks]),
+        }
+        for head in chunks[0].actions:
+            tensors[f"action/{head}"] = torch.from_numpy(np.stack([c.actions[head] for c in chunks]).astype(np.int64))
+        template = self.policy.initial_state(1)
+        policy_state = cat_states([state_from_arrays(template, c.policy_state) for c in chunks])
+
+        critic_state, critic_first, value_old, value_next = self._carry_forward(
+            self.critic, self.critic_carry, chunks, obs, first, next_obs, next_first, want_value=True)
+        _, _, prior_logp, _ = self._carry_forward(
+            self.prior, self.prior_carry, chunks, obs, first, next_obs, next_first, want_value=False)
+
+        done = dones_from_first(first, next_first)
+        advantage, value_target = gae_advantages(tensors["reward"], value_old, value_next, done,
+                                                 self.cfg.gamma, self.cfg.gae_lambda)
+        tensors.update(critic_first=critic_first, value_old=value_old, value_target=value_target,
+                       advantage_raw=advantage)
+        if self.cfg.normalize_advantages and advantage.numel() > 1:
+            advantage = (advantage - advantage.mean()) / (advantage.std() + 1e-8)
+        tensors["advantage"] = advantage
+        for head, lp in prior_logp.items():
+            tensors[f"prior_logp/{head}"] = lp
+        return ChunkBatch({k: v.cpu() for k, v in tensors.items()},
+                          {"policy": policy_state, "critic": critic_state})
+
+    def _carry_forward(self, model, carry: StateCarry, chunks, obs, first, next_obs, next_first, want_value):
+        """Run ``model`` over each actor's chunks in order, carrying its state (see learner.replay).
+
+        Chunks are processed in rounds (round k = the k-th chunk of every actor in the batch) so each
+        forward is batched. Returns (start states [N], first flags used [N,T], value or logp, next value).
+        """
+        n = len(chunks)
+        rank, seen = [], collections.Counter()
+        for c in chunks:
+            rank.append(seen[c.actor_id])
+            seen[c.actor_id] += 1
+        start_states = [None] * n
+        first_used = first.clone()
+        outputs: list = [None] * n
+        next_values = torch.zeros(n)
+        for k in range(max(rank) + 1):
+            idx = [i for i in range(n) if rank[i] == k]
+            states = []
+            for i in idx:
+                state = carry.start_state(chunks[i].actor_id, chunks[i].seq)
+                if state is None:  # no predecessor: zero state and force an episode start at t=0
+                    state = model.initial_state(1)
+                    first_used[i, 0] = True
+                states.append(state)
+                start_states[i] = state
+            state_in = _to_device(cat_states(states), self.device)
+            out, state_out = model(obs[idx].to(self.device), first_used[idx].to(self.device), state_in)
+            for j, i in enumerate(idx):
+                carry.store(chunks[i].actor_id, chunks[i].seq, _index_cpu(state_out, j))
+                outputs[i] = out.value[j].float().cpu() if want_value else {h: lp[j].cpu() for h, lp in out.logp.items()}
+            if want_value:
+                boot, _ = model(next_obs[idx][:, None].to(self.device), next_first[idx][:, None].to(self.device),
+                                state_out)
+                next_values[idx] = boot.value[:, 0].float().cpu()
+        start = cat_states([_to_device(s, "cpu") for s in start_states])
+        if want_value:
+            return start, first_used, torch.stack(outputs), next_values
+        return start, first_used, {h: torch.stack([o[h] for o in outputs]) for h in outputs[0]}, None
+
+    # ------------------------------------------------------------ phases
+
+    def policy_phase(self, batch: ChunkBatch) -> dict[str, float]:
+        """E_π epochs on the policy (eq. 3.4, signs corrected), then E_V epochs on the critic (eq. 3.8)."""
+        cfg, stats = self.cfg, collections.defaultdict(list)
+        self.policy.train()
+        for epoch in range(cfg.policy_epochs):
+            for idx in minibatch_indices(batch.n_chunks, cfg.minibatch_chunks, self.generator):
+                mb = batch.select(idx)
+                out = self._forward(self.policy, mb, "policy", mb.tensors["first"])
+                logp_new = action_logp(out.logp, self._dev_group(mb, "action"))
+                logp_old = mb.tensors["behaviour_logp"].to(self.device)
+                surrogate = losses.clipped_surrogate_loss(logp_new, logp_old, mb.tensors["advantage"].to(self.device),
+                                                          cfg.clip_eps)
+                ent = entropy(out.logp)
+                ent_loss = losses.entropy_bonus_loss(ent, cfg.entropy_coef)
+                kl_prior = losses.kl_loss(self._dev_group(mb, "prior_logp"), out.logp, 1.0)
+                loss = surrogate + ent_loss + self.counters.kl_prior_coef * kl_prior
+                grad_norm = self._step(self.policy_optim, self.policy, loss)
+                with torch.no_grad():
+                    log_ratio = logp_new - logp_old
+                    ratio = log_ratio.exp()
+                    if epoch == 0 and not stats["ratio_max_abs_dev_first"]:
+                        stats["ratio_max_abs_dev_first"].append(float((ratio - 1).abs().max()))
+                    stats["policy_loss"].append(float(surrogate))
+                    stats["entropy"].append(float(ent.mean()))
+                    stats["kl_prior"].append(float(kl_prior))
+                    stats["approx_kl_behaviour"].append(float(((ratio - 1) - log_ratio).mean()))
+                    stats["clip_fraction"].append(float(((ratio - 1).abs() > cfg.clip_eps).float().mean()))
+                    stats["policy_grad_norm"].append(grad_norm)
+        self.critic.train()
+        for _ in range(cfg.value_epochs):
+            for idx in minibatch_indices(batch.n_chunks, cfg.minibatch_chunks, self.generator):
+                mb = batch.select(idx)
+                out = self._forward(self.critic, mb, "critic", mb.tensors["critic_first"])
+                value_loss = losses.clipped_value_loss(out.value.float(), mb.tensors["value_old"].to(self.device),
+                                                       mb.tensors["value_target"].to(self.device), cfg.value_clip_eps)
+                stats["value_loss"].append(float(value_loss))
+                stats["critic_grad_norm"].append(self._step(self.critic_optim, self.critic, value_loss))
+        self.buffer.add(batch)
+        self.counters.iterations += 1
+        self.counters.env_steps += batch.n_steps
+        result = {k: float(np.mean(v)) for k, v in stats.items()}
+        result.update(kl_prior_coef=self.counters.kl_prior_coef,
+                      reward_mean=float(batch.tensors["reward"].mean()),
+                      advantage_raw_std=float(batch.tensors["advantage_raw"].std()),
+                      value_target_mean=float(batch.tensors["value_target"].mean()),
+                      explained_variance=_explained_variance(batch.tensors["value_old"], batch.tensors["value_target"]))
+        self.counters.kl_prior_coef *= cfg.kl_prior_decay
+        return result
+
+    def aux_due(self) -> bool:
+        return self.cfg.aux_epochs > 0 and len(self.buffer) > 0 and self.counters.iterations % self.cfg.aux_every == 0
+
+    def aux_phase(self) -> dict[str, float]:
+        """Algorithm 3.1 lines 28–32: snapshot π_before_aux on all of B, then E_aux epochs of L_joint
+        (eq. 2.3) on the policy and ½·MSE (eq. 2.2) on the critic; B is emptied afterwards.
+
+        The critic's aux value loss is unclipped: its V_old is from before the policy phases that followed,
+        so clipping around it would hold the critic back (official PPG also uses plain MSE here).
+        """
+        cfg, stats = self.cfg, collections.defaultdict(list)
+        data = self.buffer.all()
+        before = self._snapshot_logp(data)                       # line 28: π_θold(·|s_t) for all s_t in B
+        for head, lp in before.items():
+            data.tensors[f"before_aux/{head}"] = lp
+        self.policy.train()
+        self.critic.train()
+        for _ in range(cfg.aux_epochs):
+            for idx in minibatch_indices(data.n_chunks, cfg.minibatch_chunks, self.generator):
+                mb = data.select(idx)
+                target = mb.tensors["value_target"].to(self.device)
+                out = self._forward(self.policy, mb, "policy", mb.tensors["first"])
+                joint, parts = losses.aux_joint_loss(out.value.float(), target, self._dev_group(mb, "before_aux"),
+                                                     out.logp, cfg.beta_clone)
+                stats["aux_joint_loss"].append(float(joint))
+                stats["aux_value_loss"].append(float(parts["aux_value"]))
+                stats["aux_kl"].append(float(parts["aux_kl"]))
+                stats["aux_grad_norm"].append(self._step(self.aux_optim, self.policy, joint))
+                critic_out = self._forward(self.critic, mb, "critic", mb.tensors["critic_first"])
+                value_loss = losses.clipped_value_loss(critic_out.value.float(), target, target, 0.0)
+                stats["aux_critic_value_loss"].append(float(value_loss))
+                self._step(self.critic_optim, self.critic, value_loss)
+        self.buffer.clear()
+        self.counters.aux_phases += 1
+        return {k: float(np.mean(v)) for k, v in stats.items()}
+
+    def finish_iteration(self) -> int:
+        """Close an iteration: the policy now holds a new version; returns it."""
+        self.counters.policy_version += 1
+        return self.counters.policy_version
+
+    def iteration(self, chunks: list[Chunk], rewards_t: list[np.ndarray],
+                  before_aux: Callable[[], None] | None = None) -> dict[str, float]:
+        """prepare → policy phase → (``before_aux()``, aux phase if due) → new version."""
+        batch = self.prepare(chunks, rewards_t)
+        metrics = self.policy_phase(batch)
+        if self.aux_due():
+            if before_aux is not None:
+                before_aux()
+            metrics.update(self.aux_phase())
+        metrics["policy_version"] = self.finish_iteration()
+        return metrics
+
+    # ------------------------------------------------------------ helpers
+
+    def _forward(self, model, mb: ChunkBatch, state_name: str, first_bt: torch.Tensor):
+        out, _ = model(mb.tensors["obs"].to(self.device), first_bt.to(self.device),
+                       _to_device(mb.states[state_name], self.device))
+        return out
+
+    def _dev_group(self, mb: ChunkBatch, prefix: str) -> dict[str, torch.Tensor]:
+        return {k: v.to(self.device) for k, v in mb.group(prefix).items()}
+
+    def _step(self, optim: torch.optim.Optimizer, model: nn.Module, loss: torch.Tensor) -> float:
+        optim.zero_grad(set_to_none=True)
+        loss.backward()
+        params = [p for group in optim.param_groups for p in group["params"]]
+        grad_norm = torch.nn.utils.clip_grad_norm_(params, self.cfg.max_grad_norm)
+        optim.step()
+        self.counters.optimizer_steps += 1
+        return float(grad_norm)
+
+    @torch.no_grad()
+    def _snapshot_logp(self, data: ChunkBatch) -> dict[str, torch.Tensor]:
+        self.policy.eval()
+        parts = []
+        for start in range(0, data.n_chunks, self.cfg.minibatch_chunks):
+            mb = data.select(torch.arange(start, min(start + self.cfg.minibatch_chunks, data.n_chunks)))
+            out = self._forward(self.policy, mb, "policy", mb.tensors["first"])
+            parts.append({h: lp.cpu() for h, lp in out.logp.items()})
+        return {h: torch.cat([p[h] for p in parts]) for h in parts[0]}
+
+    # ------------------------------------------------------------ persistence
+
+    def state_dict(self) -> dict:
+        return {
+            "policy": self.policy.state_dict(), "critic": self.critic.state_dict(), "prior": self.prior.state_dict(),
+            "policy_optim": self.policy_optim.state_dict(), "aux_optim": self.aux_optim.state_dict(),
+            "critic_optim": self.critic_optim.state_dict(),
+            "counters": dict(vars(self.counters)), "reward_normalizer": self.reward_normalizer.state_dict(),
+            "lag_histogram": {int(k): int(v) for k, v in self.lag_histogram.items()},
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        self.policy.load_state_dict(state["policy"])
+        self.critic.load_state_dict(state["critic"])
+        self.prior.load_state_dict(state["prior"])
+        self.policy_optim.load_state_dict(state["policy_optim"])
+        self.aux_optim.load_state_dict(state["aux_optim"])
+        self.critic_optim.load_state_dict(state["critic_optim"])
+        self.counters = Counters(**state["counters"])
+        self.reward_normalizer.load_state_dict(state["reward_normalizer"])
+        self.lag_histogram = collections.Counter({int(k): int(v) for k, v in state["lag_histogram"].items()})
+        self.buffer.clear()          # the aux buffer is not checkpointed: the phase restarts after a resume
+        self.critic_carry.reset()
+        self.prior_carry.reset()
+
+
+def _to_device(state, device):
+    from common.models.policy_api import flatten_state, unflatten_state
+    return unflatten_state(state, [None if t is None else t.to(device) for t in flatten_state(state)])
+
+
+def _index_cpu(state, j: int):
+    from common.models.policy_api import flatten_state, unflatten_state
+    return unflatten_state(state, [None if t is None else t[j:j + 1].detach().cpu() for t in flatten_state(state)])
+
+
+def _explained_variance(pred: torch.Tensor, target: torch.Tensor) -> float:
+    var = float(target.var())
+    return float("nan") if var == 0 else 1.0 - float((target - pred).var()) / var

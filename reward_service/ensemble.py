@@ -1,0 +1,87 @@
+"""An ensemble of reward networks (Christiano et al. 2017: 3 members), each on its own bootstrap resample,
+with a shared held-out validation split and an L2 strength adapted per member so validation loss stays near
+training loss.
+
+Bootstrap in a stream: preferences arrive one by one, so instead of redrawing resamples we give each preference a
+Poisson(1) count per member (Oza & Russell's online bagging; as the data grows this is the same distribution as a
+bootstrap resample).  Counts and the validation split are drawn from ``(seed, seq)`` alone, so a restarted
+service that replays the same preferences rebuilds exactly the same split and resamples.
+"""
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import torch
+from torch import nn
+
+from common.models.reward_net import build_reward_net
+
+
+def is_validation(seed: int, seq: int, val_fraction: float) -> bool:
+    """Whether preference ``seq`` belongs to the held-out validation split (deterministic in (seed, seq))."""
+    return bool(np.random.default_rng([seed, seq, 0]).random() < val_fraction)
+
+
+def bootstrap_counts(seed: int, seq: int, n_members: int) -> np.ndarray:
+    """How often preference ``seq`` appears in each member's bootstrap resample: Poisson(1) counts [M]."""
+    return np.random.default_rng([seed, seq, 1]).poisson(1.0, size=n_members).astype(np.float32)
+
+
+class RewardEnsemble(nn.Module):
+    """``n_members`` independent reward networks of one architecture; all rebuildable from (arch, kwargs, M)."""
+
+    def __init__(self, arch: str, arch_kwargs: dict, n_members: int, seed: int = 0):
+        super().__init__()
+        if n_members < 1:
+            raise ValueError(f"reward.ensemble_size must be >= 1, got {n_members}")
+        self.arch, self.arch_kwargs = arch, dict(arch_kwargs)
+        members = []
+        with torch.random.fork_rng(devices=[]):  # distinct, reproducible initialisations; caller's RNG untouched
+            for m in range(n_members):
+                torch.manual_seed(seed * 1000 + m)
+                members.append(build_reward_net(arch, **self.arch_kwargs))
+        self.members = nn.ModuleList(members)
+
+    @property
+    def n_members(self) -> int:
+        return len(self.members)
+
+    def member_rewards(self, frames_nhwc: torch.Tensor) -> torch.Tensor:
+        """Raw per-frame rewards of every member -> [M, N]."""
+        return torch.stack([member(frames_nhwc) for member in self.members])
+
+    def l2_penalty(self, member: int) -> torch.Tensor:
+        """Σ w² over the member's weight matrices/kernels (biases and norm scales are not decayed)."""
+        params = [p for name, p in self.members[member].named_parameters() if p.dim() > 1]
+        return sum((p * p).sum() for p in params)
+
+    def describe(self) -> dict[str, str]:
+        """Metadata (str -> str) that rebuilds this ensemble with no config."""
+        return {"arch": self.arch, "arch_kwargs": json.dumps(self.arch_kwargs, sort_keys=True),
+                "ensemble_size": str(self.n_members)}
+
+
+class AdaptiveL2:
+    """Per-member L2 strength kept so that val loss / train loss ∈ [low, high] (Christiano et al.: 1.1–1.5).
+
+    After each validation: ratio > high (overfitting) -> strength × factor; ratio < low -> strength ÷ factor.
+    """
+
+    def __init__(self, n_members: int, initial: float, low: float = 1.1, high: float = 1.5,
+                 factor: float = 1.5, minimum: float = 1e-8, maximum: float = 1.0, enabled: bool = True):
+        if not 0 < low <= high:
+            raise ValueError(f"adaptive L2 needs 0 < low <= high, got {low}, {high}")
+        self.strength = [float(initial)] * n_members
+        self.low, self.high, self.factor = low, high, factor
+        self.minimum, self.maximum, self.enabled = minimum, maximum, enabled
+
+    def update(self, member: int, train_loss: float, val_loss: float) -> float:
+        if self.enabled and math.isfinite(train_loss) and math.isfinite(val_loss) and train_loss > 0:
+            ratio = val_loss / train_loss
+            if ratio > self.high:
+                self.strength[member] = min(self.strength[member] * self.factor, self.maximum)
+            elif ratio < self.low:
+                self.strength[member] = max(self.strength[member] / self.factor, self.minimum)
+        return self.strength[member]

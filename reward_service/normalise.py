@@ -1,0 +1,69 @@
+"""Reward normalisation over recent segments.
+
+Bradley–Terry fixes rewards only up to an additive constant (and the scale only through the data), so raw
+outputs drift and, in the thesis, sat mostly below zero (fig. 4.2).  We standardise each member on frames from
+the most recent segments, average the members' z-scores, and rescale that mean to ``target_std``:
+
+    z_m = (r_m − mean_m) / std_m,   r = target_std · (Σ_m z_m / M) / std_ens
+
+where ``std_ens`` is the std of the averaged z-scores on the same frames.  On those frames the result has
+mean 0 and std ``target_std`` (Christiano et al. normalise to a fixed std).  The statistics travel with the
+weights, so every consumer turns raw outputs into the same rewards.
+"""
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import torch
+
+_MIN_STD = 1e-6
+
+
+class RewardNormaliser:
+    def __init__(self, n_members: int, target_std: float = 1.0):
+        if target_std <= 0:
+            raise ValueError(f"reward.norm_target_std must be > 0, got {target_std}")
+        self.mean_m = np.zeros(n_members, np.float64)
+        self.std_m = np.ones(n_members, np.float64)
+        self.std_ens = 1.0
+        self.target_std = float(target_std)
+        self.n_fit = 0  # frames the statistics were computed on (0 = identity normalisation)
+
+    def fit(self, member_rewards_mn: np.ndarray | torch.Tensor) -> None:
+        """Set the statistics from raw member rewards [M, N] on recent frames."""
+        r = np.asarray(member_rewards_mn, np.float64)
+        if r.ndim != 2 or r.shape[0] != len(self.mean_m) or r.shape[1] < 2:
+            raise ValueError(f"normaliser fit expects [{len(self.mean_m)}, N>=2] rewards, got {r.shape}")
+        self.mean_m = r.mean(axis=1)
+        self.std_m = np.maximum(r.std(axis=1), _MIN_STD)
+        self.std_ens = max(float(self._mean_z(r).std()), _MIN_STD)
+        self.n_fit = r.shape[1]
+
+    def _mean_z(self, r_mn):
+        return ((r_mn - self.mean_m[:, None]) / self.std_m[:, None]).mean(axis=0)
+
+    def apply(self, member_rewards_mn: torch.Tensor) -> torch.Tensor:
+        """Normalised ensemble reward [N] from raw member rewards [M, N] (torch, any device)."""
+        mean = torch.as_tensor(self.mean_m, dtype=member_rewards_mn.dtype, device=member_rewards_mn.device)
+        std = torch.as_tensor(self.std_m, dtype=member_rewards_mn.dtype, device=member_rewards_mn.device)
+        z_mn = (member_rewards_mn - mean[:, None]) / std[:, None]
+        return z_mn.mean(dim=0) * (self.target_std / self.std_ens)
+
+    def to_json(self) -> str:
+        return json.dumps({"mean": self.mean_m.tolist(), "std": self.std_m.tolist(), "std_ens": self.std_ens,
+                           "target_std": self.target_std, "n_fit": self.n_fit})
+
+    @classmethod
+    def from_json(cls, text: str, n_members: int) -> "RewardNormaliser":
+        data = json.loads(text)
+        out = cls(n_members, float(data["target_std"]))
+        mean, std = np.asarray(data["mean"], np.float64), np.asarray(data["std"], np.float64)
+        if mean.shape != (n_members,) or std.shape != (n_members,):
+            raise ValueError(f"normalisation stats for {n_members} members expected, got {mean.shape}/{std.shape}")
+        values = [*mean, *std, data["std_ens"]]
+        if not all(math.isfinite(v) for v in values) or (std <= 0).any() or data["std_ens"] <= 0:
+            raise ValueError("normalisation stats must be finite with positive stds")
+        out.mean_m, out.std_m, out.std_ens, out.n_fit = mean, std, float(data["std_ens"]), int(data["n_fit"])
+        return out
