@@ -1,0 +1,144 @@
+"""The rollout actor's pure core: step envs with the policy, cut trajectory chunks and labelling segments.
+
+No Zenoh here: :class:`RolloutCore` produces :class:`common.wire.TrajChunk` and :class:`common.wire.Segment`
+messages; the service shell publishes them. Envs are stepped in lockstep with one batched policy call
+(``B = envs_per_actor``, ``T = 1``). The policy state at each chunk's start travels with the chunk so the
+learner replays it exactly (ratio π/π_old = 1 before an update).
+"""
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from common.models import policy_api
+from common.wire import Segment, TrajChunk
+
+
+@dataclass
+class _SegmentRecorder:
+    start_step: int
+    obs: list = field(default_factory=list)
+    view: list = field(default_factory=list)
+    rewards: list = field(default_factory=list)
+
+
+@dataclass
+class EpisodeStats:
+    returns: list[float] = field(default_factory=list)
+    lengths: list[int] = field(default_factory=list)
+    achievements: dict[str, int] = field(default_factory=dict)
+
+
+class RolloutCore:
+    """Steps ``envs`` with ``policy``; call :meth:`collect_chunk` repeatedly."""
+
+    def __init__(self, envs, policy, actor_id: str, chunk_len: int, segment_len: int, segment_every: int,
+                 seed: int = 0, deterministic: bool = False):
+        self.envs, self.policy, self.actor_id = envs, policy, actor_id
+        self.chunk_len, self.segment_len, self.segment_every = chunk_len, segment_len, segment_every
+        self.deterministic = deterministic
+        self.policy_version = 0
+        self.env_steps = 0
+        self.chunks_made = 0
+        self.generator = torch.Generator().manual_seed(seed)
+        self.episodes = EpisodeStats()
+        n = len(envs)
+        self._obs = [env.reset(seed=seed * 1000 + i)[0] for i, env in enumerate(envs)]
+        self._first = np.ones(n, bool)
+        self._ep_return = np.zeros(n)
+        self._ep_len = np.zeros(n, int)
+        self._ep_step = np.zeros(n, int)        # step within the current episode
+        self._recorders: list[_SegmentRecorder | None] = [None] * n
+        self._segments_made = 0
+        self._state = policy.initial_state(n)
+
+    def set_policy_version(self, version: int) -> None:
+        self.policy_version = version
+
+    @torch.no_grad()
+    def collect_chunk(self) -> tuple[list[TrajChunk], list[Segment]]:
+        """Step every env ``chunk_len`` times; one chunk per env, plus any segments that completed."""
+        n, T = len(self.envs), self.chunk_len
+        state_arrays = policy_api.state_to_arrays(self._state)
+        obs_nthwc = np.zeros((n, T, *self._obs[0].shape), np.uint8)
+        first_nt = np.zeros((n, T), bool)
+        logp_nt = np.zeros((n, T), np.float32)
+        value_nt = np.zeros((n, T), np.float32)
+        reward_nt = np.zeros((n, T), np.float32)
+        actions: dict[str, np.ndarray] = {}
+        finished: list[list[tuple[float, int]]] = [[] for _ in range(n)]
+        segments: list[Segment] = []
+        for t in range(T):
+            obs_bhwc = np.stack(self._obs)
+            obs_nthwc[:, t], first_nt[:, t] = obs_bhwc, self._first
+            out, self._state = self.policy(torch.from_numpy(obs_bhwc[:, None]),
+                                           torch.from_numpy(self._first[:, None].copy()), self._state)
+            action = policy_api.sample_actions(out.logp, self.generator, self.deterministic)
+            logp_nt[:, t] = policy_api.action_logp(out.logp, action)[:, 0].numpy()
+            value_nt[:, t] = out.value[:, 0].numpy()
+            for head, a_b1 in action.items():
+                actions.setdefault(head, np.zeros((n, T), np.int64))[:, t] = a_b1[:, 0].numpy()
+            for i, env in enumerate(self.envs):
+                env_action = int(action["action"][i, 0]) if set(action) == {"action"} else \
+                    {h: int(a[i, 0]) for h, a in action.items()}
+                self._maybe_start_segment(i)
+                recorder = self._recorders[i]
+                if recorder is not None:
+                    recorder.obs.append(self._obs[i])
+                    recorder.view.append(env.view())
+                obs, reward, terminated, truncated, info = env.step(env_action)
+                reward_nt[i, t] = reward
+                self._ep_return[i] += reward
+                self._ep_len[i] += 1
+                self._ep_step[i] += 1
+                if recorder is not None:
+                    recorder.rewards.append(reward)
+                    if len(recorder.obs) == self.segment_len:
+                        segments.append(self._finish_segment(i, recorder))
+                        self._recorders[i] = None
+                self._first[i] = False
+                if terminated or truncated:
+                    finished[i].append((float(self._ep_return[i]), int(self._ep_len[i])))
+                    self._record_episode(i, info)
+                    self._ep_return[i], self._ep_len[i], self._ep_step[i] = 0.0, 0, 0
+                    self._recorders[i] = None          # segments never straddle an episode boundary
+                    obs, _ = env.reset()
+                    self._first[i] = True
+                self._obs[i] = obs
+        self.env_steps += n * T
+        heads = list(actions)
+        chunks = []
+        for i in range(n):
+            chunks.append(TrajChunk(
+                actor_id=self.actor_id, env_index=i, chunk_index=self.chunks_made, policy_version=self.policy_version,
+                action_heads=heads, obs_thwc=obs_nthwc[i],
+                actions_ta=np.stack([actions[h][i] for h in heads], axis=1),
+                behaviour_logp_t=logp_nt[i], behaviour_value_t=value_nt[i], first_t=first_nt[i],
+                env_reward_t=reward_nt[i], next_obs_hwc=np.asarray(self._obs[i], np.uint8),
+                next_first=bool(self._first[i]), state_arrays=[a[i:i + 1] for a in state_arrays],
+                episode_returns=[r for r, _ in finished[i]], episode_lengths=[l for _, l in finished[i]]))
+        self.chunks_made += 1
+        return chunks, segments
+
+    def _maybe_start_segment(self, i: int) -> None:
+        if self._recorders[i] is None and self._ep_step[i] % self.segment_every == 0:
+            self._recorders[i] = _SegmentRecorder(start_step=int(self._ep_step[i]))
+
+    def _finish_segment(self, i: int, rec: _SegmentRecorder) -> Segment:
+        self._segments_made += 1
+        raw = f"{self.actor_id}/{i}/{self._segments_made}/{self.env_steps}".encode()
+        rewards = np.asarray(rec.rewards, np.float32)
+        return Segment(segment_id="s" + hashlib.blake2b(raw, digest_size=10).hexdigest(), actor_id=self.actor_id,
+                       policy_version=self.policy_version, start_step=rec.start_step,
+                       obs_thwc=np.stack(rec.obs).astype(np.uint8), view_thwc=np.stack(rec.view).astype(np.uint8),
+                       env_reward_t=rewards, true_return=float(rewards.sum()))
+
+    def _record_episode(self, i: int, info: dict) -> None:
+        self.episodes.returns.append(float(self._ep_return[i]))
+        self.episodes.lengths.append(int(self._ep_len[i]))
+        for name, count in (info.get("achievements") or {}).items():
+            if count:
+                self.episodes.achievements[name] = self.episodes.achievements.get(name, 0) + 1

@@ -1,0 +1,104 @@
+"""``launch.py actor``: the rollout actor's Zenoh shell around :class:`actors.core.RolloutCore`.
+
+Publishes trajectory chunks on ``traj/<actor>`` (BLOCK: never silently lost) and segments on
+``segments/<actor>`` (may drop), and picks up new policy weights between chunks (``weights/policy``;
+a late joiner fetches the latest by query and waits for the first version before acting, so every
+chunk it sends was produced by weights the learner knows).
+"""
+from __future__ import annotations
+
+import logging
+import sys
+import time
+
+import torch
+
+from actors.core import RolloutCore
+from common.config import ConfigError, build_arg_parser, load_config, save_resolved
+from common.envs import make_env
+from common.models.factory import make_policy
+from common.transport import Node, WeightsFollower
+from common.weights_blob import WeightsBlobError, unpack_state
+
+log = logging.getLogger("hppg.actor")
+
+
+def load_policy_blob(policy: torch.nn.Module, blob: bytes) -> None:
+    """Load a policy weights blob (safetensors state dict) into ``policy``; raises WeightsBlobError."""
+    tensors, _meta = unpack_state(blob)
+    try:
+        policy.load_state_dict(tensors, strict=True)
+    except RuntimeError as exc:
+        raise WeightsBlobError(f"policy weights do not fit this policy: {exc}") from None
+
+
+def main(argv: list[str]) -> int:
+    parser = build_arg_parser("launch.py actor", __doc__)
+    parser.add_argument("--id", default="actor-0", help="this actor's id (key traj/<id>)")
+    args = parser.parse_args(argv)
+    try:
+        cfg = load_config(args)
+    except ConfigError as exc:
+        parser.error(str(exc))
+    logging.basicConfig(level=logging.INFO, format=f"%(asctime)s {args.id} %(levelname)s %(message)s")
+    save_resolved(cfg, cfg.run.run_dir, f"actor.{args.id}")
+    torch.set_num_threads(1)
+    seed = cfg.run.seed * 7919 + sum(map(ord, args.id))
+    envs = [make_env(cfg.env, seed=seed + i) for i in range(cfg.actor.envs_per_actor)]
+    policy = make_policy(cfg.policy, envs[0].action_space).eval()
+    core = RolloutCore(envs, policy, args.id, cfg.actor.chunk_len, cfg.actor.segment_len, cfg.actor.segment_every,
+                       seed=seed, deterministic=cfg.actor.deterministic)
+
+    node = Node(cfg, "actor", args.id, extra_stats=lambda: {
+        "env_steps": core.env_steps, "policy_version": core.policy_version, "chunks": core.chunks_made,
+        "episodes": len(core.episodes.returns),
+        "mean_return_last20": (sum(core.episodes.returns[-20:]) / len(core.episodes.returns[-20:])
+                               if core.episodes.returns else 0.0)})
+    try:
+        traj_pub = node.publisher(node.keys.traj(args.id), reliable=True)
+        seg_pub = node.publisher(node.keys.segments(args.id), reliable=False)
+        follower = WeightsFollower(node, "policy")
+        if not _wait_for_first_weights(node, follower, policy, core):
+            return 0
+        while not node.stop.is_set():
+            chunks, segments = core.collect_chunk()
+            for chunk in chunks:
+                traj_pub.put(chunk)
+            for segment in segments:
+                seg_pub.put(segment)
+            _apply(follower.poll(), policy, core, node)
+            if cfg.actor.max_env_steps and core.env_steps >= cfg.actor.max_env_steps:
+                break
+    finally:
+        node.close()
+    return 0
+
+
+def _apply(blob, policy, core: RolloutCore, node: Node) -> bool:
+    if blob is None:
+        return False
+    try:
+        load_policy_blob(policy, blob.blob)
+    except WeightsBlobError as exc:
+        node.counters.inc("rejected/weights/policy/latest")
+        log.warning("ignoring policy weights v%d: %s", blob.version, exc)
+        return False
+    core.set_policy_version(blob.version)
+    return True
+
+
+def _wait_for_first_weights(node: Node, follower: WeightsFollower, policy, core) -> bool:
+    announced = False
+    while not node.stop.is_set():
+        if _apply(follower.poll(force_query=True, timeout=2.0), policy, core, node):
+            log.info("acting with policy version %d", core.policy_version)
+            return True
+        if not announced:
+            log.info("waiting for the learner's first policy weights")
+            announced = True
+        time.sleep(0.5)
+    return False
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))

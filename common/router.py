@@ -1,0 +1,40 @@
+"""``launch.py router``: a Zenoh router in this Python process (no zenohd binary needed)."""
+from __future__ import annotations
+
+import signal
+import sys
+import threading
+
+from common.config import ConfigError, build_arg_parser, load_config
+from common.transport import open_router
+
+
+def main(argv: list[str]) -> int:
+    parser = build_arg_parser("launch.py router", __doc__)
+    parser.add_argument("--listen", action="append", default=None, metavar="ENDPOINT",
+                        help="endpoint to listen on (repeatable); default tcp/127.0.0.1:7447. "
+                             "Use tcp/0.0.0.0:7447 to accept services and labellers from other hosts")
+    parser.add_argument("--users-file", default="",
+                        help="file of user:password lines; clients must then pass --set transport.user=... "
+                             "--set transport.password=...")
+    args = parser.parse_args(argv)
+    try:
+        cfg = load_config(args)
+    except ConfigError as exc:
+        parser.error(str(exc))
+    listen = args.listen or cfg.transport.listen or ["tcp/127.0.0.1:7447"]
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    session = open_router(cfg.transport, listen, args.users_file)
+    print(f"router listening on {', '.join(listen)}", flush=True)
+    try:
+        while not stop.wait(0.5):
+            pass
+    finally:
+        session.close()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))

@@ -1,0 +1,71 @@
+"""The newest stats of every node on the bus, and the run summary built from them."""
+from __future__ import annotations
+
+import threading
+from collections import defaultdict
+
+from common.wire import Keys, Stats, WireError, decode
+
+
+class StatsBoard:
+    """Subscribes to ``stats/**`` on ``session`` and keeps each node's latest :class:`Stats`."""
+
+    def __init__(self, session, run: str):
+        self.keys = Keys(run)
+        self._lock = threading.Lock()
+        self.latest: dict[tuple[str, str], Stats] = {}
+        self.rejected = 0
+        self._sub = session.declare_subscriber(self.keys.stats_all(), self._on_sample)
+
+    def _on_sample(self, sample) -> None:
+        try:
+            msg = decode(Stats, sample.payload.to_bytes())
+        except WireError:
+            with self._lock:
+                self.rejected += 1
+            return
+        with self._lock:
+            old = self.latest.get((msg.service, msg.node_id))
+            if old is None or not old.final or msg.final:
+                self.latest[(msg.service, msg.node_id)] = msg
+
+    def nodes(self, service: str) -> list[Stats]:
+        with self._lock:
+            return [s for (svc, _), s in sorted(self.latest.items()) if svc == service]
+
+    def value(self, service: str, counter: str) -> float:
+        """Sum of ``counter`` over the nodes of ``service``."""
+        return sum(s.counters.get(counter, 0.0) for s in self.nodes(service))
+
+    def summary(self, wall_seconds: float, reason: str = "") -> dict:
+        dropped, rejected = defaultdict(int), defaultdict(int)
+        with self._lock:
+            stats = list(self.latest.values())
+        for s in stats:
+            for name, n in s.counters.items():
+                kind, _, key = name.partition("/")
+                if kind == "dropped":
+                    dropped[key] += int(n)
+                elif kind == "rejected":
+                    rejected[key] += int(n)
+        return {
+            "reason": reason,
+            "env_steps": int(self.value("learner", "env_steps")),
+            "learner_updates": int(self.value("learner", "learner_updates")),
+            "policy_version": int(self.value("learner", "policy_version")),
+            "reward_version": int(max((s.counters.get("reward_version", 0) for s in self.nodes("reward")), default=0)),
+            "segments_received": int(self.value("preference", "segments_received")),
+            "pairs_served": int(self.value("preference", "pairs_served")),
+            "labels_stored": int(self.value("preference", "labels_stored")),
+            "actors": [{"id": s.node_id, "policy_version": int(s.counters.get("policy_version", 0)),
+                        "env_steps": int(s.counters.get("env_steps", 0)),
+                        "mean_return_last20": s.counters.get("mean_return_last20", 0.0)} for s in self.nodes("actor")],
+            "wall_seconds": round(wall_seconds, 2),
+            "dropped": dict(dropped),
+            "rejected": dict(rejected),
+            "stats_rejected": self.rejected,
+            "nodes": {f"{s.service}/{s.node_id}": s.counters for s in stats},
+        }
+
+    def close(self) -> None:
+        self._sub.undeclare()

@@ -1,0 +1,170 @@
+"""``launch.py all``: a router plus every service as its own process on this machine, supervised.
+
+The router runs inside this process; each service is a fresh interpreter (never a fork of a process with
+Zenoh open). A child that dies is restarted with exponential backoff (logged). The run ends when the
+learner has trained on ``--max-env-steps`` env steps (or on Ctrl-C/SIGTERM): children get SIGTERM, then
+SIGKILL after a grace period, and ``<run-dir>/summary.json`` is written from the services' final stats.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from common.config import ConfigError, build_arg_parser, load_config, save_resolved
+from common.summary import StatsBoard
+from common.transport import free_port, open_router
+
+log = logging.getLogger("hppg.all")
+LAUNCH = str(Path(__file__).resolve().parent.parent / "launch.py")
+STOP_GRACE_S = 7.0
+
+
+@dataclass
+class Child:
+    name: str
+    argv: list[str]
+    log_path: Path
+    proc: subprocess.Popen | None = None
+    restarts: int = 0
+    next_start: float = 0.0
+    finished: bool = False
+    log_file: object = field(default=None, repr=False)
+
+    def start(self) -> None:
+        self.log_file = open(self.log_path, "ab")
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        self.proc = subprocess.Popen([sys.executable, LAUNCH, *self.argv], stdout=self.log_file,
+                                     stderr=subprocess.STDOUT, env=env)
+
+    def alive(self) -> bool:
+        return self.proc is not None and self.proc.poll() is None
+
+
+def build_children(cfg, config_path: Path, labeller: str, logs: Path) -> list[Child]:
+    common = ["--config", str(config_path)]
+    specs = [("preference", ["preference"]), ("reward", ["reward"]), ("learner", ["learner"])]
+    specs += [(f"actor-{i}", ["actor", "--id", f"actor-{i}"]) for i in range(cfg.actor.num_actors)]
+    if labeller == "synthetic":
+        specs.append(("labeller", ["label", "--synthetic", cfg.label.synthetic or "oracle", "--id", "synthetic-0"]))
+    return [Child(name, argv + common, logs / f"{name}.log") for name, argv in specs]
+
+
+def main(argv: list[str]) -> int:
+    parser = build_arg_parser("launch.py all", __doc__)
+    parser.add_argument("--port", type=int, default=0, help="router port (default: a free one)")
+    parser.add_argument("--host", default="127.0.0.1",
+                        help="address the router listens on; 0.0.0.0 lets labellers on other hosts connect")
+    parser.add_argument("--labeller", choices=["synthetic", "browser", "none"], default="synthetic",
+                        help="synthetic: start a simulated teacher (label.synthetic, default oracle); "
+                             "browser/none: start none (connect `launch.py label` yourself)")
+    parser.add_argument("--max-env-steps", type=int, default=None, help="stop after the learner trained on N steps")
+    parser.add_argument("--num-actors", type=int, default=None, help="actor processes (actor.num_actors)")
+    args = parser.parse_args(argv)
+    try:
+        cfg = load_config(args)
+        if args.max_env_steps is not None:
+            cfg.learner.max_env_steps = args.max_env_steps
+        if args.num_actors is not None:
+            cfg.actor.num_actors = args.num_actors
+        cfg.validate()
+    except ConfigError as exc:
+        parser.error(str(exc))
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s all %(levelname)s %(message)s")
+    return Supervisor(cfg, args.host, args.port or free_port(), args.labeller).run()
+
+
+class Supervisor:
+    def __init__(self, cfg, host: str, port: int, labeller: str):
+        self.cfg, self.host, self.port, self.labeller = cfg, host, port, labeller
+        self.run_dir = Path(cfg.run.run_dir)
+        self.stop = threading.Event()
+        self.reason = ""
+
+    def run(self) -> int:
+        started = time.time()
+        logs = self.run_dir / "logs"
+        logs.mkdir(parents=True, exist_ok=True)
+        listen = f"tcp/{self.host}:{self.port}"
+        connect_host = "127.0.0.1" if self.host in ("0.0.0.0", "[::]") else self.host
+        self.cfg.transport.connect = [f"tcp/{connect_host}:{self.port}"]
+        config_path = save_resolved(self.cfg, self.run_dir)
+        signal.signal(signal.SIGTERM, lambda *_: self._request_stop("SIGTERM"))
+        signal.signal(signal.SIGINT, lambda *_: self._request_stop("interrupted"))
+        router = open_router(self.cfg.transport, [listen])
+        board = StatsBoard(router, self.cfg.run.name)
+        print(f"router on {listen}; labellers connect with:  python launch.py label --connect {listen}"
+              f" --run-name {self.cfg.run.name}", flush=True)
+        children = build_children(self.cfg, config_path, self.labeller, logs)
+        try:
+            self._supervise(children, board)
+        finally:
+            self._stop_children(children)
+            time.sleep(0.5)  # let the last final stats arrive
+            summary = board.summary(wall_seconds=time.time() - started, reason=self.reason)
+            summary["restarts"] = {c.name: c.restarts for c in children}
+            (self.run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+            board.close()
+            router.close()
+        print(f"{self.reason}; summary in {self.run_dir / 'summary.json'}", flush=True)
+        return 0 if self.reason.startswith("trained") else (0 if self.reason == "interrupted" else 1)
+
+    def _request_stop(self, reason: str) -> None:
+        self.reason = self.reason or reason
+        self.stop.set()
+
+    def _supervise(self, children: list[Child], board: "StatsBoard") -> None:
+        target = self.cfg.learner.max_env_steps
+        for child in children:
+            child.start()
+            log.info("started %s (pid %d)", child.name, child.proc.pid)
+        while not self.stop.wait(0.2):
+            trained = board.value("learner", "env_steps")
+            if target and trained >= target:
+                self._request_stop(f"trained on {int(trained)} env steps")
+                break
+            for child in children:
+                if child.finished or child.alive() or time.time() < child.next_start:
+                    continue
+                if child.proc is not None and child.next_start == 0.0:
+                    code = child.proc.returncode
+                    if code == 0 and child.name == "learner" and target:
+                        self._request_stop(f"trained on {int(max(trained, target))} env steps")
+                        return
+                    if code == 0:
+                        child.finished = True
+                        log.info("%s finished", child.name)
+                        continue
+                    delay = min(30.0, 2.0 ** child.restarts)
+                    child.next_start = time.time() + delay
+                    log.warning("%s exited with code %s; restarting in %.0f s (see %s)", child.name, code, delay,
+                                child.log_path)
+                    continue
+                child.restarts += 1
+                child.next_start = 0.0
+                child.start()
+                log.info("restarted %s (pid %d, restart %d)", child.name, child.proc.pid, child.restarts)
+
+    def _stop_children(self, children: list[Child]) -> None:
+        for child in children:
+            if child.alive():
+                child.proc.send_signal(signal.SIGTERM)
+        deadline = time.time() + STOP_GRACE_S
+        for child in children:
+            if child.proc is None:
+                continue
+            try:
+                child.proc.wait(timeout=max(0.1, deadline - time.time()))
+            except subprocess.TimeoutExpired:
+                log.warning("%s did not stop in %.0f s; killing it", child.name, STOP_GRACE_S)
+                child.proc.kill()
+                child.proc.wait()
+            if child.log_file:
+                child.log_file.close()

@@ -1,0 +1,64 @@
+"""Config: TOML + --set overrides, types coerced, unknown or bad settings fail naming the setting."""
+from __future__ import annotations
+
+import subprocess
+import sys
+import tomllib
+from pathlib import Path
+
+import pytest
+
+from common.config import ConfigError, build_arg_parser, load_config, save_resolved
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def _load(*argv):
+    return load_config(build_arg_parser("t", "t").parse_args(list(argv)))
+
+
+def test_file_then_overrides_then_flags(tmp_path):
+    path = tmp_path / "c.toml"
+    path.write_text('[actor]\nchunk_len = 32\nnum_actors = 3\n[transport]\nconnect = ["tcp/1.2.3.4:7447"]\n')
+    cfg = _load("--config", str(path), "--set", "actor.chunk_len=16", "--set", "actor.deterministic=true",
+                "--run-dir", str(tmp_path / "run"))
+    assert (cfg.actor.chunk_len, cfg.actor.num_actors, cfg.actor.deterministic) == (16, 3, True)
+    assert cfg.transport.connect == ["tcp/1.2.3.4:7447"]
+    cfg2 = _load("--config", str(path), "--connect", "tcp/127.0.0.1:9")
+    assert cfg2.transport.connect == ["tcp/127.0.0.1:9"]
+
+
+def test_resolved_config_saved_and_reloadable(tmp_path):
+    cfg = _load("--set", "actor.chunk_len=16", "--set", "run.name=xyz")
+    path = save_resolved(cfg, tmp_path, "actor")
+    data = tomllib.loads(path.read_text())
+    assert data["actor"]["chunk_len"] == 16 and data["run"]["name"] == "xyz"
+    assert _load("--config", str(path)) == cfg
+
+
+@pytest.mark.parametrize("argv, needle", [
+    (["--set", "actor.chunk_lenn=3"], "actor.chunk_lenn"),
+    (["--set", "nosuch.key=3"], "nosuch.key"),
+    (["--set", "actor.chunk_len=abc"], "actor.chunk_len"),
+    (["--set", "actor.chunk_len=0"], "actor.chunk_len"),
+    (["--set", "actor.deterministic=maybe"], "actor.deterministic"),
+    (["--set", "learner.reward=oracle"], "learner.reward"),
+    (["--set", "transport.mode=satellite"], "transport.mode"),
+    (["--set", "actor.chunk_len"], "SECTION.KEY=VALUE"),
+])
+def test_bad_settings_name_the_setting(argv, needle):
+    with pytest.raises(ConfigError, match=needle.replace(".", r"\.")):
+        _load(*argv)
+
+
+def test_bad_file_value_names_the_setting(tmp_path):
+    path = tmp_path / "c.toml"
+    path.write_text('[learner]\nmax_policy_lag = "two"\n')
+    with pytest.raises(ConfigError, match=r"learner\.max_policy_lag"):
+        _load("--config", str(path))
+
+
+def test_cli_fails_at_start_naming_the_setting():
+    out = subprocess.run([sys.executable, str(ROOT / "launch.py"), "router", "--set", "actor.bogus=1"],
+                         capture_output=True, text=True, timeout=60, cwd=ROOT)
+    assert out.returncode == 2 and "actor.bogus" in out.stderr
