@@ -1,0 +1,55 @@
+"""The actor as a real subprocess: waits for weights, publishes chunks/segments, picks up new versions."""
+from __future__ import annotations
+
+import numpy as np
+
+from common.envs import make_env
+from common.models.factory import make_policy
+from common.transport import WeightsPublisher
+from common.weights_blob import pack_state
+from common.wire import Segment, Stats, TrajChunk
+
+
+def test_actor_streams_chunks_and_follows_weights(bus):
+    bus.cfg.actor.chunk_len = 16
+    bus.cfg.actor.segment_len = 5
+    bus.cfg.actor.segment_every = 10
+    learner = bus.node("learner", "l0")
+    chunks = learner.subscribe(learner.keys.traj_all(), TrajChunk)
+    segments = learner.subscribe(learner.keys.segments_all(), Segment, when_full="drop_oldest")
+    stats = learner.subscribe(learner.keys.stats("actor", "actor-7"), Stats, when_full="drop_oldest")
+    weights = WeightsPublisher(learner, "policy")
+    policy = make_policy(bus.cfg.policy, make_env(bus.cfg.env).action_space)
+    state_dict = policy.state_dict()
+    bus.spawn("actor", "--id", "actor-7", log_name="actor")
+    weights.publish(1, b"not safetensors")           # corrupt: counted, ignored, actor keeps waiting
+    assert _wait_counter(stats, "rejected/weights/policy/latest", 1), bus.log("actor")
+    assert chunks.get(timeout=1) is None, "the actor must not act before it has usable weights"
+    weights.publish(2, pack_state(state_dict, {"version": "2"}))
+    first = chunks.get(timeout=60)
+    assert first is not None, bus.log("actor")
+    key, chunk = first
+    assert key == "traj/actor-7" and chunk.policy_version == 2 and chunk.obs_thwc.shape == (16, 64, 64, 3)
+    assert chunk.first_t[0] and chunk.state_arrays and chunk.action_heads == ["action"]
+    assert np.all(chunk.behaviour_logp_t <= 0)
+    weights.publish(3, pack_state(state_dict, {"version": "3"}))
+    versions = set()
+    for _ in range(20):
+        item = chunks.get(timeout=30)
+        assert item is not None, bus.log("actor")
+        versions.add(item[1].policy_version)
+        if 3 in versions:
+            break
+    assert 3 in versions
+    seg = segments.get(timeout=30)
+    assert seg is not None and seg[1].obs_thwc.shape == (5, 64, 64, 3) and seg[1].view_thwc.shape[1] == 256
+    assert np.isclose(seg[1].true_return, seg[1].env_reward_t.sum())
+    assert _wait_counter(stats, "policy_version", 3)
+
+
+def _wait_counter(stats_inbox, name: str, value: float, tries: int = 200) -> bool:
+    for _ in range(tries):
+        item = stats_inbox.get(timeout=1)
+        if item is not None and item[1].counters.get(name) == value:
+            return True
+    return False

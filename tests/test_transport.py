@@ -1,0 +1,72 @@
+"""Transport helpers on a real router: reliable delivery, malformed input counted, weights for late joiners."""
+from __future__ import annotations
+
+import numpy as np
+
+from common.transport import WeightsFollower, WeightsPublisher, alive_nodes, wait_for
+from common.wire import Stats, TrajChunk, WeightsBlob
+from tests import wire_samples
+
+
+def test_block_publisher_delivers_everything_and_malformed_is_counted(bus):
+    sender, receiver = bus.node("actor", "a0"), bus.node("learner", "l0")
+    inbox = receiver.subscribe(receiver.keys.traj_all(), TrajChunk, capacity=4)   # small: forces backpressure
+    assert wait_for(lambda: "alive/learner/l0" in alive_nodes(sender.session, sender.keys), 5)
+    pub = sender.publisher(sender.keys.traj("a0"))
+    sender.session.put(sender.keys.traj("a0"), b"\x93garbage")
+    got = []
+    for i in range(60):
+        chunk = wire_samples.traj_chunk()
+        chunk.chunk_index = i
+        pub.put(chunk)
+        got += [m for _, m in inbox.drain()]
+    while len(got) < 60:
+        item = inbox.get(timeout=5)
+        assert item is not None, f"only {len(got)} of 60 chunks arrived"
+        got.append(item[1])
+    assert [m.chunk_index for m in got] == list(range(60))
+    assert receiver.counters.get("rejected/traj/a0") == 1
+
+
+def test_weights_late_joiner_fetches_latest_and_ignores_corrupt(bus):
+    learner = bus.node("learner", "l0")
+    publisher = WeightsPublisher(learner, "policy")
+    publisher.publish(1, b"one")
+    publisher.publish(2, b"two" * 100)
+    actor = bus.node("actor", "late")
+    follower = WeightsFollower(actor, "policy")
+    blob = follower.poll(force_query=True)
+    assert isinstance(blob, WeightsBlob) and (blob.version, blob.blob) == (2, b"two" * 100)
+    assert follower.poll() is None                       # nothing newer announced
+    publisher.publish(3, b"three")
+    assert wait_for(lambda: follower._inbox.qsize() > 0, 5)
+    assert follower.poll().version == 3
+
+
+def test_query_handler_errors_and_bad_requests_do_not_kill_the_queryable(bus):
+    server, client = bus.node("preference", "p0"), bus.node("label", "u0")
+    calls = []
+
+    def handler(request, _key):
+        calls.append(request)
+        if request.node_id == "boom":
+            raise RuntimeError("boom")
+        return Stats(service="x", node_id="y", counters={"n": float(len(calls))})
+    server.serve(server.keys.labels(), Stats, handler)
+    assert wait_for(lambda: "alive/preference/p0" in alive_nodes(client.session, client.keys), 5)
+    assert client.query(client.keys.labels(), Stats(service="a", node_id="boom"), Stats) == []
+    assert client.counters.get("error_replies/labels") == 1
+    for reply in client.session.get(client.keys.labels(), payload=b"not msgpack", timeout=5):
+        assert reply.err is not None
+    assert server.counters.get("rejected/labels") == 1
+    (ok,) = client.query(client.keys.labels(), Stats(service="a", node_id="fine"), Stats)
+    assert ok.counters["n"] == 2.0
+
+
+def test_stats_published_with_counters(bus):
+    watcher, worker = bus.node("status", "s0"), bus.node("actor", "a1")
+    inbox = watcher.subscribe(watcher.keys.stats("actor", "a1"), Stats, when_full="drop_oldest")
+    worker.counters.inc("env_steps", 5)
+    item = inbox.get(timeout=5)
+    assert item is not None and item[1].counters["env_steps"] == 5.0
+    assert np.isfinite(list(item[1].counters.values())).all()
