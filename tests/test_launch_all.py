@@ -1,0 +1,88 @@
+"""`launch.py all` end to end: every service its own process, a real router, a simulated labeller."""
+from __future__ import annotations
+
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+SMALL = ["--set", "actor.chunk_len=32", "--set", "actor.segment_every=30", "--set", "actor.segment_len=10",
+         "--set", "transport.stats_every_s=0.5"]
+
+
+def _all(run_dir: Path, *extra: str) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, str(ROOT / "launch.py"), "all", "--run-dir", str(run_dir),
+                             "--labeller", "synthetic", *SMALL, *extra], cwd=ROOT, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True, env=dict(os.environ, PYTHONUNBUFFERED="1"))
+
+
+def _logs(run_dir: Path) -> str:
+    return "\n".join(f"--- {p.name}\n{p.read_text(errors='replace')[-3000:]}" for p in sorted(run_dir.glob("logs/*.log")))
+
+
+def test_all_trains_to_the_step_budget_and_writes_summary(tmp_path):
+    run_dir = tmp_path / "run"
+    proc = _all(run_dir, "--max-env-steps", "2500", "--num-actors", "2")
+    try:
+        out, _ = proc.communicate(timeout=600)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        raise AssertionError(_logs(run_dir))
+    assert proc.returncode == 0, out + _logs(run_dir)
+    assert "labellers connect with" in out
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["env_steps"] >= 2500, summary
+    assert summary["learner_updates"] >= 1 and summary["policy_version"] >= 1
+    assert len(summary["actors"]) == 2 and all(a["policy_version"] >= 1 for a in summary["actors"]), summary
+    assert summary["segments_received"] > 0 and summary["pairs_served"] > 0
+    assert summary["rejected"] == {} and summary["stats_rejected"] == 0, summary
+    for key in ("reward_version", "labels_stored", "wall_seconds", "dropped"):
+        assert key in summary
+    assert (run_dir / "config.toml").is_file()
+
+
+def test_all_restarts_a_dead_child_and_stops_on_sigterm_within_10s(tmp_path):
+    run_dir = tmp_path / "run"
+    proc = _all(run_dir, "--num-actors", "1")
+    try:
+        actor_pid = _wait_for_pid(proc, "actor-0", timeout=120)
+        time.sleep(3)
+        os.kill(actor_pid, signal.SIGKILL)
+        seen = _read_until(proc, "restarted actor-0", timeout=120)
+        assert "restarted actor-0" in seen, seen + _logs(run_dir)
+        started = time.time()
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(timeout=10)
+        assert time.time() - started < 10
+        summary = json.loads((run_dir / "summary.json").read_text())
+        assert summary["restarts"]["actor-0"] == 1
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    leftovers = subprocess.run(["pgrep", "-f", str(run_dir)], capture_output=True, text=True).stdout.split()
+    assert leftovers == [], "children outlived the supervisor"
+
+
+def _read_until(proc, needle: str, timeout: float) -> str:
+    seen, deadline = "", time.time() + timeout
+    while time.time() < deadline and needle not in seen:
+        line = proc.stdout.readline()
+        if not line:
+            break
+        seen += line
+    return seen
+
+
+def _wait_for_pid(proc, name: str, timeout: float) -> int:
+    deadline = time.time() + timeout
+    while time.time() < deadline:
+        line = proc.stdout.readline()
+        match = re.search(rf"started {name} \(pid (\d+)\)", line)
+        if match:
+            return int(match.group(1))
+    raise AssertionError(f"{name} never started")

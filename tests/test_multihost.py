@@ -1,0 +1,65 @@
+"""Separate hosts stood in for by network namespaces (made here with `ip netns` + veth):
+a router on host A, an actor on host B that only knows `--connect tcp/10.x.y.1:PORT`."""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from tests.bus import ROOT
+
+PORT = 17447
+
+
+def _ip(*args: str) -> None:
+    subprocess.run(["ip", *args], check=True, capture_output=True)
+
+
+@pytest.fixture
+def two_hosts():
+    tag = f"{os.getpid() % 10000}"
+    a, b = f"hppgA{tag}", f"hppgB{tag}"
+    subnet = f"10.{77 + os.getpid() % 100}.{os.getpid() % 250}"
+    _ip("netns", "add", a)
+    _ip("netns", "add", b)
+    try:
+        _ip("link", "add", f"va{tag}", "type", "veth", "peer", "name", f"vb{tag}")
+        _ip("link", "set", f"va{tag}", "netns", a)
+        _ip("link", "set", f"vb{tag}", "netns", b)
+        for ns, dev, addr in ((a, f"va{tag}", f"{subnet}.1/24"), (b, f"vb{tag}", f"{subnet}.2/24")):
+            _ip("-n", ns, "addr", "add", addr, "dev", dev)
+            _ip("-n", ns, "link", "set", dev, "up")
+            _ip("-n", ns, "link", "set", "lo", "up")
+        yield a, b, f"{subnet}.1"
+    finally:
+        subprocess.run(["ip", "netns", "del", a], capture_output=True)
+        subprocess.run(["ip", "netns", "del", b], capture_output=True)
+
+
+def test_actor_on_another_host_reaches_the_learner_through_the_router(two_hosts, tmp_path):
+    host_a, host_b, addr_a = two_hosts
+    endpoint = f"tcp/{addr_a}:{PORT}"
+    launch = [sys.executable, str(ROOT / "launch.py")]
+    router = subprocess.Popen(["ip", "netns", "exec", host_a, *launch, "router", "--listen", endpoint,
+                               "--run-name", "netns"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    actor = None
+    try:
+        assert "router listening" in router.stdout.readline()
+        actor = subprocess.Popen(["ip", "netns", "exec", host_b, *launch, "actor", "--id", "remote-1",
+                                  "--connect", endpoint, "--run-name", "netns", "--run-dir", str(tmp_path),
+                                  "--set", "actor.chunk_len=8"],
+                                 stdout=open(tmp_path / "actor.log", "wb"), stderr=subprocess.STDOUT)
+        probe = subprocess.run(["ip", "netns", "exec", host_a, sys.executable, str(ROOT / "tests/netns_probe.py"),
+                                endpoint, "90"], capture_output=True, text=True, timeout=150)
+        assert probe.returncode == 0, probe.stdout + probe.stderr + (tmp_path / "actor.log").read_text()
+        result = json.loads(probe.stdout.strip().splitlines()[-1])
+        assert result == {"ok": True, "key": "traj/remote-1", "policy_version": 5, "steps": 8}
+    finally:
+        for proc in (actor, router):
+            if proc is not None and proc.poll() is None:
+                proc.terminate()
+                proc.wait(timeout=15)
