@@ -62,6 +62,28 @@ class PolicyConfig:
     arch: str = "vpt_small"     # policy family member: vpt_small (Crafter default) | vpt (sized by a .model file)
     model_file: str = ""        # OpenAI .model file (arch=vpt)
     weights_file: str = ""      # OpenAI .weights file to start from (BC or foundation); also the KL prior
+    img_size: int = 64          # vpt_small: model-input frame side (match env.size)
+    impala_width: int = 1       # vpt_small: multiplier on impala_chans (VPT 1x uses 4)
+    impala_chans: list[int] = field(default_factory=lambda: [16, 32, 32])  # vpt_small: ImpalaCNN stack widths
+    cnn_outsize: int = 256      # vpt_small: ImpalaCNN output features (VPT: 256)
+    hidsize: int = 256          # vpt_small: transformer width (VPT 1x: 1024)
+    n_blocks: int = 2           # vpt_small: recurrent transformer blocks (VPT: 4)
+    heads: int = 4              # vpt_small: attention heads (hidsize / heads = head dim)
+    memory_len: int = 128       # vpt_small: frames each step attends to, itself included (VPT: 128)
+    temperature: float = 0.0    # logits divisor at sampling and training; 0 = the .model file's (vpt_small: 1)
+
+    def validate(self) -> None:
+        if self.arch not in ("vpt_small", "vpt"):
+            raise ConfigError(f"policy.arch: expected vpt_small|vpt, got {self.arch!r}")
+        if self.arch == "vpt" and not self.model_file:
+            raise ConfigError("policy.model_file is required with policy.arch=vpt")
+        for name in ("img_size", "impala_width", "cnn_outsize", "hidsize", "n_blocks", "heads", "memory_len"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"policy.{name} must be >= 1, got {getattr(self, name)}")
+        if self.hidsize % self.heads:
+            raise ConfigError(f"policy.hidsize ({self.hidsize}) must be divisible by policy.heads ({self.heads})")
+        if self.temperature < 0:
+            raise ConfigError(f"policy.temperature must be >= 0, got {self.temperature}")
 
 
 @dataclass
@@ -111,6 +133,8 @@ class LearnerConfig:
     checkpoint_every: int = 50   # iterations between checkpoints (also on SIGTERM)
     keep_checkpoints: int = 3    # newest checkpoints kept
     device: str = "cpu"          # torch device of the learner
+    threads: int = 0             # torch CPU threads (0 = half the cores, at least 1: services share the CPU)
+    max_pending_chunks: int = 0  # chunks buffered for training, freshest kept (0 = 4 × batch_chunks)
     log_every: int = 1           # iterations between metric lines
 
     def validate(self) -> None:
@@ -130,16 +154,105 @@ class LearnerConfig:
 @dataclass
 class RewardConfig:
     arch: str = "small"          # reward network: small (for the env's resolution) | thesis (§3.3.3, 256×256)
+    arch_kwargs: str = ""        # JSON object overriding the network's defaults, e.g. {"channels": [32, 64, 64, 64]}
+    ensemble_size: int = 3       # members, each on its own bootstrap resample (Christiano et al.: 3)
+    random_response: float = 0.1  # ε: chance the labeller answers at random, in the Bradley–Terry model
+    val_fraction: float = 0.15   # share of preferences held out for validation (by sequence number)
+    buffer_size: int = 1000      # train on the most recent N preferences (Christiano et al.: 3000; RAM-bound here)
+    batch_size: int = 8          # preference pairs per training step
+    lr: float = 0.001            # Adam learning rate (thesis §3.3.3)
+    l2_init: float = 0.0001      # initial L2 strength (per member; adapted, see l2_adapt)
+    l2_adapt: bool = True        # adapt L2 so that val loss / train loss stays in [l2_ratio_low, l2_ratio_high]
+    l2_ratio_low: float = 1.1    # below this ratio L2 is weakened (Christiano et al.: 1.1)
+    l2_ratio_high: float = 1.5   # above it L2 is strengthened (Christiano et al.: 1.5)
+    grad_clip: float = 10.0      # max gradient norm per step
+    steps_per_pref: int = 4      # training steps each new preference earns (the service idles when spent)
+    min_prefs: int = 4           # no training before this many training preferences
+    eval_every: int = 50         # training steps between validations (and normalisation refits)
+    eval_max_pairs: int = 64     # validate on at most this many of the newest validation pairs (and train pairs)
+    publish_every: int = 200     # publish weights at least every N steps, else only when validation improves
+    norm_segments: int = 200     # rewards are normalised over frames of the most recent N segments
+    norm_max_frames: int = 2048  # at most this many frames for the normalisation statistics
+    norm_target_std: float = 1.0  # std of normalised rewards on recent segments (mean 0)
+    score_batch: int = 256       # frames per forward pass when scoring
+    pretrain_labels: int = 1000  # --pretrain: train on the first N preferences (thesis: ~1000)...
+    pretrain_epochs: int = 200   # ...for this many epochs (thesis: 200)
+    pretrain_wait_s: float = 600.0  # --pretrain: wait at most this long for pretrain_labels, then use what exists
+    pretrain_patience: int = 20  # stop pretraining after N epochs without a lower val loss (0 = run all epochs)
+    demo_dir: str = ""           # demonstrations (the BC format: .mp4 + .jsonl) for demo-vs-agent pretraining
+    demo_pairs: int = 0          # demo-vs-agent preferences (demo ≻ agent) added to pretraining; 0 = off
+    checkpoint_every_s: float = 30.0  # checkpoint period (ensemble, optimiser, L2, normaliser, last seq)
+    figure_every: int = 10       # redraw fig. 4.2 every N published versions (0 = never; demo panel needs demo_dir)
+    device: str = "cpu"          # torch device for training and scoring
+    threads: int = 1             # torch CPU threads of the reward service
+
+    def validate(self) -> None:
+        if self.arch not in ("small", "thesis"):
+            raise ConfigError(f"reward.arch: expected small|thesis, got {self.arch!r}")
+        for name in ("ensemble_size", "buffer_size", "batch_size", "eval_every", "publish_every", "score_batch"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"reward.{name} must be >= 1, got {getattr(self, name)}")
+        if not 0.0 <= self.random_response < 1.0:
+            raise ConfigError(f"reward.random_response must be in [0, 1), got {self.random_response}")
+        if not 0.0 <= self.val_fraction < 1.0:
+            raise ConfigError(f"reward.val_fraction must be in [0, 1), got {self.val_fraction}")
+        if self.arch_kwargs:
+            try:
+                parsed = json.loads(self.arch_kwargs)
+            except json.JSONDecodeError as exc:
+                raise ConfigError(f"reward.arch_kwargs: not JSON: {exc}") from None
+            if not isinstance(parsed, dict):
+                raise ConfigError("reward.arch_kwargs: expected a JSON object")
 
 
 @dataclass
 class PreferenceConfig:
     selection: str = "random"    # pair selection: random | disagreement
+    lease_s: float = 120.0       # a leased pair goes back to the pool if no label arrives within this
+    max_segments: int = 5000     # disk bound: oldest never-paired segments are evicted beyond this count
+    max_disk_mb: float = 2048.0  # disk bound on clip files (same eviction rule)
+    double_label_fraction: float = 0.0  # share of new pairs sent to two labellers (agreement statistics)
+    oversample: int = 10         # disagreement: candidates ranked per pair made (Christiano et al.: 10x)
+    pairs_per_batch: int = 4     # disagreement: pairs made per ranking (reward weights change slowly)
+    max_pairs_per_segment: int = 4  # once no segment is unpaired, reuse each in at most this many pairs (0 = no cap)
+    clip_fps: float = 10.0       # frame rate of the viewing clips
+    task_text: str = ""          # labeller instructions; "" = the built-in text for env.spec
+    max_segment_mb: float = 64.0 # segments/<actor> payloads above this are rejected and counted
+
+    def validate(self) -> None:
+        if self.selection not in ("random", "disagreement"):
+            raise ConfigError(f"preference.selection: expected random|disagreement, got {self.selection!r}")
+        if not 0.0 <= self.double_label_fraction <= 1.0:
+            raise ConfigError(f"preference.double_label_fraction must be in [0, 1], got {self.double_label_fraction}")
+        for name in ("lease_s", "max_disk_mb", "clip_fps", "max_segment_mb"):
+            if getattr(self, name) <= 0:
+                raise ConfigError(f"preference.{name} must be > 0, got {getattr(self, name)}")
+        for name in ("max_segments", "oversample", "pairs_per_batch"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"preference.{name} must be >= 1, got {getattr(self, name)}")
+        if self.max_pairs_per_segment < 0:
+            raise ConfigError(f"preference.max_pairs_per_segment must be >= 0, got {self.max_pairs_per_segment}")
 
 
 @dataclass
 class LabelConfig:
     synthetic: str = ""          # "" = human (browser client); oracle|noisy|mistake|skip|equal|myopic
+    labeller: str = ""           # labeller id recorded with each label; "" = derived from user/host/pid
+    delay_s: float = 0.0         # synthetic: seconds to wait before answering each pair (human speed)
+    http_host: str = "127.0.0.1" # browser client: address of the local page
+    http_port: int = 8765        # browser client: port of the local page (0 = any free port)
+    poll_s: float = 1.0          # seconds between asks when no pair is waiting
+    query_timeout_s: float = 10.0  # one pairs/next or labels query; a label is retried until acked
+    max_labels: int = 0          # stop after this many labels (0 = until stopped)
+
+    def validate(self) -> None:
+        if self.synthetic not in ("", "oracle", "noisy", "mistake", "skip", "equal", "myopic"):
+            raise ConfigError(f"label.synthetic: expected oracle|noisy|mistake|skip|equal|myopic, "
+                              f"got {self.synthetic!r}")
+        if self.delay_s < 0 or self.poll_s <= 0 or self.query_timeout_s <= 0:
+            raise ConfigError("label.delay_s must be >= 0, label.poll_s and label.query_timeout_s > 0")
+        if not 0 <= self.http_port < 65536:
+            raise ConfigError(f"label.http_port must be in [0, 65535], got {self.http_port}")
 
 
 @dataclass
@@ -173,6 +286,7 @@ class BCConfig:
     skip_agent_null: bool = True     # also drop steps that are null in agent space (BASALT baseline)
     cursor_png: str = ""         # cursor image drawn on GUI frames ("" = the built-in 16×16 white arrow)
     checkpoint_every: int = 1000 # batches between resumable checkpoints
+    threads: int = 0             # torch CPU threads (0 = torch's default)
 
     def validate(self) -> None:
         if self.format not in ("auto", "basalt", "crafter"):
@@ -184,8 +298,9 @@ class BCConfig:
         for name in ("seq_len", "batch_size", "epochs", "scheduler_every", "prefetch", "checkpoint_every"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"bc.{name} must be >= 1, got {getattr(self, name)}")
-        if self.num_workers < 0:
-            raise ConfigError(f"bc.num_workers must be >= 0, got {self.num_workers}")
+        for name in ("num_workers", "threads", "max_batches", "val_every", "val_max_batches"):
+            if getattr(self, name) < 0:
+                raise ConfigError(f"bc.{name} must be >= 0, got {getattr(self, name)}")
 
 
 @dataclass

@@ -254,11 +254,16 @@ class Node:
         return queryable
 
     def query(self, key: str, request: Message | None, reply_type, timeout: float = 5.0) -> list[Message]:
-        """All valid replies of one query (malformed ones counted under ``rejected/<key>``)."""
+        """All valid replies of one query (malformed ones counted under ``rejected/<key>``).
+
+        Consolidation is off: zenoh's default keeps only the latest reply per key expression, and every
+        reply of a paged queryable (``prefs/since/<n>``) carries the query's key.
+        """
         payload = encode(request) if request is not None else None
         out = []
         short = self.keys.short(key)
-        for reply in self.session.get(key, payload=payload, timeout=timeout):
+        for reply in self.session.get(key, payload=payload, timeout=timeout,
+                                      consolidation=zenoh.ConsolidationMode.NONE):
             if reply.ok is not None:
                 msg = self.decode_or_count(reply_type, reply.ok.payload.to_bytes(), short)
                 if msg is not None:

@@ -11,7 +11,7 @@
 from __future__ import annotations
 
 from collections import OrderedDict
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -95,10 +95,12 @@ class PairBatch:
 
 @dataclass
 class _Entry:
-    sample: PreferenceSample
+    """A buffered preference without its frames (those live once per segment id in the buffer)."""
+    mu: float
+    true_diff: float            # true_return_a - true_return_b (NaN where unknown)
     key_a: str
     key_b: str
-    counts_m: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32))
+    counts_m: np.ndarray        # bootstrap counts per member
 
 
 class PreferenceBuffer:
@@ -142,14 +144,24 @@ class PreferenceBuffer:
         for key, frames in ((key_a, sample.obs_a_thwc), (key_b, sample.obs_b_thwc)):
             self._frames.setdefault(key, frames)
             self._refs[key] = self._refs.get(key, 0) + 1
-        entry = _Entry(sample, key_a, key_b, bootstrap_counts(self.seed, sample.seq, self.n_members))
+        entry = _Entry(float(sample.mu), float(sample.true_return_a) - float(sample.true_return_b), key_a, key_b,
+                       bootstrap_counts(self.seed, sample.seq, self.n_members))
         self._entries[sample.seq] = entry
         (self._val if is_validation(self.seed, sample.seq, self.val_fraction) else self._train).append(sample.seq)
         while len(self._entries) > self.capacity:
             self._evict_oldest()
 
     def _evict_oldest(self) -> None:
-        seq, entry = self._entries.popitem(last=False)
+        self._remove(next(iter(self._entries)))
+
+    def discard(self, seqs: list[int]) -> None:
+        """Remove these preferences (e.g. demonstration pairs after pretraining)."""
+        for seq in seqs:
+            if seq in self._entries:
+                self._remove(seq)
+
+    def _remove(self, seq: int) -> None:
+        entry = self._entries.pop(seq)
         for split in (self._train, self._val):
             if split and split[0] == seq:   # the usual case: preferences arrive in seq order
                 split.pop(0)
@@ -172,9 +184,9 @@ class PreferenceBuffer:
                 seg = self._frames[key]
                 frames.append(seg)
                 index.append(np.full(len(seg), 2 * i + j, np.int64))
-            mu.append(entry.sample.mu)
+            mu.append(entry.mu)
             counts.append(entry.counts_m if bootstrap else np.ones(self.n_members, np.float32))
-            true_diff.append(entry.sample.true_return_a - entry.sample.true_return_b)
+            true_diff.append(entry.true_diff)
         return PairBatch(np.concatenate(frames), np.concatenate(index), np.asarray(mu, np.float32),
                          np.stack(counts, axis=1), np.asarray(true_diff, np.float32))
 

@@ -5,8 +5,10 @@ Two architectures, chosen by ``reward.arch``:
 * ``thesis`` — the thesis' ``RewardPredictorCore`` (§3.3.3; exact layers in vpt-notes §3.4): four convolutions,
   each followed by BatchNorm2d, Dropout2d(0.5) and ReLU, on 256×256 input, then Linear(20736 → 64) → ReLU →
   Linear(64 → 1).  Frames of any size are resized to 256×256 inside the model.
-* ``small`` (the default) — a stronger network for 64×64 Crafter frames: four stride-2 3×3 convolutions
-  (no BatchNorm, so a frame's reward never depends on the rest of its batch), then an MLP head with dropout.
+* ``small`` (the default) — a network suited to 64×64 Crafter frames: four stride-2 3×3 convolutions
+  (64 → 32 → 16 → 8 → 4; no BatchNorm, so a frame's reward never depends on the rest of its batch and train /
+  eval behave alike), then an MLP head with dropout.  On one CPU thread it scores ~3.7k frames/s per member
+  (the thesis' net at 256×256: ~200) and trains ~1.3k frames/s; widen it with ``reward.arch_kwargs``.
 
 Both are ordinary ``nn.Module``s; callers must put them in ``eval()`` mode for inference (the thesis never did,
 so its rewards were stochastic — vpt-notes §3.7 bug 5).  Every network is rebuilt from ``(arch, kwargs)``
@@ -56,8 +58,8 @@ class ThesisRewardNet(nn.Module):
 class SmallRewardNet(nn.Module):
     """Default for low-resolution envs (Crafter 64×64): stride-2 convs -> MLP with dropout -> one reward."""
 
-    def __init__(self, input_hw: int = 64, channels: tuple[int, ...] | list[int] = (32, 64, 64, 64),
-                 hidden: int = 256, dropout: float = 0.2):
+    def __init__(self, input_hw: int = 64, channels: tuple[int, ...] | list[int] = (16, 32, 32, 32),
+                 hidden: int = 128, dropout: float = 0.2):
         super().__init__()
         self.input_hw = input_hw
         layers: list[nn.Module] = []

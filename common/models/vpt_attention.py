@@ -5,13 +5,14 @@ Numerics follow OpenAI's ``lib/masked_attention.py`` + ``lib/xf.py`` (vpt-notes 
 * logits = (~mask)·(-1e9) + relbias + (1/d)·Q·Kᵀ  (µP factor 1/d with d = head dim, not 1/√d), softmax in fp32;
 * relbias[b,h,i,j] = Σ_n R[b,h,i,n] · b_nd[n, Δ], Δ = (maxlen + i) − j, R = r_layer(h) split per head;
 * query i sees keys i+1 … i+maxlen of [memory (maxlen) ‖ chunk (t)], i.e. itself and maxlen−1 past frames;
-* the memory holds the last ``maxlen`` *projected* K and V (not split into heads) and a validity mask.
+* the memory holds the last ``maxlen`` *projected* K and V and a validity mask.
 
 Beyond OpenAI (which reads only ``first[:, 0]``), a ``first`` flag anywhere in the chunk cuts the memory at
 that step: key j is visible from query i only if no episode starts in (j, i].  When ``first`` is set only at
 t = 0 the mask equals OpenAI's exactly.
 
-State of one block: ``(valid_bm bool[B,maxlen], k_bme float[B,maxlen,E], v_bme float[B,maxlen,E])``;
+State of one block: ``(valid_bm bool[B,maxlen], k_bhmq float[B,heads,maxlen,E/heads], v_bhmq)``: OpenAI's
+(B,maxlen,E) caches stored head-split (channel c = head c // (E/heads)), so a step copies no memory;
 OpenAI's ``state_mask=None`` is the all-False ``valid_bm`` (so the zero memory is never attended).
 """
 from __future__ import annotations
@@ -86,13 +87,14 @@ class SelfAttentionLayer(nn.Module):
         return torch.einsum("btn,ntp->btp", r_Btn, d_ntT)
 
     def forward(self, x_bte: torch.Tensor, mask_btT: torch.Tensor, k_mem: torch.Tensor, v_mem: torch.Tensor):
-        q_bte = self.q_layer(x_bte)
-        k_bTe = torch.cat([k_mem, self.k_layer(x_bte)], dim=1)
-        v_bTe = torch.cat([v_mem, self.v_layer(x_bte)], dim=1)
-        new_k, new_v = k_bTe[:, -self.maxlen:], v_bTe[:, -self.maxlen:]
+        """x (B,t,E), mask (B,t,maxlen+t), memory K/V (B,heads,maxlen,E/heads) -> out, new K/V memory."""
         h = self.heads
-        q, k, v = split_heads(q_bte, h), split_heads(k_bTe, h), split_heads(v_bTe, h)
         b, t, T = mask_btT.shape
+        q = split_heads(self.q_layer(x_bte), h)
+        k_bhTq = torch.cat([k_mem, self.k_layer(x_bte).reshape(b, t, h, -1).transpose(1, 2)], dim=2)
+        v_bhTq = torch.cat([v_mem, self.v_layer(x_bte).reshape(b, t, h, -1).transpose(1, 2)], dim=2)
+        new_k, new_v = k_bhTq[:, :, -self.maxlen:], v_bhTq[:, :, -self.maxlen:]
+        k, v = k_bhTq.reshape(b * h, T, -1), v_bhTq.reshape(b * h, T, -1)
         mask_BtT = mask_btT.unsqueeze(1).expand(b, h, t, T).reshape(b * h, t, T)
         bias = (~mask_BtT).float() * -1e9 + self.relative_bias(x_bte)
         logits = torch.baddbmm(bias, q.float(), k.float().transpose(-1, -2), alpha=1.0 / q.shape[-1])
@@ -115,10 +117,10 @@ class MaskedAttention(nn.Module):
         self._band: dict[tuple[int, str], torch.Tensor] = {}
 
     def initial_state(self, batch_size: int, device=None, dtype=torch.float32):
-        e = self.orc_block.hidsize
+        h, q = self.orc_block.heads, self.orc_block.hidsize // self.orc_block.heads
         return (torch.zeros(batch_size, self.maxlen, dtype=torch.bool, device=device),
-                torch.zeros(batch_size, self.maxlen, e, dtype=dtype, device=device),
-                torch.zeros(batch_size, self.maxlen, e, dtype=dtype, device=device))
+                torch.zeros(batch_size, h, self.maxlen, q, dtype=dtype, device=device),
+                torch.zeros(batch_size, h, self.maxlen, q, dtype=dtype, device=device))
 
     def band(self, t: int, device) -> torch.Tensor:
         """[t, maxlen+t] clipped-causal band: query i sees keys i+1 … i+maxlen (cached per chunk length)."""

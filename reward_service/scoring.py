@@ -1,0 +1,115 @@
+"""Reward weights as a self-describing blob, and the scorer every consumer (learner, preference service) uses.
+
+The blob is safetensors bytes: tensors ``member<m>.<param>`` plus str -> str metadata that rebuilds the ensemble
+with no config — ``arch``, ``arch_kwargs`` (JSON), ``ensemble_size``, ``norm`` (JSON normalisation stats),
+``version``, ``pref_seq`` (the last preference sequence number the weights have seen), ``random_response``.
+
+``RewardScorer.score(frames_nhwc)`` returns the normalised ensemble reward per frame, always in eval mode and
+without gradients (the thesis scored in train mode, so Dropout and BatchNorm made its rewards random).
+"""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import torch
+
+from common.weights_blob import WeightsBlobError, pack_state, unpack_state
+from reward_service.ensemble import RewardEnsemble
+from reward_service.normalise import RewardNormaliser
+
+WEIGHTS_FORMAT = "hppg-reward/1"
+
+
+class RewardWeightsError(WeightsBlobError):
+    """A reward weights blob is malformed or does not match the architecture it names."""
+
+
+def export_weights(ensemble: RewardEnsemble, normaliser: RewardNormaliser, version: int, pref_seq: int,
+                   random_response: float = 0.1) -> bytes:
+    """Serialise ``ensemble`` + normalisation stats into safetensors bytes (see module docstring)."""
+    tensors = {f"member{m}.{name}": t for m, member in enumerate(ensemble.members)
+               for name, t in member.state_dict().items()}
+    metadata = {"format": WEIGHTS_FORMAT, **ensemble.describe(), "norm": normaliser.to_json(),
+                "version": str(int(version)), "pref_seq": str(int(pref_seq)),
+                "random_response": repr(float(random_response))}
+    return pack_state(tensors, metadata)
+
+
+class RewardScorer:
+    """Normalised ensemble rewards from frames; built from a weights blob alone."""
+
+    def __init__(self, ensemble: RewardEnsemble, normaliser: RewardNormaliser, version: int = 0,
+                 pref_seq: int = 0, batch_size: int = 256, device: str | torch.device = "cpu"):
+        self.device = torch.device(device)
+        self.ensemble = ensemble.to(self.device).eval()
+        self.normaliser = normaliser
+        self.version, self.pref_seq, self.batch_size = int(version), int(pref_seq), int(batch_size)
+
+    @classmethod
+    def from_weights(cls, blob: bytes, batch_size: int = 256, device: str | torch.device = "cpu") -> "RewardScorer":
+        try:
+            tensors, meta = unpack_state(blob)
+        except RewardWeightsError:
+            raise
+        except WeightsBlobError as exc:
+            raise RewardWeightsError(str(exc)) from None
+        if meta.get("format") != WEIGHTS_FORMAT:
+            raise RewardWeightsError(f"reward weights: format {meta.get('format')!r}, expected {WEIGHTS_FORMAT!r}")
+        try:
+            n_members = int(meta["ensemble_size"])
+            arch_kwargs = json.loads(meta["arch_kwargs"])
+            version, pref_seq = int(meta["version"]), int(meta["pref_seq"])
+            normaliser = RewardNormaliser.from_json(meta["norm"], n_members)
+        except (KeyError, ValueError, TypeError) as exc:
+            raise RewardWeightsError(f"reward weights: bad metadata: {exc!r}") from None
+        if not isinstance(arch_kwargs, dict) or not 1 <= n_members <= 64:
+            raise RewardWeightsError(f"reward weights: bad arch_kwargs / ensemble_size {n_members}")
+        try:
+            ensemble = RewardEnsemble(meta["arch"], arch_kwargs, n_members)
+            for m, member in enumerate(ensemble.members):
+                prefix = f"member{m}."
+                member.load_state_dict({k[len(prefix):]: v for k, v in tensors.items() if k.startswith(prefix)},
+                                       strict=True)
+            if any(not k.startswith(tuple(f"member{m}." for m in range(n_members))) for k in tensors):
+                raise RewardWeightsError("reward weights: tensors for members beyond ensemble_size")
+        except RewardWeightsError:
+            raise
+        except Exception as exc:  # bad arch / kwargs, or load_state_dict: shape or name mismatch
+            raise RewardWeightsError(f"reward weights do not match arch {meta.get('arch')!r}: {exc}") from None
+        if not all(torch.isfinite(t).all() for t in tensors.values() if t.is_floating_point()):
+            raise RewardWeightsError("reward weights: non-finite parameters")
+        return cls(ensemble, normaliser, version, pref_seq, batch_size, device)
+
+    @property
+    def n_members(self) -> int:
+        return self.ensemble.n_members
+
+    @torch.inference_mode()
+    def member_rewards(self, frames_nhwc: np.ndarray) -> np.ndarray:
+        """Raw per-frame rewards of every member -> float32 [M, N] (what the Bradley–Terry model was fit on)."""
+        frames_nhwc = _check_frames(frames_nhwc)
+        out = np.empty((self.n_members, len(frames_nhwc)), np.float32)
+        for start in range(0, len(frames_nhwc), self.batch_size):
+            chunk = torch.from_numpy(frames_nhwc[start:start + self.batch_size]).to(self.device)
+            out[:, start:start + len(chunk)] = self.ensemble.member_rewards(chunk).float().cpu().numpy()
+        return out
+
+    @torch.inference_mode()
+    def score(self, frames_nhwc: np.ndarray) -> np.ndarray:
+        """Normalised ensemble reward per frame -> float32 [N] (eval mode, no grad, batched)."""
+        frames_nhwc = _check_frames(frames_nhwc)
+        out = np.empty(len(frames_nhwc), np.float32)
+        for start in range(0, len(frames_nhwc), self.batch_size):
+            chunk = torch.from_numpy(frames_nhwc[start:start + self.batch_size]).to(self.device)
+            rewards = self.normaliser.apply(self.ensemble.member_rewards(chunk))
+            out[start:start + len(chunk)] = rewards.float().cpu().numpy()
+        return out
+
+
+def _check_frames(frames_nhwc) -> np.ndarray:
+    if not isinstance(frames_nhwc, np.ndarray) or frames_nhwc.dtype != np.uint8 or frames_nhwc.ndim != 4 \
+            or frames_nhwc.shape[-1] != 3:
+        raise ValueError(f"score expects uint8 frames [N,H,W,3], got {getattr(frames_nhwc, 'dtype', None)} "
+                         f"{getattr(frames_nhwc, 'shape', None)}")
+    return np.ascontiguousarray(frames_nhwc)

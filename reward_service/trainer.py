@@ -1,0 +1,245 @@
+"""The pure core of the reward service: continuous Bradley–Terry training of the ensemble (no Zenoh).
+
+The shell feeds preferences in sequence order with :meth:`RewardTrainer.add`; each new preference earns
+``steps_per_pref`` training steps, spent by :meth:`train_some`.  Every ``eval_every`` steps the trainer validates
+(ensemble accuracy and loss on held-out preferences, agreement with the oracle where true returns exist),
+adapts each member's L2 strength, and refits the reward normalisation on recent segments.  :meth:`should_publish`
+says when the weights are worth publishing (validation improved, or ``publish_every`` steps passed), and
+:meth:`export_weights` stamps a new version.  :meth:`state_dict` / :meth:`load_state_dict` checkpoint everything
+needed to resume (ensemble, optimiser, L2 strengths, normaliser, counters, last sequence number).
+"""
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import torch
+
+from common.config import RewardConfig
+from reward_service.bt_loss import bradley_terry_loss, preference_prob, segment_returns
+from reward_service.buffer import PairBatch, PreferenceBuffer, PreferenceSample
+from reward_service.ensemble import AdaptiveL2, RewardEnsemble
+from reward_service.normalise import RewardNormaliser
+from reward_service.scoring import RewardScorer, export_weights
+
+
+def net_kwargs(cfg: RewardConfig, frame_size: int | None = None) -> dict:
+    """The network kwargs: ``reward.arch_kwargs`` JSON, with the small net's input size defaulting to the env's."""
+    kwargs = json.loads(cfg.arch_kwargs) if cfg.arch_kwargs else {}
+    if cfg.arch == "small" and frame_size and "input_hw" not in kwargs:
+        kwargs["input_hw"] = int(frame_size)
+    return kwargs
+
+
+class RewardTrainer:
+    def __init__(self, cfg: RewardConfig, arch_kwargs: dict | None = None, seed: int = 0):
+        self.cfg, self.seed = cfg, seed
+        self.device = torch.device(cfg.device)
+        self.ensemble = RewardEnsemble(cfg.arch, arch_kwargs or {}, cfg.ensemble_size, seed).to(self.device)
+        self.optimizer = torch.optim.Adam(self.ensemble.parameters(), lr=cfg.lr)
+        self.l2 = AdaptiveL2(cfg.ensemble_size, cfg.l2_init, cfg.l2_ratio_low, cfg.l2_ratio_high,
+                             enabled=cfg.l2_adapt)
+        self.buffer = PreferenceBuffer(cfg.buffer_size, cfg.ensemble_size, cfg.val_fraction, seed)
+        self.normaliser = RewardNormaliser(cfg.ensemble_size, cfg.norm_target_std)
+        self.rng = np.random.default_rng([seed, 7])
+        self.step = 0                 # training steps taken
+        self.version = 0              # last exported weights version
+        self.last_seq = 0             # highest preference sequence number trained into the buffer
+        self.prefs_trained = 0        # preferences added since the start of the run (survives restarts)
+        self.budget = 0               # training steps still earned by preferences
+        self.pretrained = 0           # 1 once `--pretrain` finished (a restart does not pretrain again)
+        self.best_val_loss = math.inf
+        self.steps_at_publish = 0
+        self.last_eval: dict = {}
+
+    # ------------------------------------------------------------------ data
+    def add(self, sample: PreferenceSample) -> None:
+        """Add one preference (in sequence order).  One at or below ``last_seq`` (a replay refilling the buffer
+        after a restart) is buffered but neither counts as new nor earns training steps."""
+        self.buffer.add(sample)
+        if sample.seq > self.last_seq:
+            self.last_seq = sample.seq
+            self.prefs_trained += 1
+            self.budget += self.cfg.steps_per_pref
+
+    @property
+    def ready(self) -> bool:
+        return self.buffer.n_train >= max(self.cfg.min_prefs, 1)
+
+    # ------------------------------------------------------------------ training
+    def _member_pair_losses(self, batch: PairBatch) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Per-member returns and Bradley–Terry losses: (R_a [M,B], R_b [M,B], loss [M,B])."""
+        frames = torch.from_numpy(batch.frames_nhwc).to(self.device)
+        seg_index = torch.from_numpy(batch.segment_index_n).to(self.device)
+        mu_b = torch.from_numpy(batch.mu_b).to(self.device)
+        rewards_mn = self.ensemble.member_rewards(frames)
+        returns = torch.stack([segment_returns(r_n, seg_index, 2 * batch.n_pairs) for r_n in rewards_mn])
+        ret_a, ret_b = returns[:, 0::2], returns[:, 1::2]
+        return ret_a, ret_b, bradley_terry_loss(ret_a, ret_b, mu_b, self.cfg.random_response)
+
+    def train_step(self) -> dict:
+        """One Adam step on every member: bootstrap-weighted BT loss + that member's adaptive L2."""
+        self.ensemble.train()
+        batch = self.buffer.sample_train(self.cfg.batch_size, self.rng)
+        counts_mb = torch.from_numpy(batch.counts_mb).to(self.device)
+        _, _, loss_mb = self._member_pair_losses(batch)
+        data_loss_m = (counts_mb * loss_mb).sum(1) / counts_mb.sum(1).clamp_min(1.0)
+        l2_m = torch.stack([self.l2.strength[m] * self.ensemble.l2_penalty(m) for m in range(len(data_loss_m))])
+        total = (data_loss_m + l2_m).sum()
+        self.optimizer.zero_grad(set_to_none=True)
+        total.backward()
+        grad_norm = torch.nn.utils.clip_grad_norm_(self.ensemble.parameters(), self.cfg.grad_clip)
+        self.optimizer.step()
+        self.step += 1
+        return {"step": self.step, "train_loss": float(data_loss_m.detach().mean()), "grad_norm": float(grad_norm)}
+
+    def train_some(self, max_steps: int) -> list[dict]:
+        """Spend up to ``max_steps`` of the earned budget; validates every ``eval_every`` steps."""
+        logs = []
+        while self.budget > 0 and max_steps > 0 and self.ready:
+            log = self.train_step()
+            self.budget -= 1
+            max_steps -= 1
+            if self.step % self.cfg.eval_every == 0:
+                log.update(self.evaluate())
+            logs.append(log)
+        return logs
+
+    def fit_epochs(self, epochs: int, patience: int = 0, progress=None, should_stop=None) -> list[dict]:
+        """Pretraining: ``epochs`` passes over the training split (the thesis: 200 epochs on ~1000 labels).
+
+        Validates after every epoch; with ``patience`` > 0 it stops after that many epochs without a lower
+        validation loss and restores the best ensemble (early stopping — the thesis trained blind).
+        ``should_stop()`` (e.g. a SIGTERM flag) ends it early, after the current epoch.
+        """
+        logs: list[dict] = []
+        steps_per_epoch = max(1, math.ceil(self.buffer.n_train / self.cfg.batch_size))
+        best_loss, best_state, since_best = math.inf, None, 0
+        for epoch in range(epochs):
+            if should_stop is not None and should_stop():
+                break
+            for _ in range(steps_per_epoch):
+                logs.append(self.train_step())
+            logs[-1].update(self.evaluate(), epoch=epoch + 1)
+            if progress is not None:
+                progress.update(1)
+                progress.set_postfix(val_loss=logs[-1].get("val_loss"), val_acc=logs[-1].get("val_acc"))
+            val_loss = logs[-1].get("val_loss", math.nan)
+            if not math.isfinite(val_loss):
+                continue
+            if val_loss < best_loss:
+                best_loss, since_best = val_loss, 0
+                best_state = {k: v.detach().clone() for k, v in self.ensemble.state_dict().items()}
+            else:
+                since_best += 1
+                if patience and since_best >= patience:
+                    break
+        if best_state is not None and patience:
+            self.ensemble.load_state_dict(best_state)
+            logs[-1].update(self.evaluate(), restored_best=True)
+        return logs
+
+    # ------------------------------------------------------------------ validation
+    @torch.no_grad()
+    def _eval_split(self, seqs: list[int]) -> dict:
+        self.ensemble.eval()
+        batch = self.buffer.batch(seqs, bootstrap=False)
+        ret_a, ret_b, loss_mb = self._member_pair_losses(batch)
+        mu_b = torch.from_numpy(batch.mu_b).to(self.device)
+        true_diff_b = torch.from_numpy(batch.true_diff_b).to(self.device)
+        p_ens = preference_prob(ret_a, ret_b).mean(0)  # ensemble P(a ≻ b): mean of the members' (eq. 3.10)
+        decided = mu_b != 0.5                          # accuracy counts strict preferences only
+        correct = ((p_ens > 0.5) == (mu_b > 0.5))[decided]
+        known = torch.isfinite(true_diff_b) & (true_diff_b != 0)
+        oracle = ((p_ens > 0.5) == (true_diff_b > 0))[known]
+        label_oracle = ((mu_b > 0.5) == (true_diff_b > 0))[known & decided]
+
+        def frac(x):
+            return float(x.float().mean()) if len(x) else math.nan
+        return {"loss_m": loss_mb.mean(1).cpu().tolist(), "acc": frac(correct), "oracle_agreement": frac(oracle),
+                "label_oracle_agreement": frac(label_oracle), "n": len(seqs)}
+
+    def evaluate(self) -> dict:
+        """Validation metrics; adapts L2 per member and refits the normaliser."""
+        cap = self.cfg.eval_max_pairs
+        val_seqs = self.buffer.seqs("val")[-cap:]
+        train_seqs = self.buffer.seqs("train")
+        if len(train_seqs) > cap:
+            train_seqs = [train_seqs[i] for i in sorted(self.rng.choice(len(train_seqs), cap, replace=False))]
+        out: dict = {"step": self.step}
+        if train_seqs:
+            tr = self._eval_split(train_seqs)
+            out.update(train_eval_loss=float(np.mean(tr["loss_m"])), train_acc=tr["acc"])
+        if val_seqs:
+            va = self._eval_split(val_seqs)
+            out.update(val_loss=float(np.mean(va["loss_m"])), val_acc=va["acc"], val_n=va["n"],
+                       oracle_agreement=va["oracle_agreement"], label_oracle_agreement=va["label_oracle_agreement"])
+            if train_seqs and len(val_seqs) >= 8:  # too few held-out pairs make the ratio noise
+                out["l2"] = [self.l2.update(m, tr["loss_m"][m], va["loss_m"][m]) for m in range(len(va["loss_m"]))]
+        self.refit_normaliser()
+        self.last_eval = out
+        return out
+
+    @torch.no_grad()
+    def refit_normaliser(self) -> None:
+        segments = self.buffer.recent_segments(self.cfg.norm_segments)
+        if not segments:
+            return
+        frames = np.concatenate(segments)
+        if len(frames) > self.cfg.norm_max_frames:
+            frames = frames[np.sort(self.rng.choice(len(frames), self.cfg.norm_max_frames, replace=False))]
+        if len(frames) >= 2:
+            self.normaliser.fit(self.scorer().member_rewards(frames))
+
+    # ------------------------------------------------------------------ publishing
+    def should_publish(self) -> bool:
+        """Publish when validation improved since the last publication, or ``publish_every`` steps passed."""
+        if self.step == 0 or self.step == self.steps_at_publish:
+            return False
+        val_loss = self.last_eval.get("val_loss", math.nan)
+        if self.last_eval.get("step") == self.step and math.isfinite(val_loss) and val_loss < self.best_val_loss:
+            return True
+        return self.step - self.steps_at_publish >= self.cfg.publish_every or self.version == 0
+
+    def export_weights(self, new_version: bool = True) -> bytes:
+        """The weights blob (safetensors with everything needed to rebuild), stamped with a new version unless
+        ``new_version`` is False (re-serving the checkpointed version after a restart)."""
+        if not new_version:
+            return export_weights(self.ensemble, self.normaliser, self.version, self.last_seq,
+                                  self.cfg.random_response)
+        if self.last_eval.get("step") != self.step:
+            self.refit_normaliser()
+        self.version += 1
+        self.steps_at_publish = self.step
+        val_loss = self.last_eval.get("val_loss", math.nan)
+        if math.isfinite(val_loss):
+            self.best_val_loss = min(self.best_val_loss, val_loss)
+        return export_weights(self.ensemble, self.normaliser, self.version, self.last_seq, self.cfg.random_response)
+
+    def scorer(self) -> RewardScorer:
+        """A scorer sharing this trainer's networks (eval mode while it scores; training re-enables train mode)."""
+        return RewardScorer(self.ensemble, self.normaliser, self.version, self.last_seq, self.cfg.score_batch,
+                            self.device)
+
+    # ------------------------------------------------------------------ checkpoint
+    def state_dict(self) -> dict:
+        return {"ensemble": self.ensemble.state_dict(), "optimizer": self.optimizer.state_dict(),
+                "l2": list(self.l2.strength), "norm": self.normaliser.to_json(),
+                "counters": {"step": self.step, "version": self.version, "last_seq": self.last_seq,
+                             "prefs_trained": self.prefs_trained, "budget": self.budget,
+                             "steps_at_publish": self.steps_at_publish, "pretrained": self.pretrained},
+                "best_val_loss": self.best_val_loss, "arch": self.ensemble.arch,
+                "arch_kwargs": json.dumps(self.ensemble.arch_kwargs, sort_keys=True)}
+
+    def load_state_dict(self, state: dict) -> None:
+        if state["arch"] != self.ensemble.arch or json.loads(state["arch_kwargs"]) != self.ensemble.arch_kwargs:
+            raise ValueError(f"checkpoint is for reward net {state['arch']} {state['arch_kwargs']}, config asks for "
+                             f"{self.ensemble.arch} {self.ensemble.arch_kwargs}")
+        self.ensemble.load_state_dict(state["ensemble"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.l2.strength = [float(v) for v in state["l2"]]
+        self.normaliser = RewardNormaliser.from_json(state["norm"], self.ensemble.n_members)
+        for key, value in state["counters"].items():
+            setattr(self, key, int(value))
+        self.best_val_loss = float(state["best_val_loss"])

@@ -1,0 +1,73 @@
+"""The Bradley–Terry loss (thesis eq. 3.9–3.11) against hand-computed values, incl. "equal" and random response."""
+import math
+
+import pytest
+import torch
+
+from reward_service.bt_loss import bradley_terry_loss, preference_log_probs, preference_prob, segment_returns
+
+
+def t(*values):
+    return torch.tensor(values, dtype=torch.float64)
+
+
+# R_a = 2, R_b = 1:  P̂(a ≻ b) = e²/(e² + e¹) = σ(1) = 0.7310585786
+# with ε = 0.1:       P(a ≻ b) = 0.05 + 0.9 · 0.7310585786 = 0.7079527208
+@pytest.mark.parametrize("mu, eps, expected", [
+    (1.0, 0.0, 0.3132616875),   # −log σ(1)
+    (0.0, 0.0, 1.3132616875),   # −log σ(−1)
+    (0.5, 0.0, 0.8132616875),   # "equal": −(½ log σ(1) + ½ log σ(−1))
+    (1.0, 0.1, 0.3453779661),   # −log 0.7079527208
+    (0.0, 0.1, 1.2308395746),   # −log 0.2920472792
+    (0.5, 0.1, 0.7881087704),   # −(½ log 0.7079527208 + ½ log 0.2920472792)
+])
+def test_loss_matches_hand_computed(mu, eps, expected):
+    loss = bradley_terry_loss(t(2.0), t(1.0), t(mu), random_response=eps)
+    assert loss.item() == pytest.approx(expected, abs=1e-9)
+
+
+def test_probabilities_follow_eq_3_10_and_3_11():
+    ra, rb = t(0.3, -1.0, 5.0), t(1.2, -1.0, 2.0)
+    p_a = preference_prob(ra, rb)
+    expected = torch.exp(ra) / (torch.exp(ra) + torch.exp(rb))
+    assert torch.allclose(p_a, expected, atol=1e-12)
+    log_a, log_b = preference_log_probs(ra, rb, random_response=0.1)
+    assert torch.allclose(log_a.exp() + log_b.exp(), torch.ones(3, dtype=torch.float64), atol=1e-12)
+    assert torch.allclose(log_a.exp(), 0.05 + 0.9 * expected, atol=1e-12)
+
+
+def test_stable_for_huge_segment_sums():
+    """Sums of 50 per-frame rewards can be large; the naive exp/(exp+exp) of the thesis' code gives NaN."""
+    ra = torch.tensor([1000.0, -1000.0], dtype=torch.float32, requires_grad=True)
+    rb = torch.tensor([-1000.0, 1000.0], dtype=torch.float32)
+    naive = torch.exp(ra) / (torch.exp(ra) + torch.exp(rb))
+    assert torch.isnan(naive).any()
+    loss = bradley_terry_loss(ra, rb, torch.tensor([0.0, 0.0]), random_response=0.1)
+    # label contradicts a confident model: the random-response floor caps the loss at −log(ε/2)
+    assert loss[0].item() == pytest.approx(-math.log(0.05), rel=1e-6)
+    assert loss[1].item() == pytest.approx(-math.log(0.95), rel=1e-6)
+    loss.sum().backward()
+    assert torch.isfinite(ra.grad).all()
+    no_floor = bradley_terry_loss(ra.detach(), rb, torch.tensor([0.0, 0.0]), random_response=0.0)
+    assert torch.isfinite(no_floor).all() and no_floor[0].item() == pytest.approx(2000.0)
+
+
+def test_equal_label_pulls_returns_together():
+    ra = torch.tensor([3.0], requires_grad=True)
+    rb = torch.tensor([1.0], requires_grad=True)
+    bradley_terry_loss(ra, rb, torch.tensor([0.5])).sum().backward()
+    assert ra.grad.item() > 0 > rb.grad.item()          # descent lowers R_a, raises R_b
+    ra2 = torch.tensor([2.0], requires_grad=True)
+    bradley_terry_loss(ra2, torch.tensor([2.0]), torch.tensor([0.5])).sum().backward()
+    assert ra2.grad.item() == pytest.approx(0.0, abs=1e-7)  # at equality the gradient vanishes
+
+
+def test_random_response_out_of_range_rejected():
+    with pytest.raises(ValueError, match="random_response"):
+        bradley_terry_loss(t(1.0), t(0.0), t(1.0), random_response=1.0)
+
+
+def test_segment_returns_sum_frames_of_each_segment():
+    rewards = torch.tensor([1.0, 2.0, 3.0, 10.0, 20.0, 0.5])
+    index = torch.tensor([0, 0, 0, 1, 1, 2])
+    assert segment_returns(rewards, index, 3).tolist() == [6.0, 30.0, 0.5]

@@ -1,0 +1,64 @@
+"""Reward networks: the thesis' layers exactly (§3.3.3 / vpt-notes §3.4), the small default, eval mode."""
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+from common.models.reward_net import SmallRewardNet, ThesisRewardNet, build_reward_net
+
+
+def frames(n, side, seed=0):
+    return torch.from_numpy(np.random.default_rng(seed).integers(0, 256, (n, side, side, 3), dtype=np.uint8))
+
+
+def test_thesis_net_layers_match_the_thesis():
+    net = ThesisRewardNet()
+    convs = [m for m in net.feature_extractor if isinstance(m, nn.Conv2d)]
+    assert [(c.in_channels, c.out_channels, c.kernel_size[0], c.stride[0]) for c in convs] == \
+        [(3, 16, 7, 3), (16, 16, 5, 2), (16, 16, 3, 1), (16, 16, 3, 1)]
+    kinds = [type(m).__name__ for m in net.feature_extractor]
+    assert kinds == ["Conv2d", "BatchNorm2d", "Dropout2d", "ReLU"] * 4
+    assert all(m.p == 0.5 for m in net.feature_extractor if isinstance(m, nn.Dropout2d))
+    lin = [m for m in net.classifier if isinstance(m, nn.Linear)]
+    assert [(m.in_features, m.out_features) for m in lin] == [(16 * 36 * 36, 64), (64, 1)]  # 256->84->40->38->36
+    n_params = sum(p.numel() for p in net.parameters())
+    assert 1.3e6 < n_params < 1.4e6   # "about 1.34 M params"
+
+
+def test_thesis_net_eval_mode_is_deterministic_and_train_mode_is_not():
+    net = ThesisRewardNet()
+    x = frames(4, 64)                 # resized to 256×256 inside
+    net.train()
+    net(x)                            # BN statistics move off their init
+    a, b = net(x), net(x)
+    assert a.shape == (4,) and not torch.allclose(a, b)  # Dropout2d(0.5): the thesis' stochastic rewards
+    net.eval()
+    with torch.no_grad():
+        c, d = net(x), net(x)
+        single = net(x[:1])
+    assert torch.equal(c, d)
+    assert torch.allclose(single, c[:1], atol=1e-5)     # in eval mode a frame's reward ignores its batch
+
+
+def test_small_net_shapes_and_batch_independence():
+    net = SmallRewardNet(input_hw=64).eval()
+    x = frames(5, 64, seed=1)
+    with torch.no_grad():
+        out = net(x)
+        assert out.shape == (5,) and out.dtype == torch.float32
+        assert torch.allclose(net(x[2:3]), out[2:3], atol=1e-5)
+        assert net(frames(2, 32)).shape == (2,)        # other sizes are resized to input_hw
+
+
+def test_build_reward_net_by_name_and_bad_names():
+    assert isinstance(build_reward_net("small", input_hw=16, channels=[4, 8]), SmallRewardNet)
+    assert isinstance(build_reward_net("thesis"), ThesisRewardNet)
+    with pytest.raises(ValueError, match="unknown reward network 'resnet'"):
+        build_reward_net("resnet")
+    with pytest.raises(ValueError, match="bad arguments"):
+        build_reward_net("small", widht=3)
+
+
+def test_bad_frames_rejected():
+    with pytest.raises(ValueError, match=r"\[N,H,W,3\]"):
+        SmallRewardNet(input_hw=16)(torch.zeros(2, 3, 16, 16, dtype=torch.uint8))

@@ -1,0 +1,182 @@
+"""The training core: learns a known reward to >= 90 % held-out accuracy, bootstrap and split, adaptive L2,
+buffer and sequencer, checkpoint round trip."""
+import io
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from common.config import RewardConfig
+from reward_service.buffer import PreferenceBuffer, PreferenceSample, PreferenceSequencer
+from reward_service.ensemble import AdaptiveL2, bootstrap_counts, is_validation
+from reward_service.synthetic import known_reward_preferences
+from reward_service.trainer import RewardTrainer, net_kwargs
+
+TINY = {"input_hw": 16, "channels": [8, 16], "hidden": 32, "dropout": 0.0}
+
+
+def tiny_cfg(**overrides) -> RewardConfig:
+    cfg = RewardConfig(arch="small", arch_kwargs=json.dumps(TINY), batch_size=16, val_fraction=0.25,
+                       steps_per_pref=1, eval_every=50, min_prefs=4)
+    for key, value in overrides.items():
+        setattr(cfg, key, value)
+    return cfg
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    old = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(old)
+
+
+def test_ensemble_learns_known_reward_to_90_percent_held_out():
+    cfg = tiny_cfg()
+    trainer = RewardTrainer(cfg, net_kwargs(cfg), seed=0)
+    for sample in known_reward_preferences(320, segment_len=4, side=16, seed=1):
+        trainer.add(sample)
+    assert trainer.buffer.n_val > 50 and trainer.prefs_trained == 320
+    before = trainer.evaluate()
+    trainer.train_some(250)
+    after = trainer.evaluate()
+    assert before["val_acc"] < 0.8
+    assert after["val_acc"] >= 0.9, after
+    assert after["oracle_agreement"] >= 0.9 and after["label_oracle_agreement"] == 1.0
+    assert after["val_loss"] < before["val_loss"]
+    # a second, untouched set from the same known reward: the ensemble generalises beyond its validation split
+    fresh = PreferenceBuffer(1000, cfg.ensemble_size, 0.0)
+    for sample in known_reward_preferences(100, segment_len=4, side=16, seed=99, first_seq=1):
+        fresh.add(sample)
+    scorer = trainer.scorer()
+    batch = fresh.batch(fresh.seqs("train"), bootstrap=False)
+    rewards = scorer.score(batch.frames_nhwc)
+    returns = np.bincount(batch.segment_index_n, weights=rewards)
+    pred_a_better = returns[0::2] > returns[1::2]
+    decided = batch.mu_b != 0.5
+    assert (pred_a_better == (batch.mu_b > 0.5))[decided].mean() >= 0.9
+
+
+def test_training_steps_are_earned_by_preferences():
+    cfg = tiny_cfg(steps_per_pref=3, min_prefs=4, val_fraction=0.0)
+    trainer = RewardTrainer(cfg, net_kwargs(cfg))
+    prefs = known_reward_preferences(4, seed=2)
+    for sample in prefs[:2]:
+        trainer.add(sample)
+    assert trainer.train_some(100) == []         # not enough training preferences yet
+    for sample in prefs[2:] + known_reward_preferences(6, seed=3, first_seq=5):
+        trainer.add(sample)
+    assert trainer.ready
+    assert len(trainer.train_some(1000)) == trainer.step == 30   # 10 preferences × 3 steps, then it idles
+    assert trainer.train_some(1000) == []
+
+
+def test_bootstrap_counts_and_split_are_deterministic_per_seq():
+    assert np.array_equal(bootstrap_counts(0, 17, 3), bootstrap_counts(0, 17, 3))
+    counts = np.stack([bootstrap_counts(0, s, 3) for s in range(1, 4001)])
+    assert counts.mean() == pytest.approx(1.0, abs=0.05)          # Poisson(1): a bootstrap resample's counts
+    assert (counts == 0).mean() == pytest.approx(np.exp(-1), abs=0.03)
+    assert not np.array_equal(counts[:, 0], counts[:, 1])          # members see different resamples
+    val = [is_validation(0, s, 0.2) for s in range(1, 4001)]
+    assert np.mean(val) == pytest.approx(0.2, abs=0.03)
+    assert val == [is_validation(0, s, 0.2) for s in range(1, 4001)]
+
+
+def test_bootstrap_counts_weight_the_member_losses():
+    """A member whose count is 0 for every pair of a batch gets no data gradient, only its L2 term."""
+    cfg = tiny_cfg(l2_init=0.0, ensemble_size=2, batch_size=4, min_prefs=1)
+    trainer = RewardTrainer(cfg, net_kwargs(cfg))
+    sample = known_reward_preferences(1, seed=5)[0]
+    trainer.add(sample)
+    entry = trainer.buffer._entries[sample.seq]
+    entry.counts_m[:] = [0.0, 2.0]
+    trainer.buffer._train = [sample.seq]
+    trainer.buffer._val = []
+    before = [p.detach().clone() for p in trainer.ensemble.members[0].parameters()]
+    trainer.train_step()
+    after = list(trainer.ensemble.members[0].parameters())
+    assert all(torch.equal(a, b) for a, b in zip(before, after))
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in trainer.ensemble.members[1].parameters())
+
+
+def test_adaptive_l2_keeps_val_near_train():
+    l2 = AdaptiveL2(2, initial=1e-3, low=1.1, high=1.5, factor=2.0)
+    assert l2.update(0, train_loss=0.2, val_loss=0.5) == pytest.approx(2e-3)    # overfitting: stronger
+    assert l2.update(1, train_loss=0.5, val_loss=0.5) == pytest.approx(5e-4)    # underfitting: weaker
+    assert l2.update(1, train_loss=0.5, val_loss=0.65) == pytest.approx(5e-4)   # in band: unchanged
+    off = AdaptiveL2(1, initial=1e-3, enabled=False)
+    assert off.update(0, 0.1, 1.0) == 1e-3
+
+
+def test_sequencer_orders_dedupes_and_reports_gaps():
+    prefs = {p.seq: p for p in known_reward_preferences(6, seed=4)}
+    seq = PreferenceSequencer(last_seq=0)
+    assert [p.seq for p in seq.offer(prefs[1])] == [1]
+    assert seq.offer(prefs[3]) == [] and seq.gap_after == 1       # 2 is missing: ask prefs/since/1
+    assert seq.offer(prefs[4]) == []
+    assert [p.seq for p in seq.offer(prefs[2])] == [2, 3, 4] and seq.gap_after is None
+    assert seq.offer(prefs[2]) == [] and seq.duplicates == 1
+    assert seq.last_seq == 4
+
+
+def test_buffer_keeps_newest_and_shares_segment_frames():
+    buf = PreferenceBuffer(capacity=3, n_members=3, val_fraction=0.0)
+    frames = np.zeros((2, 8, 8, 3), np.uint8)
+    for seq in range(1, 6):
+        buf.add(PreferenceSample(seq=seq, obs_a_thwc=frames, obs_b_thwc=frames + seq, mu=1.0,
+                                 segment_a="shared", segment_b=f"b{seq}"))
+    assert len(buf) == 3 and buf.seqs("train") == [3, 4, 5]
+    assert len(buf._frames) == 4                 # "shared" once + b3, b4, b5
+    batch = buf.batch([4], bootstrap=False)
+    assert batch.frames_nhwc.shape == (4, 8, 8, 3) and batch.segment_index_n.tolist() == [0, 0, 1, 1]
+    assert int(batch.frames_nhwc[2, 0, 0, 0]) == 4
+    with pytest.raises(ValueError, match="frames"):
+        buf.add(PreferenceSample(seq=9, obs_a_thwc=np.zeros((2, 4, 4, 3), np.uint8),
+                                 obs_b_thwc=np.zeros((2, 4, 4, 3), np.uint8), mu=1.0))
+    with pytest.raises(ValueError, match="mu"):
+        buf.add(PreferenceSample(seq=9, obs_a_thwc=frames, obs_b_thwc=frames, mu=1.5))
+
+
+def test_checkpoint_round_trip_resumes_exactly():
+    cfg = tiny_cfg(eval_every=10)
+    a = RewardTrainer(cfg, net_kwargs(cfg), seed=3)
+    prefs = known_reward_preferences(40, seed=6)
+    for sample in prefs:
+        a.add(sample)
+    a.train_some(25)
+    a.export_weights()
+    buf = io.BytesIO()
+    torch.save(a.state_dict(), buf)
+    buf.seek(0)
+    state = torch.load(buf, weights_only=True)   # checkpoints load without unpickling arbitrary objects
+    b = RewardTrainer(cfg, net_kwargs(cfg), seed=3)
+    b.load_state_dict(state)
+    for sample in prefs:                          # the shell replays the buffer window after a restart
+        b.add(sample)
+    assert (b.step, b.version, b.last_seq, b.prefs_trained, b.budget) == (25, 1, 40, 40, a.budget)
+    assert b.l2.strength == a.l2.strength
+    b.rng = np.random.default_rng([3, 7])
+    a.rng = np.random.default_rng([3, 7])
+    la, lb = a.train_step(), b.train_step()
+    assert la["train_loss"] == pytest.approx(lb["train_loss"], rel=1e-6)
+    for pa, pb in zip(a.ensemble.parameters(), b.ensemble.parameters()):
+        assert torch.allclose(pa, pb, atol=1e-6)
+    other = tiny_cfg(arch_kwargs=json.dumps({**TINY, "hidden": 16}))
+    with pytest.raises(ValueError, match="checkpoint is for reward net"):
+        RewardTrainer(other, net_kwargs(other)).load_state_dict(state)
+
+
+def test_bad_reward_settings_fail_naming_the_setting():
+    from common.config import Config, ConfigError, apply_setting
+
+    for key, value in (("reward.random_response", "1.0"), ("reward.val_fraction", "-0.1"),
+                       ("reward.arch_kwargs", "{not json"), ("reward.arch_kwargs", "[1, 2]"),
+                       ("reward.ensemble_size", "0"), ("reward.arch", "resnet")):
+        cfg = Config()
+        apply_setting(cfg, key, value)
+        with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
+            cfg.validate()
+    bad_arch = tiny_cfg(arch="resnet")
+    with pytest.raises(ValueError, match="unknown reward network 'resnet'"):
+        RewardTrainer(bad_arch, net_kwargs(bad_arch))
