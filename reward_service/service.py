@@ -33,7 +33,7 @@ from common.config import ConfigError, build_arg_parser, load_config, save_resol
 from common.transport import Node, WeightsPublisher
 from common.wire import PREFS_PAGE, Preference
 from reward_service.buffer import PreferenceSample, PreferenceSequencer
-from reward_service.metrics import RewardMetrics
+from common.metrics import MetricsLog
 from reward_service.trainer import RewardTrainer, net_kwargs
 
 log = logging.getLogger("hppg.reward")
@@ -54,7 +54,7 @@ def to_sample(pref: Preference) -> PreferenceSample:
 class RewardShell:
     """Wires a trainer to a node; separate from :func:`main` so the loop is readable on its own."""
 
-    def __init__(self, cfg, trainer: RewardTrainer, node: Node, run_dir: Path, metrics: RewardMetrics):
+    def __init__(self, cfg, trainer: RewardTrainer, node: Node, run_dir: Path, metrics: MetricsLog):
         self.cfg, self.rc, self.trainer, self.node = cfg, cfg.reward, trainer, node
         self.run_dir, self.metrics = run_dir, metrics
         self.ckpt_path = run_dir / "reward" / "checkpoint.pt"
@@ -139,7 +139,7 @@ class RewardShell:
         blob = self.trainer.export_weights()
         self.weights.publish(self.trainer.version, blob)
         ev = self.trainer.last_eval
-        self.metrics.write("publish", self.trainer.step, {"version": self.trainer.version, "bytes": len(blob),
+        self.metrics.write(self.trainer.step, kind="publish", values={"version": self.trainer.version, "bytes": len(blob),
                                                           "pref_seq": self.trainer.last_seq,
                                                           "val_loss": ev.get("val_loss", math.nan)})
         log.info("published reward weights v%d (step %d, %d preferences, val acc %s)", self.trainer.version,
@@ -198,7 +198,7 @@ class RewardShell:
                         should_stop=self.node.stop.is_set)
         for entry in logs:
             if "epoch" in entry:
-                self.metrics.write("pretrain", entry["step"], entry)
+                self.metrics.write(entry["step"], kind="pretrain", values=entry)
         self.trainer.pretrained, self.trainer.budget = 1, 0
         if not self.node.stop.is_set():
             self.publish()
@@ -212,12 +212,12 @@ class RewardShell:
             self.poll(timeout=0.0 if busy else 0.2)
             for entry in self.trainer.train_some(STEPS_PER_TICK):
                 if "val_loss" in entry or "train_eval_loss" in entry:
-                    self.metrics.write("eval", entry["step"], entry)
+                    self.metrics.write(entry["step"], kind="eval", values=entry)
                     log.info("step %d: val acc %s, val loss %s, oracle agreement %s", entry["step"],
                              _fmt(entry.get("val_acc")), _fmt(entry.get("val_loss")),
                              _fmt(entry.get("oracle_agreement")))
                 elif entry["step"] % 10 == 0:
-                    self.metrics.write("train", entry["step"], entry)
+                    self.metrics.write(entry["step"], kind="train", values=entry)
             if self.trainer.should_publish():
                 self.publish()
             elif time.monotonic() - self._last_ckpt > self.rc.checkpoint_every_s:
@@ -259,7 +259,7 @@ def main(argv: list[str]) -> int:
             return 2
         log.info("resumed from %s: version %d, step %d, last preference %d", ckpt, trainer.version, trainer.step,
                  trainer.last_seq)
-    metrics = RewardMetrics(run_dir)
+    metrics = MetricsLog(run_dir, "reward")
     node = Node(cfg, "reward", args.id)
     try:
         shell = RewardShell(cfg, trainer, node, run_dir, metrics)

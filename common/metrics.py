@@ -1,4 +1,5 @@
-"""Reward-service metrics: JSON lines in ``<run_dir>/metrics/reward.jsonl`` plus TensorBoard ``reward/*`` scalars."""
+"""Service metrics: one JSON line per record in ``<run_dir>/metrics/<name>.jsonl`` plus TensorBoard scalars
+``<name>/<key>`` under ``<run_dir>/tensorboard/<name>``."""
 from __future__ import annotations
 
 import json
@@ -7,22 +8,25 @@ import time
 from pathlib import Path
 
 
-class RewardMetrics:
-    def __init__(self, run_dir: str | Path, tensorboard: bool = True):
+class MetricsLog:
+    def __init__(self, run_dir: str | Path, name: str, tensorboard: bool = True):
+        self.name = name
         folder = Path(run_dir) / "metrics"
         folder.mkdir(parents=True, exist_ok=True)
-        self.path = folder / "reward.jsonl"
+        self.path = folder / f"{name}.jsonl"
         self._fh = open(self.path, "a", buffering=1)
         self._tb = None
         if tensorboard:
             try:
                 from torch.utils.tensorboard import SummaryWriter
-                self._tb = SummaryWriter(str(Path(run_dir) / "tensorboard" / "reward"))
-            except ImportError:   # tensorboard is optional; the JSON lines are the record
+                self._tb = SummaryWriter(str(Path(run_dir) / "tensorboard" / name))
+            except ImportError:  # tensorboard missing: the JSON lines are the record
                 self._tb = None
 
-    def write(self, kind: str, step: int, values: dict) -> None:
-        record = {"time": round(time.time(), 3), "kind": kind, "step": int(step)}
+    def write(self, step: int, values: dict, kind: str | None = None) -> None:
+        record = {"time": round(time.time(), 3), "step": int(step)}
+        if kind is not None:
+            record["kind"] = kind
         for key, value in values.items():
             if isinstance(value, float) and not math.isfinite(value):
                 value = None
@@ -31,7 +35,7 @@ class RewardMetrics:
         if self._tb is not None:
             for key, value in values.items():
                 if isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value):
-                    self._tb.add_scalar(f"reward/{key}", value, step)
+                    self._tb.add_scalar(f"{self.name}/{key}", value, step)
 
     def close(self) -> None:
         self._fh.close()
