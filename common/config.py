@@ -209,7 +209,7 @@ class RewardConfig:
 class PreferenceConfig:
     selection: str = "random"    # pair selection: random | disagreement
     lease_s: float = 120.0       # a leased pair goes back to the pool if no label arrives within this
-    max_segments: int = 5000     # disk bound: oldest never-paired segments are evicted beyond this count
+    max_segments: int = 5000     # disk bound: the oldest never-paired segments are evicted beyond this many
     max_disk_mb: float = 2048.0  # disk bound on clip files (same eviction rule)
     double_label_fraction: float = 0.0  # share of new pairs sent to two labellers (agreement statistics)
     oversample: int = 10         # disagreement: candidates ranked per pair made (Christiano et al.: 10x)
