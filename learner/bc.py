@@ -13,7 +13,7 @@ every 100 batches); ``--set bc.freeze=true`` trains only the π head and the las
 
 Writes to --out: ``bc.weights`` (VPT format: torch.save(state_dict)), ``bc.safetensors``, ``bc.model``
 (describes the policy, so ``load_vpt(bc.model, bc.weights)`` loads it), ``initial.weights`` (the start, when
-it was not a file), ``metrics.jsonl``, ``tb/`` (TensorBoard), ``checkpoint/`` (``--resume`` continues from it),
+it was not a file), ``metrics/bc.jsonl``, ``tensorboard/bc/``, ``checkpoint/`` (``--resume`` continues from it),
 ``split.json`` and the resolved config. Bad demonstration files are reported by name and line and skipped.
 """
 from __future__ import annotations

@@ -13,6 +13,7 @@ episodes; resumable checkpoints (policy + optimiser + scheduler + counters + fin
 """
 from __future__ import annotations
 
+
 import json
 import math
 import os
@@ -25,6 +26,7 @@ import torch
 from tqdm import tqdm
 
 from common.config import BCConfig
+from common.metrics import MetricsLog
 from common.data.loader import Batch, EpisodeFiles, ReaderSpec, SequenceLoader, count_lines
 from common.models.policy_api import action_logp, kl_divergence
 
@@ -101,24 +103,17 @@ class BCTrainer:
         self.loader_stats: dict = {}
         self.history: list[dict] = []
         self.out.mkdir(parents=True, exist_ok=True)
-        self._metrics = open(self.out / "metrics.jsonl", "a")
-        from torch.utils.tensorboard import SummaryWriter
-        self._tb = SummaryWriter(str(self.out / "tb"))
+        self._metrics = MetricsLog(self.out, "bc")
 
     # ------------------------------------------------------------------ logging
     def log_metrics(self, kind: str, values: dict) -> None:
         row = {"kind": kind, "batch": self.progress.batches, "epoch": self.progress.epoch, "time": time.time(),
                **values}
         self.history.append(row)
-        self._metrics.write(json.dumps(row) + "\n")
-        self._metrics.flush()
-        for k, v in values.items():
-            if isinstance(v, (int, float)) and not isinstance(v, bool):
-                self._tb.add_scalar(f"bc_{kind}/{k}", v, self.progress.batches)
+        self._metrics.write(self.progress.batches, row, kind=kind)
 
     def close(self) -> None:
         self._metrics.close()
-        self._tb.close()
 
     # ------------------------------------------------------------------ one batch
     def forward_pair(self, batch: Batch, state, ref_state, grad: bool = True):

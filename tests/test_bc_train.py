@@ -135,7 +135,7 @@ def run_bc(tmp_path, data, out, *extra):
 
 
 def read_metrics(out):
-    return [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    return [json.loads(line) for line in (out / "metrics" / "bc.jsonl").read_text().splitlines()]
 
 
 def test_bc_on_crafter_demos_lowers_val_nll_writes_vpt_weights_and_resumes(tmp_path, capsys):
