@@ -22,7 +22,7 @@ MAX_MESSAGE_BYTES = 1 << 30          # hard cap on any payload (weights blobs ar
 MAX_FRAME_SIDE = 1024                # H, W of any frame array
 MAX_STEPS = 4096                     # T / L of any chunk or segment
 MAX_STR = 4096                       # any plain string field
-PREFS_PAGE = 256                     # preferences per reply batch of prefs/since/<n>
+PREFS_PAGE = 32                      # preferences per reply batch of prefs/since/<n> (~20 MB at 25×64×64)
 _ID_RE = re.compile(r"^[A-Za-z0-9_.\-]{1,128}$")
 _DIM_CAPS = {"T": MAX_STEPS, "L": MAX_STEPS, "H": MAX_FRAME_SIDE, "W": MAX_FRAME_SIDE,
              "VH": MAX_FRAME_SIDE, "VW": MAX_FRAME_SIDE, "C": 4, "A": 16}
@@ -51,7 +51,9 @@ class Keys:
     def pairs_next(self) -> str: return f"{self.root}/pairs/next"
     def labels(self) -> str: return f"{self.root}/labels"
     def prefs(self) -> str: return f"{self.root}/prefs"
-    def prefs_since(self, seq: int) -> str: return f"{self.root}/prefs/since/{int(seq)}"
+    def prefs_since(self, seq: int) -> str:
+        """Queryable replying with the preferences of seq > ``seq``, oldest first, at most PREFS_PAGE."""
+        return f"{self.root}/prefs/since/{int(seq)}"
     def prefs_since_all(self) -> str: return f"{self.root}/prefs/since/*"
     def alive(self, service: str, node: str) -> str: return f"{self.root}/alive/{check_id(service)}/{check_id(node)}"
     def alive_all(self) -> str: return f"{self.root}/alive/**"

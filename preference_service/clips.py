@@ -2,7 +2,8 @@
 
 Viewing clips are VP8 in a WebM container, written with opencv-python-headless' bundled FFmpeg
 (``fourcc VP80``). VP8/WebM plays in every Chromium build (Debian's included, which lacks the
-proprietary H.264 decoder), and needs no extra dependency; ``tests/test_browser_label.py`` proves it
+proprietary H.264 decoder), and needs no extra dependency (FFmpeg prints one harmless line per clip,
+"tag 0x30385056/'VP80' is not supported with codec id 139", then writes VP8); ``tests/test_browser_label.py`` proves it
 in a real headless Chromium. Files are written to a temporary name and renamed, so a crash never
 leaves a half-written clip under a name the database points to.
 """
@@ -17,12 +18,6 @@ import numpy as np
 
 CLIP_MIME = 'video/webm; codecs="vp8"'
 _FOURCC = cv2.VideoWriter_fourcc(*"VP80")
-
-try:  # FFmpeg warns that the VP80 tag is not a WebM tag, then uses the codec; silence that line
-    cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_ERROR)
-except AttributeError:  # pragma: no cover - older opencv builds
-    pass
-
 
 class ClipError(RuntimeError):
     """A clip could not be encoded or read."""

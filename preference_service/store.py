@@ -185,9 +185,15 @@ class Store:
                                "ORDER BY received_at DESC LIMIT ?", (limit,)).fetchall()
         return [r[0] for r in rows]
 
-    def recent_segment_ids(self, limit: int) -> list[str]:
-        rows = self.db.execute("SELECT segment_id FROM segments ORDER BY received_at DESC LIMIT ?",
-                               (limit,)).fetchall()
+    def count_unpaired(self) -> int:
+        (n,) = self.db.execute("SELECT COUNT(*) FROM segments WHERE times_paired=0").fetchone()
+        return int(n)
+
+    def reusable_segment_ids(self, max_times_paired: int, limit: int) -> list[str]:
+        """Newest segments in fewer than ``max_times_paired`` pairs (0 = no cap)."""
+        cap = max_times_paired if max_times_paired > 0 else 1 << 62
+        rows = self.db.execute("SELECT segment_id FROM segments WHERE times_paired<? "
+                               "ORDER BY received_at DESC LIMIT ?", (cap, limit)).fetchall()
         return [r[0] for r in rows]
 
     def evictable_segments(self, limit: int) -> list[SegmentRow]:
@@ -304,7 +310,7 @@ class Store:
         return [(c[0], c[1]) for c in by_pair.values()]
 
     def all_labels(self) -> list[tuple[LabelRow, PairRow | None]]:
-        rows = self.db.execute("SELECT * FROM labels ORDER BY stored_at, label_id").fetchall()
+        rows = self.db.execute("SELECT * FROM labels ORDER BY rowid").fetchall()
         return [(LabelRow(*r), self.pair(r[1])) for r in rows]
 
     # ------------------------------------------------------------ JSON Lines export / import
