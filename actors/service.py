@@ -60,18 +60,45 @@ def main(argv: list[str]) -> int:
         follower = WeightsFollower(node, "policy")
         if not _wait_for_first_weights(node, follower, policy, core):
             return 0
+        budget = chunks_per_version(cfg)
+        sent_at_version = 0
         while not node.stop.is_set():
             chunks, segments = core.collect_chunk()
             for chunk in chunks:
                 traj_pub.put(chunk)
             for segment in segments:
                 seg_pub.put(segment)
+            sent_at_version += 1
+            version = core.policy_version
             _apply(follower.poll(), policy, core, node)
+            if budget and sent_at_version >= budget and core.policy_version == version:
+                _wait_for_newer_weights(node, follower, policy, core, cfg.actor.max_wait_for_weights_s)
+            if core.policy_version != version:
+                sent_at_version = 0
             if cfg.actor.max_env_steps and core.env_steps >= cfg.actor.max_env_steps:
                 break
     finally:
         node.close()
     return 0
+
+
+def chunks_per_version(cfg) -> int:
+    """How many chunk rounds an actor sends per policy version before waiting (0 = no limit)."""
+    if cfg.actor.max_chunks_per_version >= 0:
+        return cfg.actor.max_chunks_per_version
+    envs = cfg.actor.num_actors * cfg.actor.envs_per_actor
+    return -(-cfg.learner.batch_chunks // envs) + 1
+
+
+def _wait_for_newer_weights(node: Node, follower: WeightsFollower, policy, core, max_wait_s: float) -> None:
+    """Flow control: block until the learner publishes a newer version (or ``max_wait_s`` passes)."""
+    started = time.monotonic()
+    version = core.policy_version
+    while not node.stop.is_set() and time.monotonic() - started < max_wait_s:
+        if _apply(follower.poll(), policy, core, node) and core.policy_version != version:
+            break
+        time.sleep(0.05)
+    node.counters.inc("waited_for_weights_s", time.monotonic() - started)
 
 
 def _apply(blob, policy, core: RolloutCore, node: Node) -> bool:

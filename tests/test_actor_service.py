@@ -53,3 +53,21 @@ def _wait_counter(stats_inbox, name: str, value: float, tries: int = 200) -> boo
         if item is not None and item[1].counters.get(name) == value:
             return True
     return False
+
+
+def test_actor_waits_for_a_new_version_after_its_chunk_budget(bus):
+    bus.cfg.actor.chunk_len = 8
+    bus.cfg.actor.max_chunks_per_version = 2
+    learner = bus.node("learner", "l0")
+    chunks = learner.subscribe(learner.keys.traj_all(), TrajChunk)
+    weights = WeightsPublisher(learner, "policy")
+    blob = pack_state(make_policy(bus.cfg.policy, make_env(bus.cfg.env).action_space).state_dict(), {})
+    weights.publish(1, blob)
+    bus.spawn("actor", "--id", "actor-3", log_name="actor")
+    got = [chunks.get(timeout=60), chunks.get(timeout=30)]
+    assert all(g is not None for g in got), bus.log("actor")
+    assert [g[1].policy_version for g in got] == [1, 1]
+    assert chunks.get(timeout=4) is None, "the actor must wait for version 2 after 2 chunks of version 1"
+    weights.publish(2, blob)
+    more = chunks.get(timeout=30)
+    assert more is not None and more[1].policy_version == 2
