@@ -64,7 +64,7 @@ class PolicyConfig:
     weights_file: str = ""      # OpenAI .weights file to start from (BC or foundation); also the KL prior
     img_size: int = 64          # vpt_small: model-input frame side (match env.size)
     impala_width: int = 1       # vpt_small: multiplier on impala_chans (VPT 1x uses 4)
-    impala_chans: list[int] = field(default_factory=lambda: [16, 32, 32])  # vpt_small: ImpalaCNN stack widths
+    impala_chans: list[int] = field(default_factory=lambda: [8, 16, 16])  # vpt_small: ImpalaCNN stack widths (2.5× cheaper to train than 16,32,32 on a CPU)
     cnn_outsize: int = 256      # vpt_small: ImpalaCNN output features (VPT: 256)
     hidsize: int = 256          # vpt_small: transformer width (VPT 1x: 1024)
     n_blocks: int = 2           # vpt_small: recurrent transformer blocks (VPT: 4)

@@ -38,7 +38,7 @@ def small_policy_kwargs(cfg) -> dict:
         recurrence_type="transformer", attention_mask_style="clipped_causal",
         img_shape=[int(getattr(cfg, "img_size", 64))] * 2 + [3],
         impala_width=int(getattr(cfg, "impala_width", 1)),
-        impala_chans=list(getattr(cfg, "impala_chans", [16, 32, 32])),
+        impala_chans=list(getattr(cfg, "impala_chans", [8, 16, 16])),
         impala_kwargs={"post_pool_groups": 1},
         init_norm_kwargs={"batch_norm": False, "group_norm_groups": 1},
         cnn_outsize=int(getattr(cfg, "cnn_outsize", 256)),
