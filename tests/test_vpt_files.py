@@ -14,7 +14,13 @@ from common.models.vpt_files import (Gym3StandIn, ModelFileError, ModelSpec, rea
                                      restricted_loads, save_weights, write_model_file)
 from tests.vpt_helpers import max_diff, random_frames, reference_dir, tiny_kwargs, tiny_policy
 
-torch.set_grad_enabled(False)
+
+
+@pytest.fixture(autouse=True)
+def _no_grad():
+    """These tests compare forward passes; gradients stay off here only (grad mode is process-global)."""
+    with torch.no_grad():
+        yield
 
 
 def test_reads_real_1x_and_3x_model_files_without_gym3():

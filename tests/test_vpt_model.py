@@ -16,7 +16,13 @@ from common.models.vpt import VPTPolicy, foundation_kwargs, load_vpt
 from common.models.vpt_attention import N_BASIS
 from tests.vpt_helpers import max_diff, random_frames, reference_dir, run_steps, tiny_policy
 
-torch.set_grad_enabled(False)
+
+
+@pytest.fixture(autouse=True)
+def _no_grad():
+    """These tests compare forward passes; gradients stay off here only (grad mode is process-global)."""
+    with torch.no_grad():
+        yield
 
 
 def test_1x_from_real_model_file_has_openai_keys_and_71m_params():
@@ -267,8 +273,7 @@ def test_crafter_default_policy_from_factory():
 
 
 def test_factory_trains_with_gradients():
-    torch.set_grad_enabled(True)
-    try:
+    with torch.enable_grad():
         policy = make_policy(PolicyConfig(img_size=16, hidsize=32, heads=2, n_blocks=1, memory_len=8,
                                           impala_chans=[4, 8, 8], cnn_outsize=32), gym.spaces.Discrete(5)).train()
         frames = random_frames(2, 6)
@@ -277,5 +282,3 @@ def test_factory_trains_with_gradients():
         grads = {n: p.grad for n, p in policy.named_parameters() if p.requires_grad}
         assert all(g is not None for g in grads.values())
         assert policy.value_head.normalizer.running_mean.grad is None
-    finally:
-        torch.set_grad_enabled(False)
