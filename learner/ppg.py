@@ -17,7 +17,7 @@ import collections
 import copy
 import math
 from dataclasses import dataclass
-from typing import Callable, Iterable
+from typing import Callable
 
 import numpy as np
 import torch
@@ -61,10 +61,11 @@ class RewardNormalizer:
         self.mean, self.var, self.count = self.mean + delta * n / total, m2 / total, total
 
     def state_dict(self) -> dict:
-        return {"count": self.count, "mean": self.mean, "var": self.var}
+        return {"count": self.count, "mean": self.mean, "var": self.var, "returns": dict(self._returns)}
 
     def load_state_dict(self, state: dict) -> None:
         self.count, self.mean, self.var = int(state["count"]), float(state["mean"]), float(state["var"])
+        self._returns = {str(k): float(v) for k, v in state.get("returns", {}).items()}
 
 
 @dataclass
@@ -74,8 +75,14 @@ class Counters:
     aux_phases: int = 0
     optimizer_steps: int = 0
     env_steps: int = 0          # steps trained on (dropped chunks not counted)
-    chunks_dropped: int = 0     # chunks older than max_policy_lag
+    chunks_dropped: int = 0     # chunks older than max_policy_lag (or beyond the pending cap)
     kl_prior_coef: float = 0.0  # λ now (decays per iteration)
+
+
+class IterationInterrupted(Exception):
+    """Raised between optimiser steps when ``stop_requested()``: weights are consistent (a whole number of
+    steps); an interrupted policy phase is not counted, an interrupted aux phase is dropped after a counted
+    policy phase (which then gets its version); the shell saves a checkpoint and exits."""
 
 
 def _trainable(module: nn.Module) -> list[nn.Parameter]:
@@ -106,22 +113,51 @@ class PPGLearner:
         self.reward_normalizer = RewardNormalizer(cfg.gamma)
         self.critic_carry, self.prior_carry = StateCarry(), StateCarry()
         self.buffer = ReplayBuffer()
-        self.lag_histogram: collections.Counter[int] = collections.Counter()
+        self.lag_histogram: collections.Counter[int] = collections.Counter()          # trained chunks
+        self.dropped_lag_histogram: collections.Counter[int] = collections.Counter()  # dropped chunks
+        self.stop_requested: Callable[[], bool] = lambda: False  # checked after every optimiser step
         self.generator = torch.Generator().manual_seed(seed)
 
     # ------------------------------------------------------------ intake
 
-    def filter_stale(self, chunks: Iterable[Chunk]) -> list[Chunk]:
-        """Keep chunks at most ``max_policy_lag`` versions behind; count the rest, histogram every lag."""
-        kept = []
-        for chunk in chunks:
-            lag = self.counters.policy_version - chunk.policy_version
-            self.lag_histogram[lag] += 1
+    def trim_pending(self, pending: list[Chunk], max_pending: int | None = None) -> list[Chunk]:
+        """Drop (and count) chunks more than ``max_policy_lag`` versions behind, then the oldest beyond
+        ``max_pending``; return the rest freshest first (ties keep each stream's chunks in order)."""
+        version = self.counters.policy_version
+        fresh = []
+        for chunk in pending:
+            lag = version - chunk.policy_version
             if lag > self.cfg.max_policy_lag:
-                self.counters.chunks_dropped += 1
+                self._drop(lag)
             else:
-                kept.append(chunk)
-        return kept
+                fresh.append(chunk)
+        fresh.sort(key=lambda c: (-c.policy_version, c.actor_id, c.seq))
+        if max_pending is not None and len(fresh) > max_pending:
+            for chunk in fresh[max_pending:]:
+                self._drop(version - chunk.policy_version)
+            fresh = fresh[:max_pending]
+        return fresh
+
+    def select_batch(self, pending: list[Chunk], n: int,
+                     max_pending: int | None = None) -> tuple[list[Chunk] | None, list[Chunk]]:
+        """Pick the ``n`` freshest chunks to train on next; returns (batch or None, chunks kept waiting).
+
+        Stale chunks and the oldest beyond ``max_pending`` are dropped first (:meth:`trim_pending`; a learner
+        slower than its actors must not buffer without bound). Freshest first: when the learner is the
+        bottleneck it trains on data from the newest policies and lets old data age out, instead of working
+        through a FIFO backlog whose lag only grows. Each trained chunk's lag goes into ``lag_histogram``.
+        """
+        fresh = self.trim_pending(pending, max_pending)
+        if len(fresh) < n:
+            return None, fresh
+        batch, rest = fresh[:n], fresh[n:]
+        for chunk in batch:
+            self.lag_histogram[self.counters.policy_version - chunk.policy_version] += 1
+        return batch, rest
+
+    def _drop(self, lag: int) -> None:
+        self.counters.chunks_dropped += 1
+        self.dropped_lag_histogram[lag] += 1
 
     @torch.no_grad()
     def prepare(self, chunks: list[Chunk], rewards_t: list[np.ndarray]) -> ChunkBatch:
@@ -142,7 +178,6 @@ class PPGLearner:
         if self.cfg.normalize_rewards:
             rewards_t = [self.reward_normalizer(c.actor_id, r, c.first_t) for c, r in zip(chunks, rewards_t)]
 
-        dev = self.device
         obs = torch.from_numpy(np.stack([c.obs_thwc for c in chunks]))
         first = torch.from_numpy(np.stack([c.first_t for c in chunks]).astype(bool))
         next_obs = torch.from_numpy(np.stack([c.next_obs_hwc for c in chunks]))
@@ -160,8 +195,10 @@ class PPGLearner:
 
         critic_state, critic_first, value_old, value_next = self._carry_forward(
             self.critic, self.critic_carry, chunks, obs, first, next_obs, next_first, want_value=True)
-        _, _, prior_logp, _ = self._carry_forward(
-            self.prior, self.prior_carry, chunks, obs, first, next_obs, next_first, want_value=False)
+        prior_logp = {}
+        if self.counters.kl_prior_coef > 0:   # λ = 0: the prior's forward pass would be wasted
+            _, _, prior_logp, _ = self._carry_forward(
+                self.prior, self.prior_carry, chunks, obs, first, next_obs, next_first, want_value=False)
 
         done = dones_from_first(first, next_first)
         advantage, value_target = gae_advantages(tensors["reward"], value_old, value_next, done,
@@ -231,28 +268,34 @@ class PPGLearner:
                                                           cfg.clip_eps)
                 ent = entropy(out.logp)
                 ent_loss = losses.entropy_bonus_loss(ent, cfg.entropy_coef)
-                kl_prior = losses.kl_loss(self._dev_group(mb, "prior_logp"), out.logp, 1.0)
-                loss = surrogate + ent_loss + self.counters.kl_prior_coef * kl_prior
+                loss = surrogate + ent_loss
+                prior_logp = self._dev_group(mb, "prior_logp")
+                if prior_logp:
+                    kl_prior = losses.kl_loss(prior_logp, out.logp, 1.0)
+                    loss = loss + self.counters.kl_prior_coef * kl_prior
+                    stats["kl_prior"].append(float(kl_prior.detach()))
                 grad_norm = self._step(self.policy_optim, self.policy, loss)
                 with torch.no_grad():
                     log_ratio = logp_new - logp_old
                     ratio = log_ratio.exp()
                     if epoch == 0 and not stats["ratio_max_abs_dev_first"]:
                         stats["ratio_max_abs_dev_first"].append(float((ratio - 1).abs().max()))
-                    stats["policy_loss"].append(float(surrogate))
+                    stats["policy_loss"].append(float(surrogate.detach()))
                     stats["entropy"].append(float(ent.mean()))
-                    stats["kl_prior"].append(float(kl_prior))
                     stats["approx_kl_behaviour"].append(float(((ratio - 1) - log_ratio).mean()))
                     stats["clip_fraction"].append(float(((ratio - 1).abs() > cfg.clip_eps).float().mean()))
                     stats["policy_grad_norm"].append(grad_norm)
         self.critic.train()
+        for model in (self.critic, self.policy):   # value normalisers see each batch's targets once
+            _update_value_normalizer(model, batch.tensors["value_target"].to(self.device))
         for _ in range(cfg.value_epochs):
             for idx in minibatch_indices(batch.n_chunks, cfg.minibatch_chunks, self.generator):
                 mb = batch.select(idx)
                 out = self._forward(self.critic, mb, "critic", mb.tensors["critic_first"])
-                value_loss = losses.clipped_value_loss(out.value.float(), mb.tensors["value_old"].to(self.device),
-                                                       mb.tensors["value_target"].to(self.device), cfg.value_clip_eps)
-                stats["value_loss"].append(float(value_loss))
+                value, (value_old, target) = _value_space(self.critic, out, mb.tensors["value_old"].to(self.device),
+                                                          mb.tensors["value_target"].to(self.device))
+                value_loss = losses.clipped_value_loss(value, value_old, target, cfg.value_clip_eps)
+                stats["value_loss"].append(float(value_loss.detach()))
                 stats["critic_grad_norm"].append(self._step(self.critic_optim, self.critic, value_loss))
         self.buffer.add(batch)
         self.counters.iterations += 1
@@ -288,15 +331,17 @@ class PPGLearner:
                 mb = data.select(idx)
                 target = mb.tensors["value_target"].to(self.device)
                 out = self._forward(self.policy, mb, "policy", mb.tensors["first"])
-                joint, parts = losses.aux_joint_loss(out.value.float(), target, self._dev_group(mb, "before_aux"),
+                aux_value, (aux_target,) = _value_space(self.policy, out, target)
+                joint, parts = losses.aux_joint_loss(aux_value, aux_target, self._dev_group(mb, "before_aux"),
                                                      out.logp, cfg.beta_clone)
-                stats["aux_joint_loss"].append(float(joint))
+                stats["aux_joint_loss"].append(float(joint.detach()))
                 stats["aux_value_loss"].append(float(parts["aux_value"]))
                 stats["aux_kl"].append(float(parts["aux_kl"]))
                 stats["aux_grad_norm"].append(self._step(self.aux_optim, self.policy, joint))
                 critic_out = self._forward(self.critic, mb, "critic", mb.tensors["critic_first"])
-                value_loss = losses.clipped_value_loss(critic_out.value.float(), target, target, 0.0)
-                stats["aux_critic_value_loss"].append(float(value_loss))
+                critic_value, (critic_target,) = _value_space(self.critic, critic_out, target)
+                value_loss = losses.clipped_value_loss(critic_value, critic_target, critic_target, 0.0)
+                stats["aux_critic_value_loss"].append(float(value_loss.detach()))
                 self._step(self.critic_optim, self.critic, value_loss)
         self.buffer.clear()
         self.counters.aux_phases += 1
@@ -313,9 +358,13 @@ class PPGLearner:
         batch = self.prepare(chunks, rewards_t)
         metrics = self.policy_phase(batch)
         if self.aux_due():
-            if before_aux is not None:
-                before_aux()
-            metrics.update(self.aux_phase())
+            try:
+                if before_aux is not None:
+                    before_aux()
+                metrics.update(self.aux_phase())
+            except IterationInterrupted:
+                self.finish_iteration()   # the policy phase completed and is counted: its weights get a version
+                raise
         metrics["policy_version"] = self.finish_iteration()
         return metrics
 
@@ -336,6 +385,8 @@ class PPGLearner:
         grad_norm = torch.nn.utils.clip_grad_norm_(params, self.cfg.max_grad_norm)
         optim.step()
         self.counters.optimizer_steps += 1
+        if self.stop_requested():
+            raise IterationInterrupted("stop requested during an iteration")
         return float(grad_norm)
 
     @torch.no_grad()
@@ -357,6 +408,7 @@ class PPGLearner:
             "critic_optim": self.critic_optim.state_dict(),
             "counters": dict(vars(self.counters)), "reward_normalizer": self.reward_normalizer.state_dict(),
             "lag_histogram": {int(k): int(v) for k, v in self.lag_histogram.items()},
+            "dropped_lag_histogram": {int(k): int(v) for k, v in self.dropped_lag_histogram.items()},
         }
 
     def load_state_dict(self, state: dict) -> None:
@@ -369,6 +421,8 @@ class PPGLearner:
         self.counters = Counters(**state["counters"])
         self.reward_normalizer.load_state_dict(state["reward_normalizer"])
         self.lag_histogram = collections.Counter({int(k): int(v) for k, v in state["lag_histogram"].items()})
+        self.dropped_lag_histogram = collections.Counter(
+            {int(k): int(v) for k, v in state.get("dropped_lag_histogram", {}).items()})
         self.buffer.clear()          # the aux buffer is not checkpointed: the phase restarts after a resume
         self.critic_carry.reset()
         self.prior_carry.reset()
@@ -382,6 +436,26 @@ def _to_device(state, device):
 def _index_cpu(state, j: int):
     from common.models.policy_api import flatten_state, unflatten_state
     return unflatten_state(state, [None if t is None else t[j:j + 1].detach().cpu() for t in flatten_state(state)])
+
+
+def _value_normalizer(model):
+    return getattr(getattr(model, "value_head", None), "normalizer", None)
+
+
+def _update_value_normalizer(model, targets: torch.Tensor) -> None:
+    normalizer = _value_normalizer(model)
+    if normalizer is not None:
+        normalizer.update(targets)
+
+
+def _value_space(model, out, *denormalized: torch.Tensor):
+    """Value losses are taken where the head predicts: VPT's value head outputs a normalised value
+    (EWMA-normalised targets, ``ScaledMSEHead``), so predictions, V_old and targets are compared in that
+    space; models without a normaliser use the plain value. Returns (prediction, [tensors mapped])."""
+    normalizer = _value_normalizer(model)
+    if normalizer is None or out.value_normalized is None:
+        return out.value.float(), list(denormalized)
+    return out.value_normalized.float(), [normalizer.normalize(t).float() for t in denormalized]
 
 
 def _explained_variance(pred: torch.Tensor, target: torch.Tensor) -> float:

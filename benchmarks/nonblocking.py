@@ -1,0 +1,105 @@
+"""nonblocking: learner env steps trained/s with a slow labeller (1 label / 5 s) ÷ with no labeller at all,
+both measured here with ``launch.py all`` on Crafter; seed mode (``learner.wait_for_labels=K``, the thesis'
+blocking loop) beside it with the same slow labeller.
+
+Throughput is read from the learner's metrics (``metrics/learner.jsonl``): env steps trained between its
+first and last iteration ÷ the time between them (start-up excluded). Each run is stopped after a fixed
+wall-clock budget with SIGTERM (the supervisor shuts everything down cleanly).
+
+    python benchmarks/nonblocking.py [--quick]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+TARGET = 0.95
+
+# small, fast settings so a run trains several iterations on a CPU; the ratio is about blocking, not size
+SMALL = ["actor.chunk_len=32", "learner.batch_chunks=4", "learner.minibatch_chunks=4", "learner.aux_every=2",
+         "learner.aux_epochs=1", "learner.checkpoint_every=1000", "policy.impala_chans=[8,16,16]",
+         "policy.hidsize=64", "policy.cnn_outsize=64", "policy.n_blocks=1", "policy.memory_len=32",
+         "actor.num_actors=2", "actor.segment_every=50"]
+
+
+def run_all(run_dir: Path, seconds: float, sets: list[str], labeller: str) -> dict:
+    """Run ``launch.py all`` for ``seconds``; return the learner's metric lines and the summary."""
+    argv = [sys.executable, str(ROOT / "launch.py"), "all", "--run-dir", str(run_dir), "--labeller", labeller,
+            "--max-env-steps", "100000000"]
+    for item in sets:
+        argv += ["--set", item]
+    log = open(run_dir.parent / f"{run_dir.name}.log", "wb")
+    proc = subprocess.Popen(argv, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
+    try:
+        proc.wait(timeout=seconds)
+    except subprocess.TimeoutExpired:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(timeout=60)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+    metrics = run_dir / "metrics" / "learner.jsonl"
+    lines = [json.loads(l) for l in metrics.read_text().splitlines()] if metrics.is_file() else []
+    summary_path = run_dir / "summary.json"
+    summary = json.loads(summary_path.read_text()) if summary_path.is_file() else {}
+    return {"lines": lines, "summary": summary}
+
+
+def throughput(lines: list[dict]) -> float | None:
+    """Env steps trained per second between the first and the last iteration."""
+    if len(lines) < 2:
+        return None
+    first, last = lines[0], lines[-1]
+    return (last["env_steps"] - first["env_steps"]) / max(1e-9, last["time"] - first["time"])
+
+
+def main(argv: list[str]) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--quick", action="store_true", help="3 runs of 4 minutes instead of 3 × 10 minutes")
+    parser.add_argument("--seconds", type=float, default=None, help="wall-clock budget per run")
+    parser.add_argument("--labels-per-aux", type=int, default=5, help="K of seed mode (learner.wait_for_labels)")
+    parser.add_argument("--keep", default="", help="keep the run directories under this folder")
+    args = parser.parse_args(argv)
+    seconds = args.seconds or (240.0 if args.quick else 600.0)
+    base = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="hppg-nonblocking-"))
+    base.mkdir(parents=True, exist_ok=True)
+    slow = ["label.delay_s=5"]
+    runs = {
+        "none": run_all(base / "none", seconds, SMALL, "none"),
+        "slow_labeller": run_all(base / "slow", seconds, SMALL + slow, "synthetic"),
+        "seed_mode": run_all(base / "seed", seconds, SMALL + slow + [f"learner.wait_for_labels={args.labels_per_aux}"],
+                             "synthetic"),
+    }
+    rates = {name: throughput(r["lines"]) for name, r in runs.items()}
+    ratio = rates["slow_labeller"] / rates["none"] if rates["none"] and rates["slow_labeller"] is not None else None
+    seed_ratio = rates["seed_mode"] / rates["none"] if rates["none"] and rates["seed_mode"] is not None else None
+    label_wait = sum(l.get("label_wait_seconds", 0.0) for l in runs["seed_mode"]["lines"])
+    print(json.dumps({
+        "bench": "nonblocking", "ratio": None if ratio is None else round(ratio, 3), "target": TARGET,
+        "met": ratio is not None and ratio >= TARGET,
+        "seed_mode_ratio": None if seed_ratio is None else round(seed_ratio, 3),
+        "steps_per_s": {k: None if v is None else round(v, 2) for k, v in rates.items()},
+        "iterations": {k: len(r["lines"]) for k, r in runs.items()},
+        "labels_stored": {k: r["summary"].get("labels_stored") for k, r in runs.items()},
+        "reward_version_used": {k: (r["lines"][-1].get("reward_version") if r["lines"] else None)
+                                for k, r in runs.items()},
+        "seed_mode_label_wait_s": round(label_wait, 1),
+        # the learner's own view: seconds it waited for labels, and its mean compute per iteration (on a shared
+        # machine the runs' CPU share differs, which moves the ratio both ways; waiting is what blocking means)
+        "label_wait_s": {k: round(sum(l.get("label_wait_seconds", 0.0) for l in r["lines"]), 1) for k, r in runs.items()},
+        "mean_train_s": {k: (round(sum(l["train_seconds"] for l in r["lines"]) / len(r["lines"]), 2) if r["lines"]
+                             else None) for k, r in runs.items()},
+        "seconds_per_run": seconds,
+        "labels_per_aux": args.labels_per_aux, "quick": args.quick, "runs_dir": str(base)}))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))

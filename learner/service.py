@@ -1,0 +1,312 @@
+"""``launch.py learner``: the PPG learner's Zenoh shell around :class:`learner.ppg.PPGLearner`.
+
+Consumes trajectory chunks on ``traj/*`` (BLOCK: nothing is lost on the way; a thread drains them all
+the time into a pool, so they never queue unseen in Zenoh's buffers). Drops chunks more than
+``learner.max_policy_lag`` versions old, and the oldest beyond ``learner.max_pending_chunks`` (both counted;
+lag histograms logged), and trains on the freshest. Scores each batch with the newest reward-model weights
+it holds (``weights/reward``; ``learner.reward=env`` uses the true env reward, for baselines only), trains
+one PPG iteration per ``learner.batch_chunks`` chunks and publishes each new policy version
+(``weights/policy`` + the ``weights/policy/latest`` queryable for late joiners).
+
+Seed mode (``learner.wait_for_labels=K``): before every auxiliary phase the learner blocks until K new
+labels were stored (counted from the ``prefs`` key), the thesis' blocking loop, kept for comparison.
+
+Checkpoints every ``learner.checkpoint_every`` iterations and on SIGTERM/Ctrl-C. ``--resume`` loads the
+newest checkpoint and publishes the next version number (above anything published before the stop).
+Metrics: ``<run_dir>/metrics/learner.jsonl`` and TensorBoard under ``<run_dir>/tensorboard/learner``.
+"""
+from __future__ import annotations
+
+import copy
+import logging
+import os
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from common.config import ConfigError, build_arg_parser, load_config, save_resolved
+from common.envs import make_env
+from common.models.factory import make_policy
+from common.transport import Node, WeightsFollower, WeightsPublisher
+from common.weights_blob import pack_state
+from common.wire import Preference, TrajChunk
+from learner import checkpoint
+from learner.intake import ChunkIntake, ChunkRejected, policy_signature
+from common.metrics import MetricsLog
+from learner.ppg import IterationInterrupted, PPGLearner
+
+log = logging.getLogger("hppg.learner")
+PUBLISHED_FILE = "learner_published_version"
+
+
+class RewardSource:
+    """The newest reward-model scorer this learner holds (``reward=model``) or the env reward (``reward=env``)."""
+
+    def __init__(self, node: Node, mode: str, device: str):
+        self.mode, self.device, self.node = mode, device, node
+        self.version = 0
+        self.scorer = None
+        self._follower = WeightsFollower(node, "reward") if mode == "model" else None
+        self._warned_missing = False
+
+    def refresh(self, force: bool = False) -> None:
+        if self._follower is None:
+            return
+        blob = self._follower.poll(force_query=force or self.scorer is None, timeout=2.0)
+        if blob is None:
+            return
+        from reward_service.scoring import RewardScorer, RewardWeightsError
+        try:
+            self.scorer = RewardScorer.from_weights(blob.blob, device=self.device)
+        except RewardWeightsError as exc:
+            self.node.counters.inc("rejected/weights/reward/latest")
+            log.warning("ignoring reward weights v%d: %s", blob.version, exc)
+            return
+        self.version = blob.version
+        log.info("scoring with reward model version %d", self.version)
+
+    def rewards(self, chunks) -> list[np.ndarray]:
+        if self.mode == "env":
+            return [c.env_reward_t for c in chunks]
+        if self.scorer is None:  # no reward model yet: train on zero reward (logged as reward_version 0)
+            if not self._warned_missing:
+                log.warning("no reward weights yet; training on zero reward until version 1 arrives")
+                self._warned_missing = True
+            return [np.zeros(c.length, np.float32) for c in chunks]
+        frames = np.concatenate([c.obs_thwc for c in chunks])       # r̂(o_t) of each step's observation
+        scores = self.scorer.score(frames)
+        return list(scores.reshape(len(chunks), -1))
+
+
+class LabelWaiter:
+    """Seed mode: count labels from the ``prefs`` key; block until K new ones since the last aux phase."""
+
+    def __init__(self, node: Node, k: int):
+        self.node, self.k = node, k
+        self.latest_seq = 0
+        self._mark = 0
+        self._inbox = node.subscribe(node.keys.prefs(), Preference, capacity=64, when_full="drop_oldest")
+
+    def _drain(self) -> None:
+        for _key, pref in self._inbox.drain():
+            self.latest_seq = max(self.latest_seq, pref.seq)
+
+    def wait(self) -> float:
+        """Block until K labels newer than the mark exist; returns seconds waited."""
+        start = time.monotonic()
+        self._drain()
+        logged = False
+        while self.latest_seq - self._mark < self.k and not self.node.stop.is_set():
+            if not logged:
+                log.info("seed mode: waiting for %d new labels before the aux phase", self.k)
+                logged = True
+            got = self._inbox.get(timeout=0.5)
+            if got is not None:
+                self.latest_seq = max(self.latest_seq, got[1].seq)
+        self._mark = self.latest_seq
+        waited = time.monotonic() - start
+        self.node.counters.inc("label_wait_seconds", waited)
+        return waited
+
+
+class ChunkPool:
+    """Chunks waiting to be trained, filled by a thread that drains ``traj/*`` all the time.
+
+    Draining continuously (also while an iteration trains) keeps chunks from queueing in Zenoh's buffers,
+    where the learner could not see how old they are; the learner itself decides what to drop (stale
+    chunks, then the oldest beyond ``max_pending``, all counted) and trains on the freshest.
+    """
+
+    def __init__(self, node: Node, inbox, intake: ChunkIntake, learner: PPGLearner, max_pending: int):
+        self.node, self.inbox, self.intake, self.learner, self.max_pending = node, inbox, intake, learner, max_pending
+        self._lock = threading.Condition()
+        self.lock = self._lock        # hold it to read the learner's drop counters/histograms consistently
+        self._pending: list = []
+        self._episode_returns: list[float] = []
+        self._thread = threading.Thread(target=self._drain_loop, name="traj-drain", daemon=True)
+        self._thread.start()
+
+    def _drain_loop(self) -> None:
+        while not self.node.stop.is_set():
+            got = self.inbox.get(timeout=0.5)
+            if got is None:
+                continue
+            accepted, returns = [], []
+            for key, msg in [got] + self.inbox.drain():
+                try:
+                    accepted.append(self.intake.convert(msg))
+                except ChunkRejected as exc:
+                    self.node.counters.inc(f"rejected/{key}")
+                    log.warning("rejected chunk from %s: %s", key, exc)
+                    continue
+                returns += list(msg.episode_returns)
+            with self._lock:
+                self._pending = self.learner.trim_pending(self._pending + accepted, self.max_pending)
+                self._episode_returns += returns
+                self._lock.notify_all()
+
+    def take(self, n: int, timeout: float = 0.5):
+        """(n freshest chunks or None, true episode returns reported since the last take)."""
+        with self._lock:
+            batch, self._pending = self.learner.select_batch(self._pending, n, self.max_pending)
+            if batch is None:
+                self._lock.wait(timeout)
+                batch, self._pending = self.learner.select_batch(self._pending, n, self.max_pending)
+            if batch is None:
+                return None, []
+            returns, self._episode_returns = self._episode_returns, []
+            return batch, returns
+
+
+def policy_blob(policy: torch.nn.Module, version: int) -> bytes:
+    return pack_state(policy.state_dict(), {"version": str(version), "kind": "policy"})
+
+
+def _read_published(run_dir: Path) -> int:
+    try:
+        return int((run_dir / PUBLISHED_FILE).read_text().strip())
+    except (FileNotFoundError, ValueError):
+        return -1
+
+
+def _write_published(run_dir: Path, version: int) -> None:
+    tmp = run_dir / f".{PUBLISHED_FILE}.tmp"
+    tmp.write_text(str(version))
+    os.replace(tmp, run_dir / PUBLISHED_FILE)
+
+
+def build_learner(cfg, seed: int) -> tuple[PPGLearner, tuple[int, ...]]:
+    env = make_env(cfg.env, seed=seed)
+    action_space, obs_shape = env.action_space, tuple(env.observation_space.shape)
+    env.close()
+    torch.manual_seed(seed)
+    policy = make_policy(cfg.policy, action_space)
+    critic = make_policy(cfg.policy, action_space)     # the disjoint critic: a second instance of the model
+    prior = copy.deepcopy(policy)                      # π_prior: the policy training starts from
+    return PPGLearner(policy, critic, cfg.learner, prior=prior, device=cfg.learner.device, seed=seed), obs_shape
+
+
+def main(argv: list[str]) -> int:
+    parser = build_arg_parser("launch.py learner", __doc__)
+    parser.add_argument("--id", default="learner", help="node id (stats/learner/<id>)")
+    parser.add_argument("--resume", action="store_true", help="continue from the newest checkpoint in the run dir")
+    parser.add_argument("--max-env-steps", type=int, default=None,
+                        help="stop after training on N env steps (learner.max_env_steps)")
+    args = parser.parse_args(argv)
+    try:
+        cfg = load_config(args)
+        if args.max_env_steps is not None:
+            cfg.learner.max_env_steps = args.max_env_steps
+            cfg.validate()
+    except ConfigError as exc:
+        parser.error(str(exc))
+    logging.basicConfig(level=logging.INFO, format=f"%(asctime)s {args.id} %(levelname)s %(message)s")
+    torch.set_num_threads(cfg.learner.threads or max(1, (os.cpu_count() or 2) // 2))
+    run_dir = Path(cfg.run.run_dir)
+    save_resolved(cfg, run_dir, "learner")
+    lc = cfg.learner
+    learner, obs_shape = build_learner(cfg, seed=cfg.run.seed * 7919 + 17)
+    head_sizes, state_template = policy_signature(learner.policy, obs_shape)
+    intake = ChunkIntake(head_sizes, state_template, obs_shape, cfg.actor.chunk_len)
+
+    if args.resume:
+        found = checkpoint.load_latest(run_dir)
+        if found is None:
+            log.info("--resume: no checkpoint in %s; starting fresh", checkpoint.checkpoint_dir(run_dir))
+        else:
+            state, path = found
+            learner.load_state_dict(state["learner"])
+            nxt = max(learner.counters.policy_version, _read_published(run_dir)) + 1
+            learner.counters.policy_version = nxt
+            log.info("resumed from %s: %d env steps, %d updates; publishing version %d", path,
+                     learner.counters.env_steps, learner.counters.iterations, nxt)
+
+    rewards: RewardSource | None = None
+    node = Node(cfg, "learner", args.id, extra_stats=lambda: {
+        "env_steps": learner.counters.env_steps, "learner_updates": learner.counters.iterations,
+        "policy_version": learner.counters.policy_version,
+        "reward_version": rewards.version if rewards is not None else 0,
+        "aux_phases": learner.counters.aux_phases, "chunks_stale_dropped": learner.counters.chunks_dropped})
+    metrics = MetricsLog(run_dir, "learner")
+    learner.stop_requested = node.stop.is_set      # SIGTERM mid-iteration: stop at the next optimiser step
+    try:
+        inbox = node.subscribe(node.keys.traj_all(), TrajChunk, capacity=max(8, 2 * lc.batch_chunks),
+                               when_full="block")           # BLOCK: nothing lost before the learner sees it
+        weights = WeightsPublisher(node, "policy")
+        rewards = RewardSource(node, lc.reward, lc.device)
+        waiter = LabelWaiter(node, lc.wait_for_labels) if lc.wait_for_labels > 0 else None
+
+        def publish() -> None:
+            version = learner.counters.policy_version
+            weights.publish(version, policy_blob(learner.policy, version))
+            _write_published(run_dir, version)
+
+        def save() -> None:
+            with pool.lock:
+                state = {"learner": learner.state_dict()}
+            path = checkpoint.save_checkpoint(run_dir, state, learner.counters.policy_version, lc.keep_checkpoints)
+            log.info("checkpoint %s", path)
+
+        publish()
+        rewards.refresh(force=True)
+        log.info("learner up: version %d, reward=%s, batch %d chunks × %d steps", learner.counters.policy_version,
+                 lc.reward, lc.batch_chunks, cfg.actor.chunk_len)
+        pool = ChunkPool(node, inbox, intake, learner, lc.max_pending_chunks or 4 * lc.batch_chunks)
+        last_iteration_end = time.monotonic()
+        while not node.stop.is_set():
+            chunks, episode_returns = pool.take(lc.batch_chunks)
+            if chunks is None:
+                continue
+            rewards.refresh()
+            lags = [learner.counters.policy_version - c.policy_version for c in chunks]
+            t0 = time.monotonic()
+            label_wait = []
+
+            def before_aux():
+                if waiter is not None:
+                    label_wait.append(waiter.wait())
+                    rewards.refresh()
+
+            try:
+                result = learner.iteration(chunks, rewards.rewards(chunks), before_aux=before_aux)
+            except IterationInterrupted:
+                log.info("stop requested: iteration abandoned after %d optimiser steps",
+                         learner.counters.optimizer_steps)
+                break
+            publish()
+            now = time.monotonic()
+            with pool.lock:
+                lag_hist = {str(k): v for k, v in sorted(learner.lag_histogram.items())}
+                dropped_hist = {str(k): v for k, v in sorted(learner.dropped_lag_histogram.items())}
+            record = {**result, "env_steps": learner.counters.env_steps, "learner_updates": learner.counters.iterations,
+                      "reward_version": rewards.version, "reward_mode": lc.reward,
+                      "lags": lags, "lag_mean": float(np.mean(lags)), "lag_max": int(max(lags)),
+                      "lag_histogram": lag_hist, "dropped_lag_histogram": dropped_hist,
+                      "chunks_stale_dropped": learner.counters.chunks_dropped,
+                      "train_seconds": now - t0, "iteration_seconds": now - last_iteration_end,
+                      "label_wait_seconds": float(sum(label_wait)),
+                      "env_reward_mean": float(np.mean([c.env_reward_t.mean() for c in chunks]))}
+            if episode_returns:
+                record["episode_return_mean"] = float(np.mean(episode_returns))
+                record["episodes"] = len(episode_returns)
+            last_iteration_end = now
+            if learner.counters.iterations % lc.log_every == 0:
+                metrics.write(learner.counters.env_steps, record)
+            if learner.counters.iterations % lc.checkpoint_every == 0:
+                save()
+            if lc.max_env_steps and learner.counters.env_steps >= lc.max_env_steps:
+                log.info("trained on %d env steps (max %d): stopping", learner.counters.env_steps, lc.max_env_steps)
+                break
+        save()                                   # on SIGTERM / Ctrl-C / max steps
+    finally:
+        metrics.close()
+        node.close()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))

@@ -1,0 +1,193 @@
+"""The learner as a real subprocess on a real router: trains on chunks from a real Crafter rollout,
+rejects bad chunks, publishes loadable versioned weights, survives kill -9 and resumes with the next
+version."""
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from actors.core import RolloutCore
+from actors.service import load_policy_blob
+from common.envs import make_env
+from common.models.factory import make_policy
+from common.transport import WeightsFollower
+from common.wire import Stats, TrajChunk
+from learner import checkpoint
+from learner.service import PUBLISHED_FILE
+
+
+class InProcessActor:
+    """A real RolloutCore on Crafter publishing on traj/<id> through a test node, following weights."""
+
+    def __init__(self, bus, actor_id="actor-t"):
+        self.node = bus.node("actor", actor_id)
+        self.pub = self.node.publisher(self.node.keys.traj(actor_id), reliable=True)
+        self.follower = WeightsFollower(self.node, "policy")
+        env = make_env(bus.cfg.env, seed=3)
+        self.policy = make_policy(bus.cfg.policy, env.action_space).eval()
+        self.core = RolloutCore([env], self.policy, actor_id, bus.cfg.actor.chunk_len, 10, 1000, seed=3)
+        self.versions = []
+
+    def follow(self, force=False) -> None:
+        blob = self.follower.poll(force_query=force, timeout=2.0)
+        if blob is not None:
+            load_policy_blob(self.policy, blob.blob)         # the learner's weights really load
+            self.core.set_policy_version(blob.version)
+            self.versions.append(blob.version)
+
+    def send_chunk(self) -> None:
+        chunks, _ = self.core.collect_chunk()
+        for chunk in chunks:
+            self.pub.put(chunk)
+        self.follow()
+
+
+def _stats_counter(inbox, name):
+    value = None
+    for _key, msg in inbox.drain():
+        value = msg.counters.get(name, value)
+    return value
+
+
+def _wait(predicate, timeout, step):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        step()
+    return predicate()
+
+
+def test_learner_trains_rejects_bad_chunks_and_resumes_after_kill9(bus):
+    run_dir = Path(bus.cfg.run.run_dir)
+    bus.cfg.actor.chunk_len = 8
+    pc = bus.cfg.policy                       # the real VPT-family policy, sized down for a 2-core CI box
+    pc.impala_chans, pc.cnn_outsize, pc.hidsize, pc.n_blocks, pc.heads, pc.memory_len = [8, 8, 8], 32, 32, 1, 2, 16
+    lc = bus.cfg.learner
+    lc.reward, lc.batch_chunks, lc.minibatch_chunks = "env", 2, 1
+    lc.aux_every, lc.aux_epochs, lc.checkpoint_every, lc.max_policy_lag = 2, 1, 2, 100
+    actor = InProcessActor(bus)
+    stats = actor.node.subscribe(actor.node.keys.stats("learner", "learner"), Stats, when_full="drop_oldest")
+    learner = bus.spawn("learner", log_name="learner1")
+
+    assert _wait(lambda: actor.versions, 90, lambda: actor.follow(force=True)), bus.log("learner1")
+    assert actor.versions == [0]
+    bad = TrajChunk(actor_id="actor-bad", chunk_index=0, action_heads=["action"],
+                    obs_thwc=np.zeros((3, 64, 64, 3), np.uint8), actions_ta=np.zeros((3, 1), np.int64),
+                    behaviour_logp_t=np.zeros(3, np.float32), behaviour_value_t=np.zeros(3, np.float32),
+                    first_t=np.ones(3, bool), env_reward_t=np.zeros(3, np.float32),
+                    next_obs_hwc=np.zeros((64, 64, 3), np.uint8), state_arrays=[])
+    actor.pub.put(bad)                                             # wrong chunk length: rejected, counted
+    assert _wait(lambda: checkpoint.list_checkpoints(run_dir), 120, actor.send_chunk), bus.log("learner1")
+    assert actor.versions[-1] >= 2 and actor.versions == sorted(actor.versions)
+    assert _wait(lambda: (_stats_counter(stats, "rejected/traj/actor-t") or 0) >= 1, 10, lambda: time.sleep(0.3)), \
+        bus.log("learner1")
+
+    learner.kill()                                                 # kill -9: no chance to save
+    learner.wait(timeout=10)
+    saved_state, _ = checkpoint.load_latest(run_dir)
+    saved = saved_state["learner"]["counters"]
+    published_before = int((run_dir / PUBLISHED_FILE).read_text())
+    assert saved["iterations"] >= 2 and saved["env_steps"] == saved["iterations"] * 2 * 8
+
+    target = saved["env_steps"] + 4 * 8
+    resumed = bus.spawn("learner", "--resume", "--max-env-steps", str(target), log_name="learner2")
+    n_before = len(actor.versions)
+    assert _wait(lambda: resumed.poll() is not None, 150, actor.send_chunk), bus.log("learner2")
+    assert resumed.returncode == 0, bus.log("learner2")
+    after = actor.versions[n_before:]
+    assert after and min(after) == published_before + 1, (published_before, actor.versions)
+    final_state, _ = checkpoint.load_latest(run_dir)
+    final = final_state["learner"]["counters"]
+    assert final["env_steps"] >= target and final["iterations"] >= saved["iterations"] + 2
+    lines = [json.loads(l) for l in (run_dir / "metrics" / "learner.jsonl").read_text().splitlines()]
+    resumed_lines = [l for l in lines if l["policy_version"] > published_before]
+    assert resumed_lines and resumed_lines[0]["learner_updates"] == saved["iterations"] + 1
+    assert all(l["reward_mode"] == "env" and "lag_histogram" in l for l in lines)
+    assert (run_dir / "config.learner.toml").is_file()
+
+    # SIGTERM while training: the iteration stops at an optimiser step, a checkpoint is written, exit 0
+    third = bus.spawn("learner", "--resume", log_name="learner3")
+    published_now = final["policy_version"]
+    assert _wait(lambda: actor.versions[-1] > published_now + 1, 120, actor.send_chunk), bus.log("learner3")
+    third.terminate()
+    assert third.wait(timeout=30) == 0, bus.log("learner3")
+    newest = checkpoint.list_checkpoints(run_dir)[-1]
+    assert int(newest.stem.split("-")[1]) >= published_now + 1, (newest, bus.log("learner3"))
+
+
+def test_reward_source_scores_with_the_newest_reward_weights(bus):
+    """reward=model: the learner's RewardSource fetches published reward weights and scores r̂(o_t) with them."""
+    import torch
+
+    from common.transport import WeightsPublisher
+    from learner.replay import Chunk
+    from learner.service import RewardSource
+    from reward_service.ensemble import RewardEnsemble
+    from reward_service.normalise import RewardNormaliser
+    from reward_service.scoring import RewardScorer, export_weights
+
+    reward_node, learner_node = bus.node("reward", "r0"), bus.node("learner", "l0")
+    publisher = WeightsPublisher(reward_node, "reward")
+    source = RewardSource(learner_node, "model", "cpu")
+    rng = np.random.default_rng(0)
+    chunks = [Chunk(actor_id="a.0", seq=i, policy_version=0, obs_thwc=rng.integers(0, 256, (4, 16, 16, 3), np.uint8),
+                    first_t=np.zeros(4, bool), actions={"action": np.zeros(4, np.int64)},
+                    behaviour_logp_t=np.zeros(4, np.float32), next_obs_hwc=np.zeros((16, 16, 3), np.uint8),
+                    next_first=False, policy_state=[], env_reward_t=np.full(4, 7.0, np.float32)) for i in range(2)]
+    source.refresh(force=True)
+    assert source.version == 0 and all(np.all(r == 0) for r in source.rewards(chunks))   # none yet: zero reward
+    for version, seed in ((1, 0), (2, 1)):
+        ensemble = RewardEnsemble("small", {"input_hw": 16, "channels": [8, 8], "hidden": 16}, 2, seed=seed)
+        normaliser = RewardNormaliser(2)
+        with torch.no_grad():
+            normaliser.fit(ensemble.member_rewards(torch.from_numpy(chunks[0].obs_thwc)).numpy())
+        blob = export_weights(ensemble, normaliser, version, pref_seq=version)
+        publisher.publish(version, blob)
+        assert _wait(lambda: source.version == version, 20, lambda: (time.sleep(0.2), source.refresh()))
+        expected = RewardScorer.from_weights(blob).score(np.concatenate([c.obs_thwc for c in chunks]))
+        got = np.concatenate(source.rewards(chunks))
+        np.testing.assert_allclose(got, expected, atol=1e-6)
+        assert not np.allclose(got, 7.0)                          # the env reward is never used in model mode
+    assert [r.tolist() for r in RewardSource(learner_node, "env", "cpu").rewards(chunks)] == [[7.0] * 4] * 2
+
+
+def test_seed_mode_blocks_until_k_new_labels(bus):
+    import threading
+
+    from common.wire import Preference
+    from learner.service import LabelWaiter
+
+    learner_node, pref_node = bus.node("learner", "l0"), bus.node("preference", "p0")
+    waiter = LabelWaiter(learner_node, 3)
+    pub = pref_node.publisher(pref_node.keys.prefs(), reliable=True)
+    frames = np.zeros((2, 8, 8, 3), np.uint8)
+    time.sleep(0.5)                                                # let the subscription reach the router
+
+    def label(seq):
+        pub.put(Preference(seq=seq, label_id=f"l{seq}", pair_id=f"p{seq}", segment_a_id="a", segment_b_id="b",
+                           mu=1.0, labeller="t", obs_a_thwc=frames, obs_b_thwc=frames))
+
+    def slowly(seqs, delay):
+        for seq in seqs:
+            time.sleep(delay)
+            label(seq)
+
+    thread = threading.Thread(target=slowly, args=([1, 2, 3], 0.4))
+    thread.start()
+    waited = waiter.wait()
+    thread.join()
+    assert waited >= 1.0 and waiter.latest_seq == 3
+    thread = threading.Thread(target=slowly, args=([4, 5], 0.2))   # only 2 new: must still be waiting
+    thread.start()
+    thread.join()
+    done = threading.Event()
+    worker = threading.Thread(target=lambda: (waiter.wait(), done.set()))
+    worker.start()
+    assert not done.wait(1.5)
+    label(6)
+    assert done.wait(10) and waiter.latest_seq == 6
+    worker.join()

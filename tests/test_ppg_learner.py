@@ -1,0 +1,225 @@
+"""The PPG core (learner.ppg) on a real GRU policy and a real tiny pixel env: exact recurrent replay,
+disjoint critic, signs, lag filter, and that it learns."""
+
+import numpy as np
+import pytest
+import torch
+
+from common.config import LearnerConfig
+from common.models.policy_api import action_logp, flatten_state
+from learner.ppg import PPGLearner, RewardNormalizer
+from learner.replay import ChunkBatch, minibatch_indices
+from tests.ppg_fixtures import one_torch_thread  # noqa: F401  (autouse fixture)
+from tests.ppg_fixtures import GRUPolicy, collect_round, make_streams, small_vpt_policy
+
+POLICIES = {"gru": GRUPolicy, "vpt": small_vpt_policy}   # a plain GRU and the real (small) VPT policy
+
+
+def make_learner(kind="gru", **overrides):
+    cfg = LearnerConfig(**{"batch_chunks": 4, "minibatch_chunks": 2, "lr": 3e-3, "critic_lr": 3e-3,
+                           "aux_lr": 3e-3, **overrides})
+    policy, critic = POLICIES[kind](seed=0), POLICIES[kind](seed=1)
+    return PPGLearner(policy, critic, cfg), policy
+
+
+def trainable(module, prefix):
+    return {k: v.detach().clone() for k, v in module.named_parameters() if k.startswith(prefix) and v.requires_grad}
+
+
+def same(a, b):
+    return all(torch.equal(a[k], b[k]) for k in a)
+
+
+def rollout(learner, n_streams=3, rounds=2, length=12, seed=0):
+    streams = make_streams(learner.policy, n_streams, seed=seed)
+    chunks = []
+    for _ in range(rounds):
+        chunks += collect_round(streams, length, learner.counters.policy_version)
+    return chunks, streams
+
+
+@pytest.mark.parametrize("kind", POLICIES)
+def test_recomputed_logp_equals_behaviour_logp_before_any_update(kind):
+    learner, policy = make_learner(kind)
+    chunks, _ = rollout(learner, rounds=3)
+    assert any(c.first_t[1:].any() for c in chunks), "need episode starts inside chunks"
+    assert any(np.abs(np.concatenate([a.ravel() for a in c.policy_state])).sum() > 0 for c in chunks), \
+        "later chunks must start from a non-zero carried state"
+    batch = learner.prepare(chunks, [c.env_reward_t for c in chunks])
+    with torch.no_grad():
+        out, _ = policy(batch.tensors["obs"], batch.tensors["first"], batch.states["policy"])
+    logp = action_logp(out.logp, batch.group("action"))
+    torch.testing.assert_close(logp, batch.tensors["behaviour_logp"], atol=1e-5, rtol=0)
+    metrics = learner.policy_phase(batch)
+    assert metrics["ratio_max_abs_dev_first"] < 1e-5
+
+
+@pytest.mark.parametrize("kind", POLICIES)
+def test_batched_replay_equals_step_by_step(kind):
+    learner, policy = make_learner(kind)
+    chunks, _ = rollout(learner, rounds=2)
+    batch = learner.prepare(chunks, [c.env_reward_t for c in chunks])
+    obs, first, state = batch.tensors["obs"], batch.tensors["first"], batch.states["policy"]
+    with torch.no_grad():
+        full, full_state = policy(obs, first, state)
+        steps, step_state = [], state
+        for t in range(obs.shape[1]):
+            out, step_state = policy(obs[:, t:t + 1], first[:, t:t + 1], step_state)
+            steps.append(out)
+    torch.testing.assert_close(full.logp["action"], torch.cat([s.logp["action"] for s in steps], 1), atol=1e-5, rtol=0)
+    torch.testing.assert_close(full.value, torch.cat([s.value for s in steps], 1), atol=1e-5, rtol=0)
+    for a, b in zip(flatten_state(full_state), flatten_state(step_state)):
+        if a is not None:
+            torch.testing.assert_close(a, b, atol=1e-5, rtol=0)
+
+
+@pytest.mark.parametrize("kind", POLICIES)
+def test_critic_state_carried_across_chunks_in_actor_order(kind):
+    learner, _ = make_learner(kind)
+    chunks, _ = rollout(learner, n_streams=2, rounds=3)
+    shuffled = [chunks[i] for i in (5, 0, 3, 1, 4, 2)]          # arrival order must not matter
+    batch = learner.prepare(shuffled, [c.env_reward_t for c in shuffled])
+    # reference: the critic over each actor's whole stream as one sequence from the zero state
+    for actor in ("a0", "a1"):
+        own = sorted([c for c in chunks if c.actor_id == actor], key=lambda c: c.seq)
+        obs = torch.from_numpy(np.concatenate([c.obs_thwc for c in own]))[None]
+        first = torch.from_numpy(np.concatenate([c.first_t for c in own]))[None].clone()
+        first[0, 0] = True
+        with torch.no_grad():
+            out, _ = learner.critic(obs, first, learner.critic.initial_state(1))
+        rows = [i for i in range(batch.n_chunks) if i in _rows_of(batch, chunks, actor)]
+        got = torch.cat([batch.tensors["value_old"][i] for i in rows])
+        torch.testing.assert_close(got, out.value[0], atol=1e-5, rtol=0)
+
+
+def _rows_of(batch, chunks, actor):
+    # prepare sorts chunks by (actor, seq): rows of `actor` are contiguous, in seq order
+    order = sorted(range(len(chunks)), key=lambda i: (chunks[i].actor_id, chunks[i].seq))
+    return [row for row, i in enumerate(order) if chunks[i].actor_id == actor]
+
+
+def test_missing_predecessor_restarts_critic_from_zero_with_first_forced():
+    learner, _ = make_learner()
+    chunks, _ = rollout(learner, n_streams=1, rounds=3)
+    batch = learner.prepare([chunks[0], chunks[2]], [c.env_reward_t for c in (chunks[0], chunks[2])])
+    assert bool(batch.tensors["critic_first"][1, 0])                   # gap at seq 1: forced start
+    assert bool(batch.tensors["critic_first"][0, 0])                   # first chunk ever seen
+    assert float(batch.states["critic"][1].abs().sum()) == 0.0
+    assert float(batch.states["critic"][0].abs().sum()) == 0.0
+
+
+@pytest.mark.parametrize("kind", POLICIES)
+def test_critic_is_disjoint_and_phases_touch_the_right_parameters(kind):
+    learner, policy = make_learner(kind, aux_every=1, aux_epochs=1, kl_prior_coef=0.0)
+    with pytest.raises(ValueError):
+        PPGLearner(policy, policy, learner.cfg)
+    chunks, _ = rollout(learner)
+    batch = learner.prepare(chunks, [c.env_reward_t for c in chunks])
+    pi_before, aux_v_before = trainable(policy, "pi_head"), trainable(policy, "value_head")
+    critic_v_before, critic_pi_before = trainable(learner.critic, "value_head"), trainable(learner.critic, "pi_head")
+    learner.policy_phase(batch)
+    assert not same(trainable(policy, "pi_head"), pi_before)
+    # the policy phase never trains the policy's own value head (it is PPG's auxiliary head) ...
+    assert same(trainable(policy, "value_head"), aux_v_before)
+    # ... and the critic learns only through its value output
+    assert not same(trainable(learner.critic, "value_head"), critic_v_before)
+    assert same(trainable(learner.critic, "pi_head"), critic_pi_before)
+    assert learner.aux_due()
+    metrics = learner.aux_phase()
+    assert not same(trainable(policy, "value_head"), aux_v_before)
+    assert metrics["aux_kl"] >= 0 and len(learner.buffer) == 0
+
+
+@pytest.mark.parametrize("kind", POLICIES)
+def test_kl_to_prior_pulls_policy_back_to_prior(kind):
+    # zero advantages and no entropy bonus: only λ·KL(π_prior ‖ π) drives the update, which must shrink it
+    learner, policy = make_learner(kind, kl_prior_coef=1.0, kl_prior_decay=1.0, entropy_coef=0.0,
+                                   normalize_advantages=False, lr=1e-2)
+    with torch.no_grad():
+        for name, param in policy.named_parameters():   # move the action head away from the prior
+            if name.startswith("pi_head") and name.endswith("weight"):
+                param.add_(torch.randn_like(param) * (1.0 + 10 * param.abs().max()))
+    chunks, _ = rollout(learner)
+    batch = learner.prepare(chunks, [np.zeros_like(c.env_reward_t) for c in chunks])
+    batch.tensors["advantage"].zero_()
+    kls = [learner.policy_phase(batch)["kl_prior"] for _ in range(8)]
+    assert kls[-1] < 0.5 * kls[0], kls
+
+
+def test_lambda_decays_per_iteration():
+    learner, _ = make_learner(kl_prior_coef=0.2, kl_prior_decay=0.5, aux_every=100)
+    chunks, _ = rollout(learner, rounds=1)
+    learner.iteration(chunks, [c.env_reward_t for c in chunks])
+    assert learner.counters.kl_prior_coef == pytest.approx(0.1)
+    assert learner.counters.policy_version == 1 and learner.counters.iterations == 1
+
+
+def test_stale_chunks_are_dropped_counted_and_freshest_trained_first():
+    learner, _ = make_learner(max_policy_lag=2)
+    chunks, _ = rollout(learner, n_streams=1, rounds=6)
+    learner.counters.policy_version = 5
+    for c, v in zip(chunks, (2, 3, 3, 4, 5, 5)):
+        c.policy_version = v
+    batch, rest = learner.select_batch(chunks, 2)
+    assert [(c.policy_version, c.seq) for c in batch] == [(5, 4), (5, 5)]       # freshest, stream order kept
+    assert [(c.policy_version, c.seq) for c in rest] == [(4, 3), (3, 1), (3, 2)]
+    assert learner.counters.chunks_dropped == 1 and dict(learner.dropped_lag_histogram) == {3: 1}
+    assert dict(learner.lag_histogram) == {0: 2}
+    batch, rest = learner.select_batch(rest, 4)                                  # not enough: nothing trained
+    assert batch is None and len(rest) == 3 and dict(learner.lag_histogram) == {0: 2}
+    batch, rest = learner.select_batch(rest, 1, max_pending=2)                   # cap: the oldest is dropped
+    assert [c.policy_version for c in batch] == [4] and [c.seq for c in rest] == [1]
+    assert learner.counters.chunks_dropped == 2 and dict(learner.lag_histogram) == {0: 2, 1: 1}
+    prepared = learner.prepare(batch, [c.env_reward_t for c in batch])
+    assert prepared.n_chunks == 1
+
+
+def test_stop_request_interrupts_between_optimiser_steps():
+    from learner.ppg import IterationInterrupted
+    learner, _ = make_learner()
+    chunks, _ = rollout(learner)
+    learner.stop_requested = lambda: learner.counters.optimizer_steps >= 1
+    with pytest.raises(IterationInterrupted):
+        learner.iteration(chunks, [c.env_reward_t for c in chunks])
+    assert learner.counters.optimizer_steps == 1 and learner.counters.iterations == 0
+    assert learner.counters.policy_version == 0 and learner.counters.env_steps == 0
+    # interrupted in the aux phase: the finished policy phase keeps its count and gets a version
+    learner.cfg.aux_every = 1
+    steps = learner.counters.optimizer_steps
+    learner.stop_requested = lambda: learner.counters.iterations == 1 and learner.counters.optimizer_steps > steps + 4
+    with pytest.raises(IterationInterrupted):
+        learner.iteration(chunks, [c.env_reward_t for c in chunks])
+    assert learner.counters.iterations == 1 and learner.counters.policy_version == 1
+    assert learner.counters.aux_phases == 0
+
+
+def test_minibatches_are_whole_chunks_covering_the_batch_once():
+    parts = minibatch_indices(7, 3, torch.Generator().manual_seed(0))
+    assert [len(p) for p in parts] == [3, 3, 1]
+    assert sorted(torch.cat(parts).tolist()) == list(range(7))
+    batch = ChunkBatch({"first": torch.zeros(7, 5, dtype=torch.bool), "x": torch.arange(35).reshape(7, 5)},
+                       {"s": torch.arange(7.0)[:, None]})
+    sub = batch.select(parts[0])
+    assert sub.tensors["x"].shape == (3, 5) and torch.equal(sub.states["s"][:, 0].long(), parts[0])
+
+
+def test_reward_normalizer_scales_by_return_std():
+    norm = RewardNormalizer(gamma=0.0)
+    rng = np.random.default_rng(0)
+    for _ in range(50):
+        norm("a", rng.normal(0, 10, 64).astype(np.float32), np.zeros(64, bool))
+    out = norm("a", np.full(4, 10.0, np.float32), np.zeros(4, bool))
+    assert out == pytest.approx(np.ones(4), rel=0.1)   # std of returns ≈ 10 when γ = 0
+
+
+def test_learns_the_colour_task():
+    torch.manual_seed(0)
+    learner, policy = make_learner(kl_prior_coef=0.0, batch_chunks=8, minibatch_chunks=4)
+    streams = make_streams(policy, 4)
+    means = []
+    for _ in range(30):
+        chunks = collect_round(streams, 16, learner.counters.policy_version)
+        chunks += collect_round(streams, 16, learner.counters.policy_version)
+        means.append(float(np.mean([c.env_reward_t.mean() for c in chunks])))
+        learner.iteration(chunks, [c.env_reward_t for c in chunks])
+    assert np.mean(means[:5]) < 0.35 and np.mean(means[-5:]) > 0.45, means
