@@ -17,7 +17,7 @@ from actors.core import RolloutCore
 from common.config import ConfigError, build_arg_parser, load_config, save_resolved
 from common.envs import make_env
 from common.models.factory import make_policy
-from common.transport import Node, WeightsFollower
+from common.transport import Node, WeightsFollower, alive_nodes
 from common.weights_blob import WeightsBlobError, unpack_state
 
 log = logging.getLogger("hppg.actor")
@@ -60,7 +60,6 @@ def main(argv: list[str]) -> int:
         follower = WeightsFollower(node, "policy")
         if not _wait_for_first_weights(node, follower, policy, core):
             return 0
-        budget = chunks_per_version(cfg)
         sent_at_version = 0
         while not node.stop.is_set():
             chunks, segments = core.collect_chunk()
@@ -71,7 +70,8 @@ def main(argv: list[str]) -> int:
             sent_at_version += 1
             version = core.policy_version
             _apply(follower.poll(), policy, core, node)
-            if budget and sent_at_version >= budget and core.policy_version == version:
+            if core.policy_version == version and cfg.actor.max_chunks_per_version != 0 \
+                    and sent_at_version >= chunks_per_version(cfg, lambda: _count_actors(node)):
                 _wait_for_newer_weights(node, follower, policy, core, cfg.actor.max_wait_for_weights_s)
             if core.policy_version != version:
                 sent_at_version = 0
@@ -82,12 +82,20 @@ def main(argv: list[str]) -> int:
     return 0
 
 
-def chunks_per_version(cfg) -> int:
-    """How many chunk rounds an actor sends per policy version before waiting (0 = no limit)."""
+def chunks_per_version(cfg, count_actors) -> int:
+    """How many chunk rounds an actor sends per policy version before waiting (0 = no limit).
+
+    Auto (-1): the learner's batch shared among the actors alive now (liveliness, so actors started by hand
+    or lost count right), plus one round of slack.
+    """
     if cfg.actor.max_chunks_per_version >= 0:
         return cfg.actor.max_chunks_per_version
-    envs = cfg.actor.num_actors * cfg.actor.envs_per_actor
+    envs = max(1, count_actors()) * cfg.actor.envs_per_actor
     return -(-cfg.learner.batch_chunks // envs) + 1
+
+
+def _count_actors(node: Node) -> int:
+    return sum(1 for key in alive_nodes(node.session, node.keys, timeout=0.5) if key.startswith("alive/actor/"))
 
 
 def _wait_for_newer_weights(node: Node, follower: WeightsFollower, policy, core, max_wait_s: float) -> None:

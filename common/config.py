@@ -96,7 +96,7 @@ class ActorConfig:
     deterministic: bool = False  # argmax actions (evaluation)
     max_env_steps: int = 0       # stop after this many steps (0 = until told to stop)
     # flow control: chunks an actor sends per policy version before it waits for the next version.
-    # -1 = auto: ceil(learner.batch_chunks / (num_actors * envs_per_actor)) + 1, so actors stay within one
+    # -1 = auto: ceil(learner.batch_chunks / (actors alive * envs_per_actor)) + 1, so actors stay within one
     # version of the learner and leave the CPU to it while it trains; 0 = never wait
     max_chunks_per_version: int = -1
     max_wait_for_weights_s: float = 120.0  # a waiting actor goes on anyway after this long (learner gone?)

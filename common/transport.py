@@ -242,6 +242,10 @@ class Node:
                         return
                 try:
                     replies = handler(request, short)
+                except WireError as exc:  # the request (its key, say) breaks the contract
+                    self.counters.inc(f"rejected/{short}")
+                    query.reply_err(f"rejected: {exc}".encode())
+                    return
                 except Exception as exc:  # a bad request must never take the service down
                     self.counters.inc(f"errors/{short}")
                     log.exception("%s: handler for %s failed", self.service, short)

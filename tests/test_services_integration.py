@@ -26,22 +26,33 @@ def test_services_survive_malformed_messages_on_every_key(bus):
     services_up = lambda: {k.split("/")[1] for k in alive_nodes(probe.session, probe.keys)}  # noqa: E731
     assert wait_for(lambda: wanted <= services_up(), 90), f"{services_up()}\n{logs()}"
     keys = probe.keys
-    for key in (keys.traj("evil"), keys.segments("evil"), keys.weights("policy"), keys.weights("reward"),
-                keys.prefs(), keys.stats("evil", "x")):
-        probe.session.put(key, GARBAGE)
-        probe.session.put(key, b"\xff\x00 truncated")
-    for key in (keys.pairs_next(), keys.labels(), keys.prefs_since(0)):
-        for reply in probe.session.get(key, payload=b"\xff\x00 junk", timeout=10):
-            assert reply.err is not None, f"{key} answered junk with a success reply"
+    expected = ("traj/evil", "weights/reward", "segments/evil", "pairs/next", "labels", "prefs", "prefs/since/x",
+                "weights/policy")
+
+    def inject_garbage() -> None:
+        # services are alive a little before they subscribe, so garbage goes out until each one counted it
+        for key in (keys.traj("evil"), keys.segments("evil"), keys.weights("policy"), keys.weights("reward"),
+                    keys.prefs(), keys.stats("evil", "x")):
+            probe.session.put(key, GARBAGE)
+            probe.session.put(key, b"\xff\x00 truncated")
+        for key in (keys.pairs_next(), keys.labels()):
+            for reply in probe.session.get(key, payload=b"\xff\x00 junk", timeout=10):
+                assert reply.err is not None, f"{key} answered junk with a success reply"
+        for reply in probe.session.get(keys.prefs_since(0).replace("/0", "/x"), timeout=10):
+            assert reply.err is not None, "prefs/since/x answered with a success reply"
+
+    def all_rejected() -> bool:
+        rejected = board.summary(0)["rejected"]
+        if not all(rejected.get(key, 0) >= 1 for key in expected):
+            inject_garbage()
+            return False
+        return True
+    assert wait_for(all_rejected, 120, interval=2.0), f"{board.summary(0)['rejected']}\n{logs()}"
 
     def progressed() -> bool:
         return (board.value("learner", "policy_version") >= 3 and board.value("reward", "reward_version") >= 1
                 and board.value("preference", "labels_stored") >= 5)
-    assert wait_for(progressed, 400, interval=1.0), f"{board.summary(0)}\n{logs()}"
-    rejected = board.summary(0)["rejected"]
-    for key in ("traj/evil", "weights/reward", "segments/evil", "pairs/next", "labels", "prefs",
-                "prefs/since/0", "weights/policy"):
-        assert rejected.get(key, 0) >= 1, (key, rejected)
+    assert wait_for(progressed, 240, interval=1.0), f"{board.summary(0)}\n{logs()}"
     assert all(proc.poll() is None for proc in bus.procs), logs()
     board.close()
     time.sleep(0.1)
