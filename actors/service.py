@@ -14,7 +14,7 @@ import time
 import torch
 
 from actors.core import RolloutCore
-from common.config import ConfigError, build_arg_parser, load_config, save_resolved
+from common.config import build_arg_parser, parse_config, save_resolved
 from common.envs import make_env
 from common.models.factory import make_policy
 from common.transport import Node, WeightsFollower, alive_nodes
@@ -35,11 +35,7 @@ def load_policy_blob(policy: torch.nn.Module, blob: bytes) -> None:
 def main(argv: list[str]) -> int:
     parser = build_arg_parser("launch.py actor", __doc__)
     parser.add_argument("--id", default="actor-0", help="this actor's id (key traj/<id>)")
-    args = parser.parse_args(argv)
-    try:
-        cfg = load_config(args)
-    except ConfigError as exc:
-        parser.error(str(exc))
+    args, cfg = parse_config(parser, argv)
     logging.basicConfig(level=logging.INFO, format=f"%(asctime)s {args.id} %(levelname)s %(message)s")
     save_resolved(cfg, cfg.run.run_dir, f"actor.{args.id}")
     torch.set_num_threads(1)

@@ -469,3 +469,12 @@ def save_resolved(cfg: Config, run_dir: str | Path, service: str = "") -> Path:
     path.write_text(dump_toml(cfg))
     return path
 
+
+
+def parse_config(parser: argparse.ArgumentParser, argv: list[str]) -> tuple[argparse.Namespace, Config]:
+    """Parse ``argv`` and load the config; a bad setting exits with the parser's usage error naming it."""
+    args = parser.parse_args(argv)
+    try:
+        return args, load_config(args)
+    except ConfigError as exc:
+        parser.error(str(exc))

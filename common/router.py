@@ -5,7 +5,7 @@ import signal
 import sys
 import threading
 
-from common.config import ConfigError, build_arg_parser, load_config
+from common.config import build_arg_parser, parse_config
 from common.transport import open_router
 
 
@@ -17,11 +17,7 @@ def main(argv: list[str]) -> int:
     parser.add_argument("--users-file", default="",
                         help="file of user:password lines; clients must then pass --set transport.user=... "
                              "--set transport.password=...")
-    args = parser.parse_args(argv)
-    try:
-        cfg = load_config(args)
-    except ConfigError as exc:
-        parser.error(str(exc))
+    args, cfg = parse_config(parser, argv)
     listen = args.listen or cfg.transport.listen or ["tcp/127.0.0.1:7447"]
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())

@@ -5,7 +5,7 @@ import json
 import sys
 import time
 
-from common.config import ConfigError, build_arg_parser, load_config
+from common.config import build_arg_parser, parse_config
 from common.summary import StatsBoard
 from common.transport import alive_nodes, open_session
 from common.wire import Keys
@@ -15,11 +15,7 @@ def main(argv: list[str]) -> int:
     parser = build_arg_parser("launch.py status", __doc__)
     parser.add_argument("--wait", type=float, default=3.0, help="seconds to listen for stats")
     parser.add_argument("--json", action="store_true", help="print the summary as JSON")
-    args = parser.parse_args(argv)
-    try:
-        cfg = load_config(args)
-    except ConfigError as exc:
-        parser.error(str(exc))
+    args, cfg = parse_config(parser, argv)
     try:
         session = open_session(cfg.transport)
     except ConnectionError as exc:

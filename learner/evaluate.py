@@ -16,7 +16,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from common.config import ConfigError, build_arg_parser, load_config
+from common.config import build_arg_parser, parse_config
 from common.envs import make_env
 from common.models.factory import make_policy
 from common.models.policy_api import sample_actions
@@ -44,11 +44,7 @@ def main(argv: list[str]) -> int:
     parser.add_argument("--random", action="store_true", help="uniformly random actions (the baseline)")
     parser.add_argument("--episodes", type=int, default=20)
     parser.add_argument("--seed", type=int, default=12345)
-    args = parser.parse_args(argv)
-    try:
-        cfg = load_config(args)
-    except ConfigError as exc:
-        parser.error(str(exc))
+    args, cfg = parse_config(parser, argv)
     env = make_env(cfg.env, seed=args.seed)
     rng = np.random.default_rng(args.seed)
     source = "random"

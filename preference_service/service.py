@@ -22,7 +22,7 @@ import threading
 import time
 from pathlib import Path
 
-from common.config import ConfigError, build_arg_parser, load_config, save_resolved
+from common.config import build_arg_parser, parse_config, save_resolved
 from common.metrics import MetricsLog
 from common.transport import Node, WeightsFollower
 from common.wire import PREFS_PAGE, Keys, LabelSubmit, PairRequest, Segment
@@ -131,11 +131,7 @@ def main(argv: list[str]) -> int:
     parser.add_argument("--import", dest="import_file", metavar="FILE.jsonl",
                         help="add labels from a JSON Lines export (idempotent) and exit")
     parser.add_argument("--metrics-every", type=float, default=10.0, help="seconds between metrics lines")
-    args = parser.parse_args(argv)
-    try:
-        cfg = load_config(args)
-    except ConfigError as exc:
-        parser.error(str(exc))
+    args, cfg = parse_config(parser, argv)
     logging.basicConfig(level=logging.INFO, format=f"%(asctime)s {args.id} %(levelname)s %(message)s")
     core = PreferenceCore(cfg.run.run_dir, cfg.preference, task_text(cfg.env.spec, cfg.preference.task_text),
                           rng=None)

@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from common.config import ConfigError, build_arg_parser, load_config, save_resolved
+from common.config import build_arg_parser, parse_config, save_resolved
 from common.transport import Node, WeightsPublisher
 from common.wire import PREFS_PAGE, Preference
 from reward_service.buffer import PreferenceSample, PreferenceSequencer
@@ -237,11 +237,7 @@ def main(argv: list[str]) -> int:
     parser.add_argument("--id", default="reward-0", help="node id on the bus (stats/reward/<id>)")
     parser.add_argument("--fresh", action="store_true",
                         help="ignore <run_dir>/reward/checkpoint.pt and start from scratch (it is overwritten)")
-    args = parser.parse_args(argv)
-    try:
-        cfg = load_config(args)
-    except ConfigError as exc:
-        parser.error(str(exc))
+    args, cfg = parse_config(parser, argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s reward %(levelname)s %(message)s")
     torch.set_num_threads(max(1, cfg.reward.threads))
     run_dir = Path(cfg.run.run_dir)

@@ -5,22 +5,12 @@ the actor service does (one step at a time, state at each chunk's start shipped 
 from __future__ import annotations
 
 import numpy as np
-import pytest
 import torch
 from torch import nn
 
 from common.models.policy_api import PolicyOutput, action_logp, sample_actions, state_to_arrays
 from learner.replay import Chunk
 
-
-
-@pytest.fixture(autouse=True, scope="module")
-def one_torch_thread():
-    """Tiny models on a shared 2-core machine run fastest on one thread; restored after the module."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
 
 
 def small_vpt_policy(n_actions: int = 4, size: int = 16, seed: int = 0) -> nn.Module:

@@ -20,30 +20,24 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from common.config import Config
-from common.transport import Node, free_port, open_router, wait_for
+from common.transport import Node, wait_for
 from common.wire import LabelSubmit, PairOffer, PairRequest, Preference, Segment
 from preference_service.label_client import LabelLink
 from preference_service.service import FAULT_KILL_AFTER_COMMIT
+from tests.bus import Bus
 
 REPO = Path(__file__).resolve().parents[1]
 pytestmark = pytest.mark.timeout(120)
 
 
-class Bus:
-    """A router in this process plus helpers to start the service and talk to it."""
+class LabelBus(Bus):
+    """The shared test bus plus helpers to start the preference service and talk to it."""
 
     def __init__(self, tmp_path: Path):
+        super().__init__(tmp_path / "run", run_name=f"t{uuid.uuid4().hex[:8]}")
         self.tmp = tmp_path
-        self.endpoint = f"tcp/127.0.0.1:{free_port()}"
-        self.run_name = f"t{uuid.uuid4().hex[:8]}"
-        self.run_dir = tmp_path / "run"
-        self.cfg = Config()
-        self.cfg.run.name = self.run_name
-        self.cfg.transport.connect = [self.endpoint]
-        self.router = open_router(self.cfg.transport, [self.endpoint])
-        self.procs: list[subprocess.Popen] = []
-        self.nodes: list[Node] = []
+        self.run_name = self.cfg.run.name
+        self.run_dir = Path(self.cfg.run.run_dir)
 
     @property
     def db_path(self) -> Path:
@@ -65,9 +59,7 @@ class Bus:
         return proc
 
     def node(self, name: str) -> Node:
-        node = Node(self.cfg, "test", name, handle_signals=False)
-        self.nodes.append(node)
-        return node
+        return super().node("test", name)
 
     def wait_ready(self, node: Node, timeout: float = 30.0) -> None:
         """The service answers pairs/next (its segment subscriber is declared before its queryables)."""
@@ -100,24 +92,10 @@ class Bus:
         finally:
             con.close()
 
-    def close(self) -> None:
-        for proc in self.procs:
-            if proc.poll() is None:
-                proc.send_signal(signal.SIGTERM)
-        for proc in self.procs:
-            try:
-                proc.wait(timeout=15)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
-        for node in self.nodes:
-            node.close()
-        self.router.close()
-
 
 @pytest.fixture
 def bus(tmp_path):
-    b = Bus(tmp_path)
+    b = LabelBus(tmp_path)
     yield b
     b.close()
 

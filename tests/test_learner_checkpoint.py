@@ -7,8 +7,9 @@ import torch
 from common.config import LearnerConfig
 from learner import checkpoint
 from learner.ppg import PPGLearner
-from tests.ppg_fixtures import one_torch_thread  # noqa: F401  (autouse fixture)
 from tests.ppg_fixtures import GRUPolicy, collect_round, make_streams
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def trained_learner(iterations=2):

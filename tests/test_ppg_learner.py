@@ -9,10 +9,11 @@ from common.config import LearnerConfig
 from common.models.policy_api import action_logp, flatten_state
 from learner.ppg import PPGLearner, RewardNormalizer
 from learner.replay import ChunkBatch, minibatch_indices
-from tests.ppg_fixtures import one_torch_thread  # noqa: F401  (autouse fixture)
 from tests.ppg_fixtures import GRUPolicy, collect_round, make_streams, small_vpt_policy
 
 POLICIES = {"gru": GRUPolicy, "vpt": small_vpt_policy}   # a plain GRU and the real (small) VPT policy
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def make_learner(kind="gru", **overrides):

@@ -4,7 +4,6 @@ import json
 
 import numpy as np
 import pytest
-import torch
 
 from common.config import RewardConfig
 from common.data.crafter_demos import write_episode
@@ -16,12 +15,7 @@ from reward_service.trainer import RewardTrainer, net_kwargs
 TINY = {"input_hw": 16, "channels": [8, 16], "hidden": 32, "dropout": 0.0}
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def trainer_for(**overrides):

@@ -24,12 +24,7 @@ def tiny_cfg(**overrides) -> RewardConfig:
     return cfg
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def test_ensemble_learns_known_reward_to_90_percent_held_out():
