@@ -30,10 +30,10 @@ import numpy as np
 import torch
 
 from common.config import build_arg_parser, parse_config, save_resolved
+from common.metrics import MetricsLog
 from common.transport import Node, WeightsPublisher
 from common.wire import PREFS_PAGE, Preference
 from reward_service.buffer import PreferenceSample, PreferenceSequencer
-from common.metrics import MetricsLog
 from reward_service.trainer import RewardTrainer, net_kwargs
 
 log = logging.getLogger("hppg.reward")
