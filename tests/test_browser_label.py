@@ -17,7 +17,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.test_label_zenoh import Bus
+from tests.test_label_zenoh import LabelBus
 
 CHROMIUM = os.environ.get("HPPG_CHROMIUM", "/usr/bin/chromium")
 CHROMEDRIVER = os.environ.get("HPPG_CHROMEDRIVER", "/usr/bin/chromedriver")
@@ -42,7 +42,7 @@ def _browser_or_skip():
 
 @pytest.fixture
 def bus(tmp_path):
-    b = Bus(tmp_path)
+    b = LabelBus(tmp_path)
     yield b
     b.close()
 
