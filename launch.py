@@ -24,6 +24,7 @@ COMMANDS = {
     "status": ("common.status", "who is on the bus and their counters"),
     "bc": ("learner.bc", "behavioural cloning of a VPT policy on demonstrations"),
     "record": ("actors.record", "record Crafter demonstrations (scripted policy or checkpoint)"),
+    "eval": ("learner.evaluate", "mean episode return of a learner checkpoint's policy (or --random)"),
 }
 
 

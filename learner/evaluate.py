@@ -1,7 +1,7 @@
 """Evaluate a policy on the env: mean episode return of a learner checkpoint's policy, or of random actions.
 
-    python -m learner.evaluate --random --episodes 20                       # the random baseline
-    python -m learner.evaluate --run-dir runs/crafter-env --episodes 20     # newest checkpoint there
+    python launch.py eval --random --episodes 20                            # the random baseline
+    python launch.py eval --run-dir runs/crafter-env --episodes 20           # newest checkpoint there
 
 Uses the same config flags as every service (``--config``, ``--set``), so the policy is built exactly as
 the learner built it. Actions are sampled (stochastic policy), one env, one step at a time, carrying state.
@@ -40,7 +40,7 @@ def run_episodes(env, act, episodes: int, seed: int, max_steps: int) -> list[flo
 
 
 def main(argv: list[str]) -> int:
-    parser = build_arg_parser("python -m learner.evaluate", __doc__)
+    parser = build_arg_parser("launch.py eval", __doc__)
     parser.add_argument("--random", action="store_true", help="uniformly random actions (the baseline)")
     parser.add_argument("--episodes", type=int, default=20)
     parser.add_argument("--seed", type=int, default=12345)
