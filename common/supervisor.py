@@ -39,6 +39,8 @@ class Child:
     log_file: object = field(default=None, repr=False)
 
     def start(self) -> None:
+        if self.log_file:
+            self.log_file.close()
         self.log_file = open(self.log_path, "ab")
         env = dict(os.environ, PYTHONUNBUFFERED="1")
         self.proc = subprocess.Popen([sys.executable, LAUNCH, *self.argv], stdout=self.log_file,
@@ -133,24 +135,30 @@ class Supervisor:
             for child in children:
                 if child.finished or child.alive() or time.time() < child.next_start:
                     continue
-                if child.proc is not None and child.next_start == 0.0:
-                    code = child.proc.returncode
-                    if code == 0 and child.name == "learner" and target:
-                        self._request_stop(f"trained on {int(max(trained, target))} env steps")
+                if child.next_start == 0.0:      # just found dead: finished, or schedule a restart
+                    if self._exited(child, trained, target):
                         return
-                    if code == 0:
-                        child.finished = True
-                        log.info("%s finished", child.name)
-                        continue
-                    delay = min(30.0, 2.0 ** child.restarts)
-                    child.next_start = time.time() + delay
-                    log.warning("%s exited with code %s; restarting in %.0f s (see %s)", child.name, code, delay,
-                                child.log_path)
                     continue
                 child.restarts += 1
                 child.next_start = 0.0
                 child.start()
                 log.info("restarted %s (pid %d, restart %d)", child.name, child.proc.pid, child.restarts)
+
+    def _exited(self, child: Child, trained: float, target: int) -> bool:
+        """Handle a child found dead; True when the run is over (the learner finished its budget)."""
+        code = child.proc.returncode
+        if code == 0 and child.name == "learner":
+            self._request_stop(f"trained on {int(trained)} env steps" if trained >= target
+                               else f"learner exited after {int(trained)} env steps")
+            return True
+        if code == 0:
+            child.finished = True
+            log.info("%s finished", child.name)
+            return False
+        delay = min(30.0, 2.0 ** child.restarts)
+        child.next_start = time.time() + delay
+        log.warning("%s exited with code %s; restarting in %.0f s (see %s)", child.name, code, delay, child.log_path)
+        return False
 
     def _stop_children(self, children: list[Child]) -> None:
         for child in children:

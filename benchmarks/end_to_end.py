@@ -1,0 +1,75 @@
+"""Env steps trained per second by `launch.py all` on Crafter ÷ raw env stepping (target ≥ 0.5).
+
+Side by side in one run: (1) `launch.py all` with a synthetic labeller, its trained-steps rate taken from the
+learner's metrics between its first and last iteration (start-up excluded); (2) the same number of actor
+processes stepping Crafter with random actions and nothing else, for the same wall time.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing as mp
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import _common
+from _common import ROOT, report
+
+
+def _random_steps(seconds: float, seed: int, out) -> None:
+    from common.envs import make_env
+    env = make_env("crafter", seed=seed)
+    env.reset(seed=seed)
+    steps, deadline = 0, time.monotonic() + seconds
+    while time.monotonic() < deadline:
+        _, _, terminated, truncated, _ = env.step(env.action_space.sample())
+        steps += 1
+        if terminated or truncated:
+            env.reset()
+    out.put(steps)
+
+
+def raw_rate(processes: int, seconds: float) -> float:
+    ctx = mp.get_context("spawn")
+    out = ctx.Queue()
+    procs = [ctx.Process(target=_random_steps, args=(seconds, i, out)) for i in range(processes)]
+    for p in procs:
+        p.start()
+    total = sum(out.get() for _ in procs)
+    for p in procs:
+        p.join()
+    return total / seconds
+
+
+def hppg_rate(run_dir: Path, actors: int, steps: int) -> tuple[float, dict]:
+    subprocess.run([sys.executable, str(ROOT / "launch.py"), "all", "--run-dir", str(run_dir), "--labeller",
+                    "synthetic", "--num-actors", str(actors), "--max-env-steps", str(steps)],
+                   check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=ROOT)
+    lines = [json.loads(x) for x in (run_dir / "metrics" / "learner.jsonl").read_text().splitlines()]
+    lines = [x for x in lines if "step" in x and "time" in x]
+    first, last = lines[0], lines[-1]
+    rate = (last["step"] - first["step"]) / max(1e-9, last["time"] - first["time"])
+    return rate, json.loads((run_dir / "summary.json").read_text())
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--quick", action="store_true", help="a shorter run")
+    parser.add_argument("--actors", type=int, default=2)
+    args = parser.parse_args()
+    steps = 6000 if args.quick else 30000
+    with tempfile.TemporaryDirectory() as tmp:
+        started = time.monotonic()
+        trained, summary = hppg_rate(Path(tmp) / "run", args.actors, steps)
+        wall = time.monotonic() - started
+    raw = raw_rate(args.actors, min(60.0, wall / 3))
+    report("end_to_end", trained / raw, 0.5, trained_steps_per_s=round(trained, 1), raw_steps_per_s=round(raw, 1),
+           actors=args.actors, env_steps=summary["env_steps"], wall_seconds=round(wall, 1),
+           labels_stored=summary["labels_stored"], quick=args.quick)
+
+
+if __name__ == "__main__":
+    main()
