@@ -18,3 +18,16 @@ def report(bench: str, ratio: float, target: float | None, higher_is_better: boo
     line.update(details)
     print(json.dumps(line), flush=True)
     return line
+
+
+def launch(*args: str, timeout: float | None = None) -> str:
+    """Run ``python launch.py ARGS`` from the repo root; its stdout (raises on a non-zero exit)."""
+    import subprocess
+    done = subprocess.run([sys.executable, str(ROOT / "launch.py"), *args], check=True, stdout=subprocess.PIPE,
+                          stderr=subprocess.DEVNULL, text=True, cwd=ROOT, timeout=timeout)
+    return done.stdout
+
+
+def evaluate(*args: str) -> dict:
+    """``launch.py eval ARGS``'s JSON line (mean_return, std_return, returns, ...)."""
+    return json.loads(launch("eval", *args).strip().splitlines()[-1])

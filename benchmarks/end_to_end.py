@@ -9,14 +9,12 @@ from __future__ import annotations
 import argparse
 import json
 import multiprocessing as mp
-import subprocess
-import sys
 import tempfile
 import time
 from pathlib import Path
 
 import _common
-from _common import ROOT, report
+from _common import launch, report
 
 
 def _random_steps(seconds: float, seed: int, out) -> None:
@@ -45,9 +43,8 @@ def raw_rate(processes: int, seconds: float) -> float:
 
 
 def hppg_rate(run_dir: Path, actors: int, steps: int) -> tuple[float, dict]:
-    subprocess.run([sys.executable, str(ROOT / "launch.py"), "all", "--run-dir", str(run_dir), "--labeller",
-                    "synthetic", "--num-actors", str(actors), "--max-env-steps", str(steps)],
-                   check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=ROOT)
+    launch("all", "--run-dir", str(run_dir), "--labeller", "synthetic", "--num-actors", str(actors),
+           "--max-env-steps", str(steps))
     lines = [json.loads(x) for x in (run_dir / "metrics" / "learner.jsonl").read_text().splitlines()]
     lines = [x for x in lines if "step" in x and "time" in x]
     first, last = lines[0], lines[-1]

@@ -179,6 +179,8 @@ class RewardConfig:
     norm_max_frames: int = 2048  # at most this many frames for the normalisation statistics
     norm_target_std: float = 1.0  # std of normalised rewards on recent segments (mean 0)
     score_batch: int = 256       # frames per forward pass when scoring
+    pretrain: bool = False       # pretrain before continuous training (also `launch.py reward --pretrain`;
+                                 # `launch.py all --set reward.pretrain=true`); skipped once done
     pretrain_labels: int = 1000  # --pretrain: train on the first N preferences (thesis: ~1000)...
     pretrain_epochs: int = 200   # ...for this many epochs (thesis: 200)
     pretrain_wait_s: float = 600.0  # --pretrain: wait at most this long for pretrain_labels, then use what exists

@@ -53,7 +53,10 @@ class StatsBoard:
             "env_steps": int(self.value("learner", "env_steps")),
             "learner_updates": int(self.value("learner", "learner_updates")),
             "policy_version": int(self.value("learner", "policy_version")),
+            # newest reward model published, and the one the learner scored its last batch with
             "reward_version": int(max((s.counters.get("reward_version", 0) for s in self.nodes("reward")), default=0)),
+            "learner_reward_version": int(max((s.counters.get("reward_version", 0) for s in self.nodes("learner")),
+                                              default=0)),
             "segments_received": int(self.value("preference", "segments_received")),
             "pairs_served": int(self.value("preference", "pairs_served")),
             "labels_stored": int(self.value("preference", "labels_stored")),

@@ -23,8 +23,12 @@ import json
 import logging
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from common.config import ConfigError, build_arg_parser, load_config, save_resolved
+
+if TYPE_CHECKING:
+    from common.data.loader import ReaderSpec
 
 
 def build_parser():

@@ -14,7 +14,6 @@ episodes; resumable checkpoints (policy + optimiser + scheduler + counters + fin
 from __future__ import annotations
 
 
-import json
 import math
 import os
 import time

@@ -3,8 +3,9 @@
     python launch.py eval --random --episodes 20                            # the random baseline
     python launch.py eval --run-dir runs/crafter-env --episodes 20           # newest checkpoint there
 
-Uses the same config flags as every service (``--config``, ``--set``), so the policy is built exactly as
-the learner built it. Actions are sampled (stochastic policy), one env, one step at a time, carrying state.
+Without ``--config``, a checkpoint is evaluated under the config its learner saved in the run directory
+(``config.learner.toml``), so the policy is built exactly as the learner built it; ``--set`` overrides
+apply on top (e.g. ``--set env.max_episode_steps=500``). Actions are sampled (stochastic policy), one env, one step at a time, carrying state.
 Prints one JSON line.
 """
 from __future__ import annotations
@@ -16,7 +17,9 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from common.config import build_arg_parser, parse_config
+from pathlib import Path
+
+from common.config import ConfigError, build_arg_parser, load_config, parse_config
 from common.envs import make_env
 from common.models.factory import make_policy
 from common.models.policy_api import sample_actions
@@ -45,6 +48,13 @@ def main(argv: list[str]) -> int:
     parser.add_argument("--episodes", type=int, default=20)
     parser.add_argument("--seed", type=int, default=12345)
     args, cfg = parse_config(parser, argv)
+    saved = Path(cfg.run.run_dir) / "config.learner.toml"
+    if not args.random and args.config is None and saved.is_file():
+        args.config = str(saved)   # the learner's own resolved config, with this command's --set on top
+        try:
+            cfg = load_config(args)
+        except ConfigError as exc:
+            parser.error(f"{saved}: {exc}")
     env = make_env(cfg.env, seed=args.seed)
     rng = np.random.default_rng(args.seed)
     source = "random"
@@ -70,7 +80,7 @@ def main(argv: list[str]) -> int:
             out, holder["state"] = policy(torch.from_numpy(obs)[None, None], torch.tensor([[first]]), holder["state"])
             return int(sample_actions(out.logp, generator)["action"][0, 0])
     returns = run_episodes(env, act, args.episodes, args.seed, cfg.env.max_episode_steps)
-    print(json.dumps({"eval": source, "env": cfg.env.spec, "episodes": len(returns),
+    print(json.dumps({"eval": source, "config": args.config, "env": cfg.env.spec, "episodes": len(returns),
                       "mean_return": round(float(np.mean(returns)), 3),
                       "std_return": round(float(np.std(returns)), 3), "returns": [round(r, 2) for r in returns]}))
     return 0

@@ -20,7 +20,6 @@ import signal
 import sys
 import threading
 import time
-from pathlib import Path
 
 from common.config import build_arg_parser, parse_config, save_resolved
 from common.metrics import MetricsLog

@@ -9,7 +9,7 @@
 - ``<run_dir>/reward/checkpoint.pt``: ensemble + optimiser + L2 strengths + normaliser + last sequence number.
   After a restart (kill -9 included) it resumes from it and replays ``prefs/since/<last_seq − buffer_size>`` to
   refill its buffer, so no preference is lost and none is counted twice.
-- ``--pretrain``: first wait for ``reward.pretrain_labels`` preferences (at most ``reward.pretrain_wait_s``),
+- ``--pretrain`` (or ``reward.pretrain = true``): first wait for ``reward.pretrain_labels`` preferences (at most ``reward.pretrain_wait_s``),
   train ``reward.pretrain_epochs`` epochs on them (the thesis: 200 epochs on ~1000 labels) — plus, with
   ``reward.demo_dir`` and ``reward.demo_pairs``, demonstration-vs-agent pairs (demonstration preferred) — then
   continue training continuously.
@@ -233,7 +233,8 @@ def main(argv: list[str]) -> int:
     parser = build_arg_parser("launch.py reward", __doc__)
     parser.add_argument("--pretrain", action="store_true",
                         help="first pretrain on reward.pretrain_labels preferences for reward.pretrain_epochs epochs "
-                             "(+ demonstration pairs with reward.demo_dir), then train continuously")
+                             "(+ demonstration pairs with reward.demo_dir), then train continuously "
+                             "(= --set reward.pretrain=true)")
     parser.add_argument("--id", default="reward-0", help="node id on the bus (stats/reward/<id>)")
     parser.add_argument("--fresh", action="store_true",
                         help="ignore <run_dir>/reward/checkpoint.pt and start from scratch (it is overwritten)")
@@ -261,7 +262,7 @@ def main(argv: list[str]) -> int:
         shell = RewardShell(cfg, trainer, node, run_dir, metrics)
         node.extra_stats = shell.stats
         log.info("reward service up: %s ×%d, run %s", cfg.reward.arch, cfg.reward.ensemble_size, cfg.run.name)
-        shell.run(pretrain=args.pretrain)
+        shell.run(pretrain=args.pretrain or cfg.reward.pretrain)
     finally:
         node.close()
         metrics.close()

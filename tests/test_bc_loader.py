@@ -138,7 +138,7 @@ def test_same_batches_whatever_the_workers(tmp_path):
 
 
 def test_exclude_skips_finished_episodes(tmp_path):
-    truth = make_crafter_demos(tmp_path, [5, 6, 7])
+    make_crafter_demos(tmp_path, [5, 6, 7])
     episodes, _ = find_episodes(tmp_path)
     loader = SequenceLoader(episodes, SPEC, 2, 4, num_workers=0, exclude={"ep01"})
     lanes, finished, _ = collect(loader)
@@ -147,7 +147,7 @@ def test_exclude_skips_finished_episodes(tmp_path):
 
 
 def test_bad_episodes_are_named_skipped_counted_and_the_rest_used(tmp_path, caplog):
-    truth = make_crafter_demos(tmp_path, [9, 11, 4, 6, 8, 5])
+    make_crafter_demos(tmp_path, [9, 11, 4, 6, 8, 5])
     # ep01: corrupt JSON on line 3; ep02: one line too many; ep03: truncated video; ep04: action out of range
     lines = (tmp_path / "ep01.jsonl").read_text().splitlines()
     lines[2] = '{"action": 3'

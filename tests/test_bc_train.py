@@ -109,7 +109,7 @@ def test_memory_carried_across_sequences_equals_one_long_sequence(tmp_path):
     for seq_len in (3, 12):
         trainer = BCTrainer(policy, tiny_policy(1), BCConfig(num_workers=0), tmp_path / f"o{seq_len}",
                             progress_bar=False)
-        state, ref_state = policy.initial_state(2), trainer.reference.initial_state(2)
+        state = policy.initial_state(2)
         nll = []
         with SequenceLoader(episodes, spec, 2, seq_len, num_workers=0) as loader:
             for batch in loader:

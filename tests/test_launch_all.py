@@ -43,6 +43,7 @@ def test_all_trains_to_the_step_budget_and_writes_summary(tmp_path):
     assert summary["rejected"] == {} and summary["stats_rejected"] == 0, summary
     for key in ("reward_version", "labels_stored", "wall_seconds", "dropped"):
         assert key in summary
+    assert 0 <= summary["learner_reward_version"] <= summary["reward_version"], summary  # learner uses a published one
     assert (run_dir / "config.toml").is_file()
 
 

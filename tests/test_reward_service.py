@@ -134,9 +134,10 @@ def test_pretrain_mode_on_first_labels_and_demonstrations(bus, tmp_path):
     rc = bus.cfg.reward
     rc.pretrain_labels, rc.pretrain_epochs, rc.pretrain_patience, rc.pretrain_wait_s = 20, 4, 0, 60.0
     rc.demo_dir, rc.demo_pairs, rc.publish_every = str(tmp_path / "demos"), 30, 100000
+    rc.pretrain = True          # the setting `launch.py all --set reward.pretrain=true` passes (= --pretrain)
     side = PreferenceSide(bus.node("preference", "stand-in"))
     side.store([to_wire(s) for s in known_reward_preferences(20, segment_len=4, side=16, seed=8)], publish=False)
-    proc = bus.spawn("reward", "--pretrain", log_name="reward-pre")   # finds the 20 labels by replay
+    proc = bus.spawn("reward", log_name="reward-pre")   # finds the 20 labels by replay
     assert side.wait(lambda c: c.get("reward_version", 0) >= 1, 90), bus.log("reward-pre")
     c = side.counters()
     assert c["prefs_trained"] == 20 and c["buffer_prefs"] == 20    # demonstration pairs were removed again

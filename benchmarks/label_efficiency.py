@@ -1,0 +1,60 @@
+"""Label efficiency (DESIGN §7): (HPPG with a simulated teacher − random) ÷ (true-reward PPG − random), final
+Crafter return at equal env steps; target ≥ 0.8.
+
+Side by side in one run, both from the same randomly initialised default policy and the same learner
+settings (``deploy/crafter-from-scratch.toml``): (1) ``launch.py all`` with the synthetic labeller (oracle
+teacher on the true return of each clip) and the learner on the reward model, (2) ``launch.py all`` with
+``learner.reward=env``, then each run's newest checkpoint and uniformly random actions are evaluated over
+the same seeds. The full run is 200k env steps per arm (hours on 2 CPU cores); ``--quick`` is 12k, where
+neither arm has learned much and the ratio is mostly noise: it checks the pipeline, not the claim.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+import time
+from pathlib import Path
+
+import _common
+from _common import ROOT, evaluate, launch, report
+
+PRESET = str(ROOT / "deploy" / "crafter-from-scratch.toml")
+
+
+def train(run_dir: Path, steps: int, *extra: str) -> dict:
+    launch("all", "--config", PRESET, "--run-dir", str(run_dir), "--max-env-steps", str(steps), *extra)
+    return json.loads((run_dir / "summary.json").read_text())
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--quick", action="store_true", help="12k env steps per arm, 5 eval episodes")
+    parser.add_argument("--steps", type=int, default=None, help="env steps per arm (default 200000; quick 12000)")
+    parser.add_argument("--episodes", type=int, default=None, help="eval episodes per policy (default 20; quick 5)")
+    parser.add_argument("--keep", metavar="DIR", help="keep both run directories under DIR")
+    args = parser.parse_args()
+    steps = args.steps or (12_000 if args.quick else 200_000)
+    episodes = str(args.episodes or (5 if args.quick else 20))
+    with tempfile.TemporaryDirectory() as tmp:
+        base = Path(args.keep) if args.keep else Path(tmp)
+        started = time.monotonic()
+        hppg = train(base / "hppg", steps, "--labeller", "synthetic")
+        true_reward = train(base / "true-reward", steps, "--labeller", "none", "--set", "learner.reward=env",
+                            "--set", "actor.segment_every=1000000")
+        wall = time.monotonic() - started
+        scores = {name: evaluate("--run-dir", str(base / name), "--episodes", episodes)
+                  for name in ("hppg", "true-reward")}
+        scores["random"] = evaluate("--random", "--episodes", episodes)
+    mean = {name: s["mean_return"] for name, s in scores.items()}
+    gain = mean["true-reward"] - mean["random"]
+    ratio = (mean["hppg"] - mean["random"]) / gain if abs(gain) > 1e-9 else float("nan")
+    report("label_efficiency", ratio, 0.8, return_hppg=mean["hppg"], return_true_reward=mean["true-reward"],
+           return_random=mean["random"], std={n: s["std_return"] for n, s in scores.items()},
+           env_steps={"hppg": hppg["env_steps"], "true-reward": true_reward["env_steps"]},
+           labels_stored=hppg["labels_stored"], episodes=int(episodes), train_wall_seconds=round(wall, 1),
+           quick=args.quick)
+
+
+if __name__ == "__main__":
+    main()
