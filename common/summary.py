@@ -37,6 +37,10 @@ class StatsBoard:
         """Sum of ``counter`` over the nodes of ``service``."""
         return sum(s.counters.get(counter, 0.0) for s in self.nodes(service))
 
+    def max_value(self, service: str, counter: str) -> float:
+        """Largest ``counter`` over the nodes of ``service`` (0 when none reports it)."""
+        return max((s.counters.get(counter, 0.0) for s in self.nodes(service)), default=0.0)
+
     def summary(self, wall_seconds: float, reason: str = "") -> dict:
         dropped, rejected = defaultdict(int), defaultdict(int)
         with self._lock:
@@ -54,9 +58,8 @@ class StatsBoard:
             "learner_updates": int(self.value("learner", "learner_updates")),
             "policy_version": int(self.value("learner", "policy_version")),
             # newest reward model published, and the one the learner scored its last batch with
-            "reward_version": int(max((s.counters.get("reward_version", 0) for s in self.nodes("reward")), default=0)),
-            "learner_reward_version": int(max((s.counters.get("reward_version", 0) for s in self.nodes("learner")),
-                                              default=0)),
+            "reward_version": int(self.max_value("reward", "reward_version")),
+            "learner_reward_version": int(self.max_value("learner", "reward_version")),
             "segments_received": int(self.value("preference", "segments_received")),
             "pairs_served": int(self.value("preference", "pairs_served")),
             "labels_stored": int(self.value("preference", "labels_stored")),

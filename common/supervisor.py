@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from common.config import ConfigError, build_arg_parser, load_config, save_resolved
+from common.progress import RunProgress
 from common.summary import StatsBoard
 from common.transport import free_port, open_router
 
@@ -127,7 +128,15 @@ class Supervisor:
         for child in children:
             child.start()
             log.info("started %s (pid %d)", child.name, child.proc.pid)
+        progress = RunProgress(board, target)
+        try:
+            self._watch(children, board, progress, target)
+        finally:
+            progress.close()
+
+    def _watch(self, children: list[Child], board: "StatsBoard", progress: RunProgress, target: int) -> None:
         while not self.stop.wait(0.2):
+            progress.update()
             trained = board.value("learner", "env_steps")
             if target and trained >= target:
                 self._request_stop(f"trained on {int(trained)} env steps")

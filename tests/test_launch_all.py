@@ -35,6 +35,8 @@ def test_all_trains_to_the_step_budget_and_writes_summary(tmp_path):
         raise AssertionError(_logs(run_dir))
     assert proc.returncode == 0, out + _logs(run_dir)
     assert "labellers connect with" in out
+    progress = [line for line in out.splitlines() if "progress:" in line]   # not a tty: log lines, no bar
+    assert progress and "/2500 env steps trained, policy_v" in progress[0], out
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["env_steps"] >= 2500, summary
     assert summary["learner_updates"] >= 1 and summary["policy_version"] >= 1
