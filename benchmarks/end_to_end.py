@@ -42,9 +42,9 @@ def raw_rate(processes: int, seconds: float) -> float:
     return total / seconds
 
 
-def hppg_rate(run_dir: Path, actors: int, steps: int) -> tuple[float, dict]:
+def hppg_rate(run_dir: Path, actors: int, steps: int, overrides: list[str]) -> tuple[float, dict]:
     launch("all", "--run-dir", str(run_dir), "--labeller", "synthetic", "--num-actors", str(actors),
-           "--max-env-steps", str(steps))
+           "--max-env-steps", str(steps), *(f"--set={o}" for o in overrides))
     lines = [json.loads(x) for x in (run_dir / "metrics" / "learner.jsonl").read_text().splitlines()]
     lines = [x for x in lines if "step" in x and "time" in x]
     first, last = lines[0], lines[-1]
@@ -56,16 +56,18 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--quick", action="store_true", help="a shorter run")
     parser.add_argument("--actors", type=int, default=2)
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                        help="passed to launch.py all, e.g. --set learner.device=cuda")
     args = parser.parse_args()
     steps = 6000 if args.quick else 30000
     with tempfile.TemporaryDirectory() as tmp:
         started = time.monotonic()
-        trained, summary = hppg_rate(Path(tmp) / "run", args.actors, steps)
+        trained, summary = hppg_rate(Path(tmp) / "run", args.actors, steps, args.overrides)
         wall = time.monotonic() - started
     raw = raw_rate(args.actors, min(60.0, wall / 3))
     report("end_to_end", trained / raw, 0.5, trained_steps_per_s=round(trained, 1), raw_steps_per_s=round(raw, 1),
            actors=args.actors, env_steps=summary["env_steps"], wall_seconds=round(wall, 1),
-           labels_stored=summary["labels_stored"], quick=args.quick)
+           labels_stored=summary["labels_stored"], overrides=args.overrides, quick=args.quick)
 
 
 if __name__ == "__main__":

@@ -33,15 +33,18 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=None, help="env steps per arm (default 200000; quick 12000)")
     parser.add_argument("--episodes", type=int, default=None, help="eval episodes per policy (default 20; quick 5)")
     parser.add_argument("--keep", metavar="DIR", help="keep both run directories under DIR")
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                        help="passed to both arms' launch.py all, e.g. --set learner.device=cuda")
     args = parser.parse_args()
     steps = args.steps or (12_000 if args.quick else 200_000)
     episodes = str(args.episodes or (5 if args.quick else 20))
     with tempfile.TemporaryDirectory() as tmp:
         base = Path(args.keep) if args.keep else Path(tmp)
         started = time.monotonic()
-        hppg = train(base / "hppg", steps, "--labeller", "synthetic")
+        extra = [f"--set={o}" for o in args.overrides]
+        hppg = train(base / "hppg", steps, "--labeller", "synthetic", *extra)
         true_reward = train(base / "true-reward", steps, "--labeller", "none", "--set", "learner.reward=env",
-                            "--set", "actor.segment_every=1000000")
+                            "--set", "actor.segment_every=1000000", *extra)
         wall = time.monotonic() - started
         scores = {name: evaluate("--run-dir", str(base / name), "--episodes", episodes)
                   for name in ("hppg", "true-reward")}
@@ -53,7 +56,7 @@ def main() -> None:
            return_random=mean["random"], std={n: s["std_return"] for n, s in scores.items()},
            env_steps={"hppg": hppg["env_steps"], "true-reward": true_reward["env_steps"]},
            labels_stored=hppg["labels_stored"], episodes=int(episodes), train_wall_seconds=round(wall, 1),
-           quick=args.quick)
+           overrides=args.overrides, quick=args.quick)
 
 
 if __name__ == "__main__":
