@@ -3,8 +3,10 @@ both measured here with ``launch.py all`` on Crafter; seed mode (``learner.wait_
 blocking loop) beside it with the same slow labeller.
 
 Throughput is read from the learner's metrics (``metrics/learner.jsonl``): env steps trained between its
-first and last iteration ÷ the time between them (start-up excluded). Each run is stopped after a fixed
-wall-clock budget with SIGTERM (the supervisor shuts everything down cleanly).
+first and last iteration ÷ the time between them (start-up excluded), summed over rounds. Each run is stopped
+after a fixed wall-clock budget with SIGTERM (the supervisor shuts everything down cleanly). The three modes
+run in rounds, the order reversed every other round (none, slow, seed, then seed, slow, none, ...), so a
+change in machine load during the benchmark falls on every mode alike.
 
     python benchmarks/nonblocking.py [--quick]
 """
@@ -52,18 +54,26 @@ def run_all(run_dir: Path, seconds: float, sets: list[str], labeller: str) -> di
     return {"lines": lines, "summary": summary}
 
 
-def throughput(lines: list[dict]) -> float | None:
-    """Env steps trained per second between the first and the last iteration."""
+def steps_and_seconds(lines: list[dict]) -> tuple[float, float]:
+    """Env steps trained between the first and the last iteration, and the seconds between them."""
     if len(lines) < 2:
-        return None
+        return 0.0, 0.0
     first, last = lines[0], lines[-1]
-    return (last["env_steps"] - first["env_steps"]) / max(1e-9, last["time"] - first["time"])
+    return float(last["env_steps"] - first["env_steps"]), float(last["time"] - first["time"])
+
+
+def throughput(rounds: list[list[dict]]) -> float | None:
+    """Env steps trained per second over all rounds of one mode (None when no round trained twice)."""
+    parts = [steps_and_seconds(lines) for lines in rounds]
+    seconds = sum(t for _, t in parts)
+    return sum(n for n, _ in parts) / seconds if seconds > 0 else None
 
 
 def main(argv: list[str]) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--quick", action="store_true", help="3 runs of 4 minutes instead of 3 × 10 minutes")
-    parser.add_argument("--seconds", type=float, default=None, help="wall-clock budget per run")
+    parser.add_argument("--quick", action="store_true", help="3 modes × 4 minutes instead of 3 × 10 minutes")
+    parser.add_argument("--seconds", type=float, default=None, help="wall-clock budget per mode (all rounds)")
+    parser.add_argument("--rounds", type=int, default=2, help="rounds the budget is split into (order alternates)")
     parser.add_argument("--labels-per-aux", type=int, default=5, help="K of seed mode (learner.wait_for_labels)")
     parser.add_argument("--keep", default="", help="keep the run directories under this folder")
     args = parser.parse_args(argv)
@@ -71,13 +81,21 @@ def main(argv: list[str]) -> int:
     base = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="hppg-nonblocking-"))
     base.mkdir(parents=True, exist_ok=True)
     slow = ["label.delay_s=5"]
-    runs = {
-        "none": run_all(base / "none", seconds, SMALL, "none"),
-        "slow_labeller": run_all(base / "slow", seconds, SMALL + slow, "synthetic"),
-        "seed_mode": run_all(base / "seed", seconds, SMALL + slow + [f"learner.wait_for_labels={args.labels_per_aux}"],
-                             "synthetic"),
+    modes = {
+        "none": (SMALL, "none"),
+        "slow_labeller": (SMALL + slow, "synthetic"),
+        "seed_mode": (SMALL + slow + [f"learner.wait_for_labels={args.labels_per_aux}"], "synthetic"),
     }
-    rates = {name: throughput(r["lines"]) for name, r in runs.items()}
+    rounds = max(1, args.rounds)
+    results: dict[str, list[dict]] = {name: [] for name in modes}
+    for k in range(rounds):
+        order = list(modes) if k % 2 == 0 else list(reversed(modes))
+        for name in order:
+            sets, labeller = modes[name]
+            results[name].append(run_all(base / f"{name}-{k}", seconds / rounds, sets, labeller))
+    runs = {name: {"lines": [l for r in rs for l in r["lines"]], "summary": rs[-1]["summary"],
+                   "rounds": [r["lines"] for r in rs]} for name, rs in results.items()}
+    rates = {name: throughput(r["rounds"]) for name, r in runs.items()}
     ratio = rates["slow_labeller"] / rates["none"] if rates["none"] and rates["slow_labeller"] is not None else None
     seed_ratio = rates["seed_mode"] / rates["none"] if rates["none"] and rates["seed_mode"] is not None else None
     label_wait = sum(l.get("label_wait_seconds", 0.0) for l in runs["seed_mode"]["lines"])
@@ -87,7 +105,7 @@ def main(argv: list[str]) -> int:
         "seed_mode_ratio": None if seed_ratio is None else round(seed_ratio, 3),
         "steps_per_s": {k: None if v is None else round(v, 2) for k, v in rates.items()},
         "iterations": {k: len(r["lines"]) for k, r in runs.items()},
-        "labels_stored": {k: r["summary"].get("labels_stored") for k, r in runs.items()},
+        "labels_stored_last_round": {k: r["summary"].get("labels_stored") for k, r in runs.items()},
         "reward_version_used": {k: (r["lines"][-1].get("reward_version") if r["lines"] else None)
                                 for k, r in runs.items()},
         "seed_mode_label_wait_s": round(label_wait, 1),
@@ -96,7 +114,7 @@ def main(argv: list[str]) -> int:
         "label_wait_s": {k: round(sum(l.get("label_wait_seconds", 0.0) for l in r["lines"]), 1) for k, r in runs.items()},
         "mean_train_s": {k: (round(sum(l["train_seconds"] for l in r["lines"]) / len(r["lines"]), 2) if r["lines"]
                              else None) for k, r in runs.items()},
-        "seconds_per_run": seconds,
+        "seconds_per_mode": seconds, "rounds": rounds,
         "labels_per_aux": args.labels_per_aux, "quick": args.quick, "runs_dir": str(base)}))
     return 0
 
