@@ -1,7 +1,8 @@
 """``launch.py all``: a router plus every service as its own process on this machine, supervised.
 
 The router runs inside this process; each service is a fresh interpreter (never a fork of a process with
-Zenoh open). A child that dies is restarted with exponential backoff (logged). The run ends when the
+Zenoh open). A child that dies is restarted with exponential backoff (logged); a restarted learner resumes
+from its newest checkpoint, and ``--resume`` continues a stopped run the same way. The run ends when the
 learner has trained on ``--max-env-steps`` env steps (or on Ctrl-C/SIGTERM): children get SIGTERM, then
 SIGKILL after a grace period, and ``<run-dir>/summary.json`` is written from the services' final stats.
 """
@@ -37,27 +38,33 @@ class Child:
     restarts: int = 0
     next_start: float = 0.0
     finished: bool = False
+    restart_argv: list[str] = field(default_factory=list)   # added on restarts (the learner's --resume)
     log_file: object = field(default=None, repr=False)
 
-    def start(self) -> None:
+    def start(self, restart: bool = False) -> None:
         if self.log_file:
             self.log_file.close()
         self.log_file = open(self.log_path, "ab")
         env = dict(os.environ, PYTHONUNBUFFERED="1")
-        self.proc = subprocess.Popen([sys.executable, LAUNCH, *self.argv], stdout=self.log_file,
+        argv = self.argv + [a for a in self.restart_argv if restart and a not in self.argv]
+        self.proc = subprocess.Popen([sys.executable, LAUNCH, *argv], stdout=self.log_file,
                                      stderr=subprocess.STDOUT, env=env)
 
     def alive(self) -> bool:
         return self.proc is not None and self.proc.poll() is None
 
 
-def build_children(cfg, config_path: Path, labeller: str, logs: Path) -> list[Child]:
+def build_children(cfg, config_path: Path, labeller: str, logs: Path, resume: bool = False) -> list[Child]:
+    """The services of one run. A restarted learner always resumes from its newest checkpoint; with ``resume``
+    its first start does too (the reward and preference services always continue from their run dir)."""
     common = ["--config", str(config_path)]
-    specs = [("preference", ["preference"]), ("reward", ["reward"]), ("learner", ["learner"])]
+    specs = [("preference", ["preference"]), ("reward", ["reward"]),
+             ("learner", ["learner"] + (["--resume"] if resume else []))]
     specs += [(f"actor-{i}", ["actor", "--id", f"actor-{i}"]) for i in range(cfg.actor.num_actors)]
     if labeller == "synthetic":
         specs.append(("labeller", ["label", "--synthetic", cfg.label.synthetic or "oracle", "--id", "synthetic-0"]))
-    return [Child(name, argv + common, logs / f"{name}.log") for name, argv in specs]
+    return [Child(name, argv + common, logs / f"{name}.log", restart_argv=["--resume"] if name == "learner" else [])
+            for name, argv in specs]
 
 
 def main(argv: list[str]) -> int:
@@ -70,6 +77,9 @@ def main(argv: list[str]) -> int:
                              "browser/none: start none (connect `launch.py label` yourself)")
     parser.add_argument("--max-env-steps", type=int, default=None, help="stop after the learner trained on N steps")
     parser.add_argument("--num-actors", type=int, default=None, help="actor processes (actor.num_actors)")
+    parser.add_argument("--resume", action="store_true",
+                        help="continue the run in --run-dir: the learner from its newest checkpoint (env steps count "
+                             "on from there), the reward model and the labels as always")
     args = parser.parse_args(argv)
     try:
         cfg = load_config(args)
@@ -81,12 +91,12 @@ def main(argv: list[str]) -> int:
     except ConfigError as exc:
         parser.error(str(exc))
     logging.basicConfig(level=logging.INFO, format="%(asctime)s all %(levelname)s %(message)s")
-    return Supervisor(cfg, args.host, args.port or free_port(), args.labeller).run()
+    return Supervisor(cfg, args.host, args.port or free_port(), args.labeller, args.resume).run()
 
 
 class Supervisor:
-    def __init__(self, cfg, host: str, port: int, labeller: str):
-        self.cfg, self.host, self.port, self.labeller = cfg, host, port, labeller
+    def __init__(self, cfg, host: str, port: int, labeller: str, resume: bool = False):
+        self.cfg, self.host, self.port, self.labeller, self.resume = cfg, host, port, labeller, resume
         self.run_dir = Path(cfg.run.run_dir)
         self.stop = threading.Event()
         self.reason = ""
@@ -105,7 +115,7 @@ class Supervisor:
         board = StatsBoard(router, self.cfg.run.name)
         print(f"router on {listen}; labellers connect with:  python launch.py label --connect {listen}"
               f" --run-name {self.cfg.run.name}", flush=True)
-        children = build_children(self.cfg, config_path, self.labeller, logs)
+        children = build_children(self.cfg, config_path, self.labeller, logs, self.resume)
         try:
             self._supervise(children, board)
         finally:
@@ -150,7 +160,7 @@ class Supervisor:
                     continue
                 child.restarts += 1
                 child.next_start = 0.0
-                child.start()
+                child.start(restart=True)
                 log.info("restarted %s (pid %d, restart %d)", child.name, child.proc.pid, child.restarts)
 
     def _exited(self, child: Child, trained: float, target: int) -> bool:

@@ -213,17 +213,21 @@ def main(argv: list[str]) -> int:
     head_sizes, state_template = policy_signature(learner.policy, obs_shape)
     intake = ChunkIntake(head_sizes, state_template, obs_shape, cfg.actor.chunk_len)
 
-    if args.resume:
-        found = checkpoint.load_latest(run_dir)
-        if found is None:
+    found = checkpoint.load_latest(run_dir) if args.resume else None
+    published = _read_published(run_dir)   # versions only grow within a run dir: actors ignore older ones
+    if found is not None:
+        state, path = found
+        learner.load_state_dict(state["learner"])
+        learner.counters.policy_version = max(learner.counters.policy_version, published) + 1
+        log.info("resumed from %s: %d env steps, %d updates; publishing version %d", path,
+                 learner.counters.env_steps, learner.counters.iterations, learner.counters.policy_version)
+    else:
+        if args.resume:
             log.info("--resume: no checkpoint in %s; starting fresh", checkpoint.checkpoint_dir(run_dir))
-        else:
-            state, path = found
-            learner.load_state_dict(state["learner"])
-            nxt = max(learner.counters.policy_version, _read_published(run_dir)) + 1
-            learner.counters.policy_version = nxt
-            log.info("resumed from %s: %d env steps, %d updates; publishing version %d", path,
-                     learner.counters.env_steps, learner.counters.iterations, nxt)
+        if published >= 0:
+            learner.counters.policy_version = published + 1
+            log.warning("starting a fresh policy in a run dir whose learner published version %d: it is version "
+                        "%d (--resume continues the old one)", published, learner.counters.policy_version)
 
     rewards: RewardSource | None = None
     node = Node(cfg, "learner", args.id, extra_stats=lambda: {

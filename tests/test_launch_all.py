@@ -89,3 +89,34 @@ def _wait_for_pid(proc, name: str, timeout: float) -> int:
         if match:
             return int(match.group(1))
     raise AssertionError(f"{name} never started")
+
+
+def test_killed_learner_resumes_from_its_checkpoint_and_all_resume_continues_a_run(tmp_path):
+    run_dir = tmp_path / "run"
+    fast = ["--set", "learner.batch_chunks=8", "--set", "learner.checkpoint_every=1", "--num-actors", "2"]
+    proc = _all(run_dir, "--max-env-steps", "1024", *fast)
+    try:
+        learner_pid = _wait_for_pid(proc, "learner", timeout=120)
+        deadline = time.time() + 300
+        while time.time() < deadline and not list((run_dir / "checkpoints").glob("learner-*.pt")):
+            time.sleep(0.5)
+        assert list((run_dir / "checkpoints").glob("learner-*.pt")), _logs(run_dir)
+        os.kill(learner_pid, signal.SIGKILL)
+        out, _ = proc.communicate(timeout=600)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0 and "restarted learner" in out, out + _logs(run_dir)
+    learner_log = (run_dir / "logs" / "learner.log").read_text()
+    assert re.search(r"resumed from \S+learner-\d{8}\.pt: \d+ env steps", learner_log), learner_log
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["restarts"]["learner"] == 1 and summary["env_steps"] >= 1024, summary
+    first_version = summary["policy_version"]
+
+    proc = _all(run_dir, "--resume", "--max-env-steps", "1536", *fast)   # the same run, 512 steps further
+    out, _ = proc.communicate(timeout=600)
+    assert proc.returncode == 0, out + _logs(run_dir)
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert 1536 <= summary["env_steps"] < 1024 + 1536, summary          # counted on from the checkpoint
+    assert summary["policy_version"] > first_version, summary           # versions only grow in a run dir
+    assert all(a["policy_version"] > first_version for a in summary["actors"]), summary
