@@ -191,3 +191,39 @@ def test_seed_mode_blocks_until_k_new_labels(bus):
     label(6)
     assert done.wait(10) and waiter.latest_seq == 6
     worker.join()
+
+
+def test_learner_starts_from_bc_output_and_keeps_it_as_the_prior(bus, tmp_path):
+    """BC → RL: with policy.arch=vpt + a .model/.weights pair (what `launch.py bc` writes), learner and actor
+    build the policy from the files, version 0 is exactly those weights, and π_prior stays them while π trains."""
+    import gymnasium as gym
+    import torch
+
+    from common.models.vpt_files import read_weights, save_weights, write_model_file
+    run_dir = Path(bus.cfg.run.run_dir)
+    pc = bus.cfg.policy
+    pc.impala_chans, pc.cnn_outsize, pc.hidsize, pc.n_blocks, pc.heads, pc.memory_len = [4, 8, 8], 32, 32, 1, 2, 8
+    torch.manual_seed(5)
+    cloned = make_policy(pc, gym.spaces.Discrete(17))
+    with torch.no_grad():
+        for p in cloned.parameters():
+            p.add_(0.01 * torch.randn_like(p))      # not the fresh init: "trained" weights to start from
+    write_model_file(tmp_path / "bc.model", cloned.spec())
+    save_weights(cloned, tmp_path / "bc.weights")
+    pc.arch, pc.model_file, pc.weights_file = "vpt", str(tmp_path / "bc.model"), str(tmp_path / "bc.weights")
+    bus.cfg.actor.chunk_len = 8
+    lc = bus.cfg.learner
+    lc.reward, lc.batch_chunks, lc.minibatch_chunks, lc.lr = "env", 2, 1, 1e-3
+    lc.aux_every, lc.aux_epochs, lc.checkpoint_every, lc.max_policy_lag = 1, 1, 1, 100
+    actor = InProcessActor(bus)
+    learner = bus.spawn("learner", log_name="learner-bc")
+    assert _wait(lambda: actor.versions, 90, lambda: actor.follow(force=True)), bus.log("learner-bc")
+    expected = read_weights(tmp_path / "bc.weights")
+    for name, tensor in actor.policy.state_dict().items():         # version 0 = the BC weights, bit for bit
+        assert torch.equal(tensor, expected[name]), name
+    assert _wait(lambda: checkpoint.list_checkpoints(run_dir), 120, actor.send_chunk), bus.log("learner-bc")
+    learner.terminate()
+    assert learner.wait(timeout=30) == 0, bus.log("learner-bc")
+    state = checkpoint.load_latest(run_dir)[0]["learner"]
+    assert all(torch.equal(state["prior"][k], expected[k]) for k in expected)          # π_prior: the BC policy
+    assert any(not torch.equal(state["policy"][k], expected[k]) for k in expected)     # π has moved from it
