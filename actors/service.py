@@ -17,6 +17,7 @@ from actors.core import RolloutCore
 from common.config import build_arg_parser, parse_config, save_resolved
 from common.envs import make_env
 from common.models.factory import make_policy
+from actors.flow import ChunkCredit
 from common.transport import Node, WeightsFollower, alive_nodes
 from common.weights_blob import WeightsBlobError, unpack_state
 
@@ -56,21 +57,21 @@ def main(argv: list[str]) -> int:
         follower = WeightsFollower(node, "policy")
         if not _wait_for_first_weights(node, follower, policy, core):
             return 0
-        sent_at_version = 0
+        credit = ChunkCredit(chunks_per_version(cfg, lambda: _count_actors(node)), cfg.actor.chunks_ahead)
         while not node.stop.is_set():
             chunks, segments = core.collect_chunk()
             for chunk in chunks:
                 traj_pub.put(chunk)
             for segment in segments:
                 seg_pub.put(segment)
-            sent_at_version += 1
+            credit.spend()
             version = core.policy_version
             _apply(follower.poll(), policy, core, node)
-            if core.policy_version == version and cfg.actor.max_chunks_per_version != 0 \
-                    and sent_at_version >= chunks_per_version(cfg, lambda: _count_actors(node)):
+            if core.policy_version == version and credit.exhausted():
                 _wait_for_newer_weights(node, follower, policy, core, cfg.actor.max_wait_for_weights_s)
-            if core.policy_version != version:
-                sent_at_version = 0
+            if core.policy_version != version or credit.exhausted():   # a new version, or waited long enough
+                credit.on_new_version(core.policy_version - version,
+                                      chunks_per_version(cfg, lambda: _count_actors(node)))
             if cfg.actor.max_env_steps and core.env_steps >= cfg.actor.max_env_steps:
                 break
     finally:
@@ -79,15 +80,15 @@ def main(argv: list[str]) -> int:
 
 
 def chunks_per_version(cfg, count_actors) -> int:
-    """How many chunk rounds an actor sends per policy version before waiting (0 = no limit).
+    """An actor's share of one learner batch in chunk rounds (0 = no limit; see :mod:`actors.flow`).
 
     Auto (-1): the learner's batch shared among the actors alive now (liveliness, so actors started by hand
-    or lost count right), plus one round of slack.
+    are counted right).
     """
     if cfg.actor.max_chunks_per_version >= 0:
         return cfg.actor.max_chunks_per_version
     envs = max(1, count_actors()) * cfg.actor.envs_per_actor
-    return -(-cfg.learner.batch_chunks // envs) + 1
+    return -(-cfg.learner.batch_chunks // envs)
 
 
 def _count_actors(node: Node) -> int:

@@ -95,16 +95,19 @@ class ActorConfig:
     segment_every: int = 100     # offer one segment every this many steps per env (rate limit)
     deterministic: bool = False  # argmax actions (evaluation)
     max_env_steps: int = 0       # stop after this many steps (0 = until told to stop)
-    # flow control: chunks an actor sends per policy version before it waits for the next version.
-    # -1 = auto: ceil(learner.batch_chunks / (actors alive * envs_per_actor)) + 1, so actors stay within one
-    # version of the learner and leave the CPU to it while it trains; 0 = never wait
+    # flow control (actors/flow.py): an actor's share of each learner batch, in chunk rounds per policy version.
+    # -1 = auto: ceil(learner.batch_chunks / (actors alive * envs_per_actor)); 0 = never wait
     max_chunks_per_version: int = -1
+    chunks_ahead: int = 0        # batches an actor may run ahead of the learner: 0 = wait while it trains
+                                 # (one machine); 1 = produce the next batch meanwhile (actors on other hosts)
     max_wait_for_weights_s: float = 120.0  # a waiting actor goes on anyway after this long (learner gone?)
 
     def validate(self) -> None:
         for name in ("num_actors", "envs_per_actor", "chunk_len", "segment_len", "segment_every"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"actor.{name} must be >= 1, got {getattr(self, name)}")
+        if self.chunks_ahead < 0:
+            raise ConfigError(f"actor.chunks_ahead must be >= 0, got {self.chunks_ahead}")
 
 
 @dataclass
