@@ -67,7 +67,8 @@ class StatsBoard:
                         "env_steps": int(s.counters.get("env_steps", 0)),
                         "mean_return_last20": s.counters.get("mean_return_last20", 0.0)} for s in self.nodes("actor")],
             "wall_seconds": round(wall_seconds, 2),
-            "dropped": dict(dropped),
+            "dropped": dict(dropped),                 # lost on the way (per key)
+            "chunks_stale_dropped": int(self.value("learner", "chunks_stale_dropped")),  # older than max_policy_lag
             "rejected": dict(rejected),
             "stats_rejected": self.rejected,
             "nodes": {f"{s.service}/{s.node_id}": s.counters for s in stats},

@@ -43,7 +43,7 @@ def test_all_trains_to_the_step_budget_and_writes_summary(tmp_path):
     assert len(summary["actors"]) == 2 and all(a["policy_version"] >= 1 for a in summary["actors"]), summary
     assert summary["segments_received"] > 0 and summary["pairs_served"] > 0
     assert summary["rejected"] == {} and summary["stats_rejected"] == 0, summary
-    for key in ("reward_version", "labels_stored", "wall_seconds", "dropped"):
+    for key in ("reward_version", "labels_stored", "wall_seconds", "dropped", "chunks_stale_dropped"):
         assert key in summary
     assert 0 <= summary["learner_reward_version"] <= summary["reward_version"], summary  # learner uses a published one
     assert (run_dir / "config.toml").is_file()
