@@ -55,38 +55,37 @@ def _wait_counter(stats_inbox, name: str, value: float, tries: int = 200) -> boo
     return False
 
 
-def test_actor_waits_for_a_new_version_after_its_chunk_budget(bus):
+def _actor_on_a_stand_in_learner(bus, share: int, ahead: int):
+    """An actor subprocess following weights from a test node; returns (chunk inbox, publish(version))."""
     bus.cfg.actor.chunk_len = 8
-    bus.cfg.actor.max_chunks_per_version = 2
+    bus.cfg.actor.max_chunks_per_version, bus.cfg.actor.chunks_ahead = share, ahead
     learner = bus.node("learner", "l0")
     chunks = learner.subscribe(learner.keys.traj_all(), TrajChunk)
     weights = WeightsPublisher(learner, "policy")
     blob = pack_state(make_policy(bus.cfg.policy, make_env(bus.cfg.env).action_space).state_dict(), {})
     weights.publish(1, blob)
     bus.spawn("actor", "--id", "actor-3", log_name="actor")
-    got = [chunks.get(timeout=60), chunks.get(timeout=30)]
+    return chunks, lambda version: weights.publish(version, blob)
+
+
+def _versions(chunks, n: int, bus) -> list[int]:
+    got = [chunks.get(timeout=60)] + [chunks.get(timeout=30) for _ in range(n - 1)]
     assert all(g is not None for g in got), bus.log("actor")
-    assert [g[1].policy_version for g in got] == [1, 1]
+    return [g[1].policy_version for g in got]
+
+
+def test_actor_waits_for_a_new_version_after_its_chunk_budget(bus):
+    chunks, publish = _actor_on_a_stand_in_learner(bus, share=2, ahead=0)
+    assert _versions(chunks, 2, bus) == [1, 1]
     assert chunks.get(timeout=4) is None, "the actor must wait for version 2 after 2 chunks of version 1"
-    weights.publish(2, blob)
-    more = chunks.get(timeout=30)
-    assert more is not None and more[1].policy_version == 2
+    publish(2)
+    assert _versions(chunks, 1, bus) == [2]
 
 
 def test_actor_runs_one_batch_ahead_with_chunks_ahead_1(bus):
-    bus.cfg.actor.chunk_len = 8
-    bus.cfg.actor.max_chunks_per_version, bus.cfg.actor.chunks_ahead = 2, 1
-    learner = bus.node("learner", "l0")
-    chunks = learner.subscribe(learner.keys.traj_all(), TrajChunk)
-    weights = WeightsPublisher(learner, "policy")
-    blob = pack_state(make_policy(bus.cfg.policy, make_env(bus.cfg.env).action_space).state_dict(), {})
-    weights.publish(1, blob)
-    bus.spawn("actor", "--id", "actor-4", log_name="actor")
-    got = [chunks.get(timeout=60)] + [chunks.get(timeout=30) for _ in range(3)]
-    assert all(g is not None for g in got), bus.log("actor")
-    assert [g[1].policy_version for g in got] == [1, 1, 1, 1]      # this batch's share and the next one's
+    chunks, publish = _actor_on_a_stand_in_learner(bus, share=2, ahead=1)
+    assert _versions(chunks, 4, bus) == [1, 1, 1, 1]       # this batch's share and the next one's
     assert chunks.get(timeout=4) is None, "two shares ahead: the actor must wait for version 2"
-    weights.publish(2, blob)
-    more = [chunks.get(timeout=30), chunks.get(timeout=30)]
-    assert all(m is not None and m[1].policy_version == 2 for m in more), bus.log("actor")
+    publish(2)
+    assert _versions(chunks, 2, bus) == [2, 2]
     assert chunks.get(timeout=4) is None, "version 2 grants one share: two chunks, then wait again"
