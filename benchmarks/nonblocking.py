@@ -8,16 +8,23 @@ after a fixed wall-clock budget with SIGTERM (the supervisor shuts everything do
 run in rounds, the order reversed every other round (none, slow, seed, then seed, slow, none, ...), so a
 change in machine load during the benchmark falls on every mode alike.
 
+``--pin`` (default) places the processes as if on separate hosts, in every mode alike: learner and actors on
+the first half of the CPUs, reward service, preference service, labeller and router on the other half
+(``taskset``, all threads). Without it, on a small machine the reward model's training shares the learner's
+cores and the ratio measures that CPU share rather than blocking; ``--no-pin`` measures exactly that.
+
     python benchmarks/nonblocking.py [--quick]
 """
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import signal
 import subprocess
 import sys
 import tempfile
+import threading
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -30,7 +37,37 @@ SMALL = ["actor.chunk_len=32", "learner.batch_chunks=4", "learner.minibatch_chun
          "actor.num_actors=2", "actor.segment_every=50"]
 
 
-def run_all(run_dir: Path, seconds: float, sets: list[str], labeller: str) -> dict:
+TRAINING_SIDE = ("learner", "actor")
+
+
+def _cpu_halves() -> tuple[str, str]:
+    cpus = sorted(os.sched_getaffinity(0))
+    half = max(1, len(cpus) // 2)
+    return ",".join(map(str, cpus[:half])), ",".join(map(str, cpus[half:] or cpus))
+
+
+def _pin_children(run_dir: Path, stop: threading.Event) -> None:
+    """Pin every process of this run (and all its threads) to its side's CPUs, again as children restart."""
+    training, labelling = _cpu_halves()
+    pinned: set[int] = set()
+    while not stop.wait(1.0):
+        for proc in Path("/proc").iterdir():
+            if not proc.name.isdigit() or int(proc.name) in pinned:
+                continue
+            try:
+                argv = (proc / "cmdline").read_bytes().split(b"\0")
+            except OSError:
+                continue
+            words = [a.decode(errors="replace") for a in argv]
+            if not any(str(run_dir) in w for w in words) or "launch.py" not in " ".join(words):
+                continue
+            command = words[words.index(next(w for w in words if w.endswith("launch.py"))) + 1]
+            cpus = training if command in TRAINING_SIDE else labelling
+            if subprocess.run(["taskset", "-a", "-p", "-c", cpus, proc.name], capture_output=True).returncode == 0:
+                pinned.add(int(proc.name))
+
+
+def run_all(run_dir: Path, seconds: float, sets: list[str], labeller: str, pin: bool = True) -> dict:
     """Run ``launch.py all`` for ``seconds``; return the learner's metric lines and the summary."""
     argv = [sys.executable, str(ROOT / "launch.py"), "all", "--run-dir", str(run_dir), "--labeller", labeller,
             "--max-env-steps", "100000000"]
@@ -38,6 +75,10 @@ def run_all(run_dir: Path, seconds: float, sets: list[str], labeller: str) -> di
         argv += ["--set", item]
     log = open(run_dir.parent / f"{run_dir.name}.log", "wb")
     proc = subprocess.Popen(argv, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
+    stop = threading.Event()
+    pinner = threading.Thread(target=_pin_children, args=(run_dir, stop), daemon=True)
+    if pin:
+        pinner.start()
     try:
         proc.wait(timeout=seconds)
     except subprocess.TimeoutExpired:
@@ -47,6 +88,7 @@ def run_all(run_dir: Path, seconds: float, sets: list[str], labeller: str) -> di
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.wait()
+    stop.set()
     metrics = run_dir / "metrics" / "learner.jsonl"
     lines = [json.loads(l) for l in metrics.read_text().splitlines()] if metrics.is_file() else []
     summary_path = run_dir / "summary.json"
@@ -76,6 +118,8 @@ def main(argv: list[str]) -> int:
     parser.add_argument("--rounds", type=int, default=2, help="rounds the budget is split into (order alternates)")
     parser.add_argument("--labels-per-aux", type=int, default=5, help="K of seed mode (learner.wait_for_labels)")
     parser.add_argument("--keep", default="", help="keep the run directories under this folder")
+    parser.add_argument("--no-pin", dest="pin", action="store_false",
+                        help="leave all processes on all CPUs (on a small machine: measures CPU sharing too)")
     args = parser.parse_args(argv)
     seconds = args.seconds or (240.0 if args.quick else 600.0)
     base = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="hppg-nonblocking-"))
@@ -92,7 +136,7 @@ def main(argv: list[str]) -> int:
         order = list(modes) if k % 2 == 0 else list(reversed(modes))
         for name in order:
             sets, labeller = modes[name]
-            results[name].append(run_all(base / f"{name}-{k}", seconds / rounds, sets, labeller))
+            results[name].append(run_all(base / f"{name}-{k}", seconds / rounds, sets, labeller, args.pin))
     runs = {name: {"lines": [l for r in rs for l in r["lines"]], "summary": rs[-1]["summary"],
                    "rounds": [r["lines"] for r in rs]} for name, rs in results.items()}
     rates = {name: throughput(r["rounds"]) for name, r in runs.items()}
@@ -114,7 +158,7 @@ def main(argv: list[str]) -> int:
         "label_wait_s": {k: round(sum(l.get("label_wait_seconds", 0.0) for l in r["lines"]), 1) for k, r in runs.items()},
         "mean_train_s": {k: (round(sum(l["train_seconds"] for l in r["lines"]) / len(r["lines"]), 2) if r["lines"]
                              else None) for k, r in runs.items()},
-        "seconds_per_mode": seconds, "rounds": rounds,
+        "seconds_per_mode": seconds, "rounds": rounds, "pinned": args.pin and dict(zip(("training", "labelling"), _cpu_halves())),
         "labels_per_aux": args.labels_per_aux, "quick": args.quick, "runs_dir": str(base)}))
     return 0
 
