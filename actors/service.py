@@ -57,7 +57,10 @@ def main(argv: list[str]) -> int:
         follower = WeightsFollower(node, "policy")
         if not _wait_for_first_weights(node, follower, policy, core):
             return 0
-        credit = ChunkCredit(chunks_per_version(cfg, lambda: _count_actors(node)), cfg.actor.chunks_ahead)
+        def share() -> int:
+            return chunks_per_version(cfg, lambda: _count_actors(node))
+
+        credit = ChunkCredit(share(), cfg.actor.chunks_ahead)
         while not node.stop.is_set():
             chunks, segments = core.collect_chunk()
             for chunk in chunks:
@@ -70,8 +73,7 @@ def main(argv: list[str]) -> int:
             if core.policy_version == version and credit.exhausted():
                 _wait_for_newer_weights(node, follower, policy, core, cfg.actor.max_wait_for_weights_s)
             if core.policy_version != version or credit.exhausted():   # a new version, or waited long enough
-                credit.on_new_version(core.policy_version - version,
-                                      chunks_per_version(cfg, lambda: _count_actors(node)))
+                credit.on_new_version(core.policy_version - version, share())
             if cfg.actor.max_env_steps and core.env_steps >= cfg.actor.max_env_steps:
                 break
     finally:

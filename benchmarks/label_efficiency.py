@@ -56,11 +56,11 @@ def main() -> None:
         base = Path(args.keep) if args.keep else Path(tmp)
         started = time.monotonic()
         extra = [f"--set={o}" for o in args.overrides]
-        hppg = train(base / "hppg", steps, "--labeller", "synthetic", *extra)
-        if args.baseline_run:
+        if args.baseline_run:   # checked before hours of training, not after
             baseline_dir = Path(args.baseline_run)
             true_reward = {"env_steps": _checkpoint_steps(baseline_dir)}
-        else:
+        hppg = train(base / "hppg", steps, "--labeller", "synthetic", *extra)
+        if not args.baseline_run:
             baseline_dir = base / "true-reward"
             true_reward = train(baseline_dir, steps, "--labeller", "none", "--set", "learner.reward=env",
                                 "--set", "actor.segment_every=1000000", *extra)

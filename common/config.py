@@ -439,8 +439,12 @@ def build_arg_parser(prog: str, description: str) -> argparse.ArgumentParser:
     return parser
 
 
-def load_config(args: argparse.Namespace) -> Config:
-    """File, then ``--set`` overrides, then the dedicated flags; validated. Raises ConfigError."""
+def load_config(args: argparse.Namespace, flags: dict[str, str] | None = None) -> Config:
+    """File, then ``--set`` overrides, then the dedicated flags; validated. Raises ConfigError.
+
+    ``flags`` maps a command's own flags to the settings they set (``{"max_env_steps":
+    "learner.max_env_steps"}``); a flag left at None leaves its setting alone.
+    """
     cfg = Config()
     if getattr(args, "config", None):
         path = Path(args.config)
@@ -462,6 +466,10 @@ def load_config(args: argparse.Namespace) -> Config:
         cfg.run.run_dir = args.run_dir
     if getattr(args, "run_name", None):
         cfg.run.name = args.run_name
+    for flag, path in (flags or {}).items():
+        if getattr(args, flag, None) is not None:
+            section, key = path.split(".")
+            setattr(getattr(cfg, section), key, getattr(args, flag))
     cfg.validate()
     return cfg
 
@@ -475,11 +483,12 @@ def save_resolved(cfg: Config, run_dir: str | Path, service: str = "") -> Path:
     return path
 
 
-
-def parse_config(parser: argparse.ArgumentParser, argv: list[str]) -> tuple[argparse.Namespace, Config]:
-    """Parse ``argv`` and load the config; a bad setting exits with the parser's usage error naming it."""
+def parse_config(parser: argparse.ArgumentParser, argv: list[str],
+                 flags: dict[str, str] | None = None) -> tuple[argparse.Namespace, Config]:
+    """Parse ``argv`` and load the config (``flags`` as in :func:`load_config`); a bad setting exits with the
+    parser's usage error naming it."""
     args = parser.parse_args(argv)
     try:
-        return args, load_config(args)
+        return args, load_config(args, flags)
     except ConfigError as exc:
         parser.error(str(exc))

@@ -29,6 +29,9 @@ class RunProgress:
                 "return": round(sum(returns) / len(returns), 2) if returns else None}
 
     def update(self) -> None:
+        now = time.monotonic()
+        if not self.tty and now < self._next_log:
+            return                       # the supervisor calls this 5 times a second; log lines are rarer
         trained = int(self.board.value("learner", "env_steps"))
         fields = self.fields()
         if self.tty:
@@ -36,8 +39,7 @@ class RunProgress:
             self.bar.set_postfix(fields, refresh=False)
             self.bar.refresh()
             return
-        now = time.monotonic()
-        if fields["policy_v"] >= 1 and now >= self._next_log:
+        if fields["policy_v"] >= 1:
             self._next_log = now + self.every_s
             budget = f"/{self.total}" if self.total else ""
             log.info("progress: %d%s env steps trained, %s", trained, budget,

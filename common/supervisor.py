@@ -19,7 +19,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from common.config import ConfigError, build_arg_parser, load_config, save_resolved
+from common.config import build_arg_parser, parse_config, save_resolved
 from common.progress import RunProgress
 from common.summary import StatsBoard
 from common.transport import free_port, open_router
@@ -80,16 +80,8 @@ def main(argv: list[str]) -> int:
     parser.add_argument("--resume", action="store_true",
                         help="continue the run in --run-dir: the learner from its newest checkpoint (env steps count "
                              "on from there), the reward model and the labels as always")
-    args = parser.parse_args(argv)
-    try:
-        cfg = load_config(args)
-        if args.max_env_steps is not None:
-            cfg.learner.max_env_steps = args.max_env_steps
-        if args.num_actors is not None:
-            cfg.actor.num_actors = args.num_actors
-        cfg.validate()
-    except ConfigError as exc:
-        parser.error(str(exc))
+    args, cfg = parse_config(parser, argv, {"max_env_steps": "learner.max_env_steps",
+                                            "num_actors": "actor.num_actors"})
     logging.basicConfig(level=logging.INFO, format="%(asctime)s all %(levelname)s %(message)s")
     return Supervisor(cfg, args.host, args.port or free_port(), args.labeller, args.resume).run()
 

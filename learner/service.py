@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from common.config import ConfigError, build_arg_parser, load_config, save_resolved
+from common.config import build_arg_parser, parse_config, save_resolved
 from common.envs import make_env
 from common.models.factory import make_policy
 from common.transport import Node, WeightsFollower, WeightsPublisher
@@ -196,14 +196,7 @@ def main(argv: list[str]) -> int:
     parser.add_argument("--resume", action="store_true", help="continue from the newest checkpoint in the run dir")
     parser.add_argument("--max-env-steps", type=int, default=None,
                         help="stop after training on N env steps (learner.max_env_steps)")
-    args = parser.parse_args(argv)
-    try:
-        cfg = load_config(args)
-        if args.max_env_steps is not None:
-            cfg.learner.max_env_steps = args.max_env_steps
-            cfg.validate()
-    except ConfigError as exc:
-        parser.error(str(exc))
+    args, cfg = parse_config(parser, argv, {"max_env_steps": "learner.max_env_steps"})
     logging.basicConfig(level=logging.INFO, format=f"%(asctime)s {args.id} %(levelname)s %(message)s")
     torch.set_num_threads(cfg.learner.threads or max(1, (os.cpu_count() or 2) // 2))
     run_dir = Path(cfg.run.run_dir)

@@ -27,7 +27,7 @@ import uuid
 
 import numpy as np
 
-from common.config import ConfigError, build_arg_parser, load_config
+from common.config import build_arg_parser, parse_config
 from common.transport import Node
 from common.wire import LabelAck, LabelSubmit, PairOffer, PairRequest
 from preference_service.teachers import PRESETS, Teacher, make_params
@@ -141,20 +141,11 @@ def build_parser():
 
 def main(argv: list[str]) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
-    try:
-        cfg = load_config(args)
-        if args.user is not None:
-            cfg.transport.user, cfg.transport.password = args.user, args.password or ""
-        for flag, key in (("delay", "delay_s"), ("labeller", "labeller"), ("max_labels", "max_labels"),
-                          ("host", "http_host"), ("port", "http_port")):
-            if getattr(args, flag) is not None:
-                setattr(cfg.label, key, getattr(args, flag))
-        if args.synthetic is not None:
-            cfg.label.synthetic = args.synthetic
-        cfg.validate()
-    except ConfigError as exc:
-        parser.error(str(exc))
+    args, cfg = parse_config(parser, argv, {"delay": "label.delay_s", "labeller": "label.labeller",
+                                            "max_labels": "label.max_labels", "host": "label.http_host",
+                                            "port": "label.http_port", "synthetic": "label.synthetic"})
+    if args.user is not None:
+        cfg.transport.user, cfg.transport.password = args.user, args.password or ""
     labeller = default_labeller_id(cfg, cfg.label.synthetic)
     logging.basicConfig(level=logging.INFO, format=f"%(asctime)s {labeller} %(levelname)s %(message)s")
     if cfg.label.synthetic:

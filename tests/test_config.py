@@ -62,3 +62,19 @@ def test_cli_fails_at_start_naming_the_setting():
     out = subprocess.run([sys.executable, str(ROOT / "launch.py"), "router", "--set", "actor.bogus=1"],
                          capture_output=True, text=True, timeout=60, cwd=ROOT)
     assert out.returncode == 2 and "actor.bogus" in out.stderr
+
+
+def test_command_flags_set_their_settings_and_are_validated():
+    parser = build_arg_parser("t", "t")
+    parser.add_argument("--num-actors", type=int, default=None)
+    flags = {"num_actors": "actor.num_actors"}
+    assert load_config(parser.parse_args(["--set", "actor.num_actors=3"]), flags).actor.num_actors == 3  # flag unset
+    assert load_config(parser.parse_args(["--num-actors", "5", "--set", "actor.num_actors=3"]), flags).actor.num_actors == 5
+    with pytest.raises(ConfigError, match="actor.num_actors must be >= 1"):
+        load_config(parser.parse_args(["--num-actors", "0"]), flags)
+
+
+def test_launch_all_flag_with_a_bad_value_fails_at_start_naming_the_setting(tmp_path):
+    done = subprocess.run([sys.executable, str(ROOT / "launch.py"), "all", "--num-actors", "0", "--run-dir",
+                           str(tmp_path)], capture_output=True, text=True, timeout=60, cwd=ROOT)
+    assert done.returncode == 2 and "actor.num_actors must be >= 1" in done.stderr
