@@ -44,6 +44,8 @@ def test_resolved_config_saved_and_reloadable(tmp_path):
     (["--set", "actor.deterministic=maybe"], "actor.deterministic"),
     (["--set", "learner.reward=oracle"], "learner.reward"),
     (["--set", "transport.mode=satellite"], "transport.mode"),
+    (["--set", "actor.chunks_ahead=-1"], "actor.chunks_ahead"),
+    (["--set", "reward.pretrain=perhaps"], "reward.pretrain"),
     (["--set", "actor.chunk_len"], "SECTION.KEY=VALUE"),
 ])
 def test_bad_settings_name_the_setting(argv, needle):
