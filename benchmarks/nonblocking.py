@@ -3,7 +3,9 @@ both measured here with ``launch.py all`` on Crafter; seed mode (``learner.wait_
 blocking loop) beside it with the same slow labeller.
 
 Throughput is read from the learner's metrics (``metrics/learner.jsonl``): env steps trained between its
-first and last iteration ÷ the time between them (start-up excluded), summed over rounds. Each run is stopped
+first and last iteration ÷ the time between them (start-up excluded), summed over rounds; in the labelled modes
+from the first iteration scored by a reward model on (before it they train on zero reward and score nothing,
+as the no-labeller mode always does), so the ratio also charges them for scoring r̂(o_t). Each run is stopped
 after a fixed wall-clock budget with SIGTERM (the supervisor shuts everything down cleanly). The three modes
 run in rounds, the order reversed every other round (none, slow, seed, then seed, slow, none, ...), so a
 change in machine load during the benchmark falls on every mode alike.
@@ -96,6 +98,16 @@ def run_all(run_dir: Path, seconds: float, sets: list[str], labeller: str, pin: 
     return {"lines": lines, "summary": summary}
 
 
+def scored(lines: list[dict]) -> list[dict]:
+    """The iterations from the first one trained on reward-model scores on (all of them when none ever was).
+
+    A labelled run trains on zero reward, scoring nothing, until the reward service's first model (~15 labels,
+    over a minute at 1 label / 5 s); counting that start would credit the labelled modes with skipped work.
+    """
+    start = next((i for i, l in enumerate(lines) if l.get("reward_version", 0) > 0), None)
+    return lines if start is None else lines[start:]
+
+
 def steps_and_seconds(lines: list[dict]) -> tuple[float, float]:
     """Env steps trained between the first and the last iteration, and the seconds between them."""
     if len(lines) < 2:
@@ -106,16 +118,16 @@ def steps_and_seconds(lines: list[dict]) -> tuple[float, float]:
 
 def throughput(rounds: list[list[dict]]) -> float | None:
     """Env steps trained per second over all rounds of one mode (None when no round trained twice)."""
-    parts = [steps_and_seconds(lines) for lines in rounds]
+    parts = [steps_and_seconds(scored(lines)) for lines in rounds]
     seconds = sum(t for _, t in parts)
     return sum(n for n, _ in parts) / seconds if seconds > 0 else None
 
 
 def main(argv: list[str]) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--quick", action="store_true", help="3 modes × 4 minutes instead of 3 × 10 minutes")
+    parser.add_argument("--quick", action="store_true", help="3 modes × 4 minutes instead of 3 × 10 minutes (3 rounds each)")
     parser.add_argument("--seconds", type=float, default=None, help="wall-clock budget per mode (all rounds)")
-    parser.add_argument("--rounds", type=int, default=2, help="rounds the budget is split into (order alternates)")
+    parser.add_argument("--rounds", type=int, default=3, help="rounds the budget is split into (order alternates)")
     parser.add_argument("--labels-per-aux", type=int, default=5, help="K of seed mode (learner.wait_for_labels)")
     parser.add_argument("--keep", default="", help="keep the run directories under this folder")
     parser.add_argument("--no-pin", dest="pin", action="store_false",
@@ -142,16 +154,23 @@ def main(argv: list[str]) -> int:
     rates = {name: throughput(r["rounds"]) for name, r in runs.items()}
     ratio = rates["slow_labeller"] / rates["none"] if rates["none"] and rates["slow_labeller"] is not None else None
     seed_ratio = rates["seed_mode"] / rates["none"] if rates["none"] and rates["seed_mode"] is not None else None
+    # each round's slow ÷ none: neighbours in time, so their spread shows how noisy this machine was
+    round_ratios = [round(s / n, 3) if n and s else None for s, n in
+                    ((throughput([a]), throughput([b])) for a, b in zip(runs["slow_labeller"]["rounds"], runs["none"]["rounds"]))]
     label_wait = sum(l.get("label_wait_seconds", 0.0) for l in runs["seed_mode"]["lines"])
     print(json.dumps({
         "bench": "nonblocking", "ratio": None if ratio is None else round(ratio, 3), "target": TARGET,
         "met": ratio is not None and ratio >= TARGET,
         "seed_mode_ratio": None if seed_ratio is None else round(seed_ratio, 3),
+        "round_ratios": round_ratios,
         "steps_per_s": {k: None if v is None else round(v, 2) for k, v in rates.items()},
         "iterations": {k: len(r["lines"]) for k, r in runs.items()},
         "labels_stored_last_round": {k: r["summary"].get("labels_stored") for k, r in runs.items()},
         "reward_version_used": {k: (r["lines"][-1].get("reward_version") if r["lines"] else None)
                                 for k, r in runs.items()},
+        # share of each mode's iterations trained on reward-model scores (only those are timed, see scored())
+        "scored_fraction": {k: (round(sum(l.get("reward_version", 0) > 0 for l in r["lines"]) / len(r["lines"]), 2)
+                                if r["lines"] else None) for k, r in runs.items()},
         "seed_mode_label_wait_s": round(label_wait, 1),
         # the learner's own view: seconds it waited for labels, and its mean compute per iteration (on a shared
         # machine the runs' CPU share differs, which moves the ratio both ways; waiting is what blocking means)

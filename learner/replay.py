@@ -48,6 +48,8 @@ class Chunk:
     next_first: bool                      # True when the last step ended its episode
     policy_state: list[np.ndarray]        # policy state at the chunk's start, batch axis of size 1
     env_reward_t: np.ndarray | None = None  # float32 [T]: true env reward (metrics / reward=env only)
+    reward_t: np.ndarray | None = None    # float32 [T]: r̂(o_t), scored on arrival (learner/rewards.py)...
+    reward_version: int = -1              # ...by this reward-model version (-1: not scored)
 
     @property
     def length(self) -> int:

@@ -4,7 +4,8 @@ Consumes trajectory chunks on ``traj/*`` (BLOCK: nothing is lost on the way; a t
 the time into a pool, so they never queue unseen in Zenoh's buffers). Drops chunks more than
 ``learner.max_policy_lag`` versions old, and the oldest beyond ``learner.max_pending_chunks`` (both counted;
 lag histograms logged), and trains on the freshest. Scores each batch with the newest reward-model weights
-it holds (``weights/reward``; ``learner.reward=env`` uses the true env reward, for baselines only), trains
+it holds (``weights/reward``; chunks are scored as they arrive, see ``learner/rewards.py``; ``learner.reward=env``
+uses the true env reward, for baselines only), trains
 one PPG iteration per ``learner.batch_chunks`` chunks and publishes each new policy version
 (``weights/policy`` + the ``weights/policy/latest`` queryable for late joiners).
 
@@ -31,55 +32,17 @@ import torch
 from common.config import build_arg_parser, parse_config, save_resolved
 from common.envs import make_env
 from common.models.factory import make_policy
-from common.transport import Node, WeightsFollower, WeightsPublisher
+from common.transport import Node, WeightsPublisher
 from common.weights_blob import pack_state
 from common.wire import Preference, TrajChunk
 from learner import checkpoint
 from learner.intake import ChunkIntake, ChunkRejected, policy_signature
 from common.metrics import MetricsLog
 from learner.ppg import IterationInterrupted, PPGLearner
+from learner.rewards import ChunkRewards, RewardSource
 
 log = logging.getLogger("hppg.learner")
 PUBLISHED_FILE = "learner_published_version"
-
-
-class RewardSource:
-    """The newest reward-model scorer this learner holds (``reward=model``) or the env reward (``reward=env``)."""
-
-    def __init__(self, node: Node, mode: str, device: str):
-        self.mode, self.device, self.node = mode, device, node
-        self.version = 0
-        self.scorer = None
-        self._follower = WeightsFollower(node, "reward") if mode == "model" else None
-        self._warned_missing = False
-
-    def refresh(self, force: bool = False) -> None:
-        if self._follower is None:
-            return
-        blob = self._follower.poll(force_query=force or self.scorer is None, timeout=2.0)
-        if blob is None:
-            return
-        from reward_service.scoring import RewardScorer, RewardWeightsError
-        try:
-            self.scorer = RewardScorer.from_weights(blob.blob, device=self.device)
-        except RewardWeightsError as exc:
-            self.node.counters.inc("rejected/weights/reward/latest")
-            log.warning("ignoring reward weights v%d: %s", blob.version, exc)
-            return
-        self.version = blob.version
-        log.info("scoring with reward model version %d", self.version)
-
-    def rewards(self, chunks) -> list[np.ndarray]:
-        if self.mode == "env":
-            return [c.env_reward_t for c in chunks]
-        if self.scorer is None:  # no reward model yet: train on zero reward (logged as reward_version 0)
-            if not self._warned_missing:
-                log.warning("no reward weights yet; training on zero reward until version 1 arrives")
-                self._warned_missing = True
-            return [np.zeros(c.length, np.float32) for c in chunks]
-        frames = np.concatenate([c.obs_thwc for c in chunks])       # r̂(o_t) of each step's observation
-        scores = self.scorer.score(frames)
-        return list(scores.reshape(len(chunks), -1))
 
 
 class LabelWaiter:
@@ -121,8 +84,10 @@ class ChunkPool:
     chunks, then the oldest beyond ``max_pending``, all counted) and trains on the freshest.
     """
 
-    def __init__(self, node: Node, inbox, intake: ChunkIntake, learner: PPGLearner, max_pending: int):
+    def __init__(self, node: Node, inbox, intake: ChunkIntake, learner: PPGLearner, max_pending: int,
+                 rewards: ChunkRewards | None = None):
         self.node, self.inbox, self.intake, self.learner, self.max_pending = node, inbox, intake, learner, max_pending
+        self.rewards = rewards        # scores accepted chunks on arrival (see learner/rewards.py)
         self._lock = threading.Condition()
         self.lock = self._lock        # hold it to read the learner's drop counters/histograms consistently
         self._pending: list = []
@@ -144,6 +109,8 @@ class ChunkPool:
                     log.warning("rejected chunk from %s: %s", key, exc)
                     continue
                 returns += list(msg.episode_returns)
+            if self.rewards is not None:
+                self.rewards.score_on_arrival(accepted)
             with self._lock:
                 self._pending = self.learner.trim_pending(self._pending + accepted, self.max_pending)
                 self._episode_returns += returns
@@ -252,13 +219,13 @@ def main(argv: list[str]) -> int:
         rewards.refresh(force=True)
         log.info("learner up: version %d, reward=%s, batch %d chunks × %d steps", learner.counters.policy_version,
                  lc.reward, lc.batch_chunks, cfg.actor.chunk_len)
-        pool = ChunkPool(node, inbox, intake, learner, lc.max_pending_chunks or 4 * lc.batch_chunks)
+        pool = ChunkPool(node, inbox, intake, learner, lc.max_pending_chunks or 4 * lc.batch_chunks, rewards)
         last_iteration_end = time.monotonic()
         while not node.stop.is_set():
+            rewards.refresh()                  # before take: chunks arriving from now on are scored by it
             chunks, episode_returns = pool.take(lc.batch_chunks)
             if chunks is None:
                 continue
-            rewards.refresh()
             lags = [learner.counters.policy_version - c.policy_version for c in chunks]
             t0 = time.monotonic()
             label_wait = []

@@ -125,7 +125,7 @@ def test_reward_source_scores_with_the_newest_reward_weights(bus):
 
     from common.transport import WeightsPublisher
     from learner.replay import Chunk
-    from learner.service import RewardSource
+    from learner.rewards import RewardSource
     from reward_service.ensemble import RewardEnsemble
     from reward_service.normalise import RewardNormaliser
     from reward_service.scoring import RewardScorer, export_weights

@@ -1,0 +1,102 @@
+"""Where the learner's rewards come from: the newest reward-model weights it holds, or the env (baselines).
+
+``reward=model``: chunks are scored **on arrival**, on the thread that drains ``traj/*``, with the newest
+scorer held at that moment; each chunk keeps its r̂(o_t) and the version that scored it. When a batch is
+taken, any chunk scored by an older version than the newest now held is scored again, so every batch is
+still scored by the newest weights the learner holds (DESIGN: "the learner scores each batch with the newest
+reward weights it holds"), but the scoring itself mostly happens while the learner waits for chunks (or, on
+a multi-core host, beside training) instead of on the training path. Until the first weights arrive the
+reward is zero (logged as reward version 0).
+
+Precision stays float32: bfloat16 scoring was measured ~3× faster on AMX CPUs but moves normalised rewards by
+6–57 % of their std (an untrained ensemble's per-frame rewards differ far less than their common offset, and
+bfloat16 keeps ~3 significant digits of the offset), so it is not offered.
+"""
+from __future__ import annotations
+
+import logging
+import time
+
+import numpy as np
+
+from common.transport import Node, WeightsFollower
+from learner.replay import Chunk
+
+log = logging.getLogger("hppg.learner")
+
+
+class ChunkRewards:
+    """Pure core: score chunks with a swappable scorer; re-score what an older scorer scored."""
+
+    def __init__(self, mode: str):
+        self.mode = mode
+        self.scorer = None                 # reward_service.scoring.RewardScorer, swapped whole by set_scorer
+        self.frames_scored = 0             # frames through the reward model (arrival + re-scoring)
+        self._warned_missing = False
+
+    @property
+    def version(self) -> int:
+        scorer = self.scorer
+        return scorer.version if scorer is not None else 0
+
+    def set_scorer(self, scorer) -> None:
+        self.scorer = scorer               # one reference assignment: the drain thread sees old or new, whole
+
+    def _score(self, scorer, chunks: list[Chunk]) -> None:
+        if not chunks:
+            return
+        scores = scorer.score(np.concatenate([c.obs_thwc for c in chunks]))   # r̂(o_t) of each step's obs
+        self.frames_scored += len(scores)
+        for chunk, reward_t in zip(chunks, scores.reshape(len(chunks), -1)):
+            chunk.reward_t, chunk.reward_version = reward_t, scorer.version
+
+    def score_on_arrival(self, chunks: list[Chunk]) -> None:
+        """Drain thread: score newly accepted chunks with the scorer held now (nothing to do without one)."""
+        scorer = self.scorer
+        if self.mode == "model" and scorer is not None:
+            self._score(scorer, chunks)
+
+    def rewards(self, chunks: list[Chunk]) -> list[np.ndarray]:
+        """Per-step rewards of a batch, every chunk scored by the newest scorer held (stale ones re-scored)."""
+        if self.mode == "env":
+            return [c.env_reward_t for c in chunks]
+        scorer = self.scorer
+        if scorer is None:
+            if not self._warned_missing:
+                log.warning("no reward weights yet; training on zero reward until version 1 arrives")
+                self._warned_missing = True
+            return [np.zeros(c.length, np.float32) for c in chunks]
+        self._score(scorer, [c for c in chunks if c.reward_version != scorer.version])
+        return [c.reward_t for c in chunks]
+
+
+class RewardSource(ChunkRewards):
+    """The shell: follows ``weights/reward`` (``reward=model``) and swaps in a scorer per new version."""
+
+    def __init__(self, node: Node, mode: str, device: str):
+        super().__init__(mode)
+        self.node, self.device = node, device
+        self._follower = WeightsFollower(node, "reward") if mode == "model" else None
+        self._last_query = -float("inf")
+
+    def refresh(self, force: bool = False) -> None:
+        """Swap in newer announced weights; without any yet, also ask ``weights/reward/latest`` (every 10 s)."""
+        if self._follower is None:
+            return
+        if self.scorer is None and time.monotonic() - self._last_query > 10.0:
+            force = True
+        if force:
+            self._last_query = time.monotonic()
+        blob = self._follower.poll(force_query=force, timeout=2.0)
+        if blob is None:
+            return
+        from reward_service.scoring import RewardScorer, RewardWeightsError
+        try:
+            scorer = RewardScorer.from_weights(blob.blob, device=self.device)
+        except RewardWeightsError as exc:
+            self.node.counters.inc("rejected/weights/reward/latest")
+            log.warning("ignoring reward weights v%d: %s", blob.version, exc)
+            return
+        scorer.version = blob.version
+        self.set_scorer(scorer)
+        log.info("scoring with reward model version %d", self.version)

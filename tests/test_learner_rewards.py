@@ -1,0 +1,61 @@
+"""The learner's rewards: chunks scored on arrival, re-scored when newer weights arrive."""
+import numpy as np
+import torch
+
+from learner.replay import Chunk
+from learner.rewards import ChunkRewards
+from reward_service.ensemble import RewardEnsemble
+from reward_service.normalise import RewardNormaliser
+from reward_service.scoring import RewardScorer
+
+TINY = {"input_hw": 16, "channels": [8, 8], "hidden": 16}
+
+
+def _chunks(n: int, rng, T: int = 4) -> list[Chunk]:
+    return [Chunk(actor_id="a.0", seq=i, policy_version=0, obs_thwc=rng.integers(0, 256, (T, 16, 16, 3), np.uint8),
+                  first_t=np.zeros(T, bool), actions={"action": np.zeros(T, np.int64)},
+                  behaviour_logp_t=np.zeros(T, np.float32), next_obs_hwc=np.zeros((16, 16, 3), np.uint8),
+                  next_first=False, policy_state=[], env_reward_t=np.full(T, 7.0, np.float32)) for i in range(n)]
+
+
+def _scorer(version: int, seed: int, frames: np.ndarray) -> RewardScorer:
+    ensemble = RewardEnsemble("small", TINY, 3, seed=seed)
+    normaliser = RewardNormaliser(3)
+    with torch.no_grad():
+        normaliser.fit(ensemble.eval().member_rewards(torch.from_numpy(frames)).numpy())
+    return RewardScorer(ensemble, normaliser, version=version)
+
+
+def test_chunks_scored_on_arrival_are_not_scored_again_until_newer_weights():
+    rng = np.random.default_rng(0)
+    early, late = _chunks(3, rng), _chunks(2, rng)
+    frames = np.concatenate([c.obs_thwc for c in early + late])
+    v1, v2 = _scorer(1, 0, frames), _scorer(2, 1, frames)
+    source = ChunkRewards("model")
+    source.score_on_arrival(early)                               # no weights yet: nothing scored, zero reward
+    assert source.frames_scored == 0 and all(c.reward_version == -1 for c in early)
+    assert all(np.all(r == 0) for r in source.rewards(early)) and source.version == 0
+
+    source.set_scorer(v1)
+    source.score_on_arrival(early)
+    assert source.frames_scored == 12 and all(c.reward_version == 1 for c in early)
+    got = source.rewards(early)                                  # already scored by the newest: no second pass
+    assert source.frames_scored == 12
+    np.testing.assert_allclose(np.concatenate(got), v1.score(frames[:12]), atol=1e-6)
+
+    source.set_scorer(v2)                                        # newer weights: the batch is re-scored by them
+    source.score_on_arrival(late)
+    got = source.rewards(early + late)
+    assert source.frames_scored == 12 + 8 + 12 and source.version == 2
+    np.testing.assert_allclose(np.concatenate(got), v2.score(frames), atol=1e-6)
+    assert not np.allclose(np.concatenate(got), v1.score(frames), atol=1e-3)
+    assert all(c.reward_version == 2 for c in early + late)
+
+
+def test_env_mode_uses_the_env_reward_and_never_scores():
+    rng = np.random.default_rng(1)
+    chunks = _chunks(2, rng)
+    source = ChunkRewards("env")
+    source.set_scorer(_scorer(1, 0, chunks[0].obs_thwc))
+    source.score_on_arrival(chunks)
+    assert [r.tolist() for r in source.rewards(chunks)] == [[7.0] * 4] * 2 and source.frames_scored == 0
