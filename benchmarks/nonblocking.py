@@ -177,6 +177,8 @@ def main(argv: list[str]) -> int:
         "label_wait_s": {k: round(sum(l.get("label_wait_seconds", 0.0) for l in r["lines"]), 1) for k, r in runs.items()},
         "mean_train_s": {k: (round(sum(l["train_seconds"] for l in r["lines"]) / len(r["lines"]), 2) if r["lines"]
                              else None) for k, r in runs.items()},
+        "mean_train_cpu_s": {k: (round(sum(l.get("train_cpu_seconds", 0.0) for l in r["lines"]) / len(r["lines"]), 2)
+                                 if r["lines"] else None) for k, r in runs.items()},
         "seconds_per_mode": seconds, "rounds": rounds, "pinned": args.pin and dict(zip(("training", "labelling"), _cpu_halves())),
         "labels_per_aux": args.labels_per_aux, "quick": args.quick, "runs_dir": str(base)}))
     return 0

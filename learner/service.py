@@ -227,7 +227,7 @@ def main(argv: list[str]) -> int:
             if chunks is None:
                 continue
             lags = [learner.counters.policy_version - c.policy_version for c in chunks]
-            t0 = time.monotonic()
+            t0, cpu0 = time.monotonic(), time.thread_time()
             label_wait = []
 
             def before_aux():
@@ -252,6 +252,7 @@ def main(argv: list[str]) -> int:
                       "lag_histogram": lag_hist, "dropped_lag_histogram": dropped_hist,
                       "chunks_stale_dropped": learner.counters.chunks_dropped,
                       "train_seconds": now - t0, "iteration_seconds": now - last_iteration_end,
+                      "train_cpu_seconds": time.thread_time() - cpu0,   # this thread's CPU: < train_seconds = contention
                       "label_wait_seconds": float(sum(label_wait)),
                       "env_reward_mean": float(np.mean([c.env_reward_t.mean() for c in chunks]))}
             if episode_returns:
