@@ -1,7 +1,10 @@
 """The learner's rewards: chunks scored on arrival, re-scored when newer weights arrive."""
+import time
+
 import numpy as np
 import torch
 
+from common.wire import TrajChunk
 from learner.replay import Chunk
 from learner.rewards import ChunkRewards
 from reward_service.ensemble import RewardEnsemble
@@ -18,8 +21,8 @@ def _chunks(n: int, rng, T: int = 4) -> list[Chunk]:
                   next_first=False, policy_state=[], env_reward_t=np.full(T, 7.0, np.float32)) for i in range(n)]
 
 
-def _scorer(version: int, seed: int, frames: np.ndarray) -> RewardScorer:
-    ensemble = RewardEnsemble("small", TINY, 3, seed=seed)
+def _scorer(version: int, seed: int, frames: np.ndarray, kwargs: dict = TINY) -> RewardScorer:
+    ensemble = RewardEnsemble("small", kwargs, 3, seed=seed)
     normaliser = RewardNormaliser(3)
     with torch.no_grad():
         normaliser.fit(ensemble.eval().member_rewards(torch.from_numpy(frames)).numpy())
@@ -59,3 +62,41 @@ def test_env_mode_uses_the_env_reward_and_never_scores():
     source.set_scorer(_scorer(1, 0, chunks[0].obs_thwc))
     source.score_on_arrival(chunks)
     assert [r.tolist() for r in source.rewards(chunks)] == [[7.0] * 4] * 2 and source.frames_scored == 0
+
+
+def test_the_learner_shell_scores_chunks_as_they_arrive(bus):
+    """ChunkPool's drain thread scores each accepted chunk with the scorer held then; taking the batch costs
+    no second pass while the weights stay the same."""
+    from learner.intake import ChunkIntake, policy_signature
+    from learner.service import ChunkPool, build_learner
+    from tests.test_learner_service import InProcessActor
+
+    learner, obs_shape = build_learner(bus.cfg, seed=5)
+    heads, template = policy_signature(learner.policy, obs_shape)
+    intake = ChunkIntake(heads, template, obs_shape, bus.cfg.actor.chunk_len)
+    node = bus.node("learner", "l0")
+    inbox = node.subscribe(node.keys.traj_all(), TrajChunk, capacity=8, when_full="block")
+    actor = InProcessActor(bus)
+    rng = np.random.default_rng(4)
+    scorer = _scorer(1, 0, rng.integers(0, 256, (32, *obs_shape), np.uint8), kwargs={"channels": [8, 8],
+                                                                                     "hidden": 16})
+    rewards = ChunkRewards("model")
+    rewards.set_scorer(scorer)
+    pool = ChunkPool(node, inbox, intake, learner, 8, rewards)
+    try:
+        T = bus.cfg.actor.chunk_len
+        deadline = time.monotonic() + 30
+        while rewards.frames_scored < 2 * T and time.monotonic() < deadline:
+            actor.send_chunk()
+            time.sleep(0.3)
+        assert rewards.frames_scored >= 2 * T                    # scored on the drain thread, before any take
+        batch, _ = pool.take(2, timeout=5)
+        assert batch is not None and all(c.reward_version == 1 for c in batch)
+        scored_before = rewards.frames_scored
+        got = rewards.rewards(batch)
+        assert rewards.frames_scored == scored_before             # no second pass for the same version
+        np.testing.assert_allclose(np.concatenate(got), scorer.score(np.concatenate([c.obs_thwc for c in batch])),
+                                   atol=1e-6)
+    finally:
+        node.stop.set()
+        pool._thread.join(timeout=5)
