@@ -123,6 +123,12 @@ def throughput(rounds: list[list[dict]]) -> float | None:
     return sum(n for n, _ in parts) / seconds if seconds > 0 else None
 
 
+def per_mode_mean(runs: dict, value) -> dict:
+    """Mode -> mean of ``value(line)`` over all its learner lines, 2 decimals (None for a mode with none)."""
+    return {k: (round(sum(value(l) for l in r["lines"]) / len(r["lines"]), 2) if r["lines"] else None)
+            for k, r in runs.items()}
+
+
 def main(argv: list[str]) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--quick", action="store_true", help="3 modes × 4 minutes instead of 3 × 10 minutes (3 rounds each)")
@@ -169,16 +175,13 @@ def main(argv: list[str]) -> int:
         "reward_version_used": {k: (r["lines"][-1].get("reward_version") if r["lines"] else None)
                                 for k, r in runs.items()},
         # share of each mode's iterations trained on reward-model scores (only those are timed, see scored())
-        "scored_fraction": {k: (round(sum(l.get("reward_version", 0) > 0 for l in r["lines"]) / len(r["lines"]), 2)
-                                if r["lines"] else None) for k, r in runs.items()},
+        "scored_fraction": per_mode_mean(runs, lambda l: l.get("reward_version", 0) > 0),
         "seed_mode_label_wait_s": round(label_wait, 1),
         # the learner's own view: seconds it waited for labels, and its mean compute per iteration (on a shared
         # machine the runs' CPU share differs, which moves the ratio both ways; waiting is what blocking means)
         "label_wait_s": {k: round(sum(l.get("label_wait_seconds", 0.0) for l in r["lines"]), 1) for k, r in runs.items()},
-        "mean_train_s": {k: (round(sum(l["train_seconds"] for l in r["lines"]) / len(r["lines"]), 2) if r["lines"]
-                             else None) for k, r in runs.items()},
-        "mean_train_cpu_s": {k: (round(sum(l.get("train_cpu_seconds", 0.0) for l in r["lines"]) / len(r["lines"]), 2)
-                                 if r["lines"] else None) for k, r in runs.items()},
+        "mean_train_s": per_mode_mean(runs, lambda l: l["train_seconds"]),
+        "mean_train_cpu_s": per_mode_mean(runs, lambda l: l.get("train_cpu_seconds", 0.0)),
         "seconds_per_mode": seconds, "rounds": rounds, "pinned": args.pin and dict(zip(("training", "labelling"), _cpu_halves())),
         "labels_per_aux": args.labels_per_aux, "quick": args.quick, "runs_dir": str(base)}))
     return 0

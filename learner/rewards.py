@@ -4,8 +4,9 @@
 scorer held at that moment; each chunk keeps its r̂(o_t) and the version that scored it. When a batch is
 taken, any chunk scored by an older version than the newest now held is scored again, so every batch is
 still scored by the newest weights the learner holds (DESIGN: "the learner scores each batch with the newest
-reward weights it holds"), but the scoring itself mostly happens while the learner waits for chunks (or, on
-a multi-core host, beside training) instead of on the training path. Until the first weights arrive the
+reward weights it holds"). Scoring leaves the training path when chunks arrive before their batch is complete
+(a batch of several actor rounds, or ``actor.chunks_ahead`` ≥ 1) or the host has a spare core; when a whole
+batch arrives at once on a busy core it costs the same as scoring at take. Until the first weights arrive the
 reward is zero (logged as reward version 0).
 
 Precision stays float32: bfloat16 scoring was measured ~3× faster on AMX CPUs but moves normalised rewards by

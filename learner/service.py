@@ -85,7 +85,7 @@ class ChunkPool:
     """
 
     def __init__(self, node: Node, inbox, intake: ChunkIntake, learner: PPGLearner, max_pending: int,
-                 rewards: ChunkRewards | None = None):
+                 rewards: ChunkRewards):
         self.node, self.inbox, self.intake, self.learner, self.max_pending = node, inbox, intake, learner, max_pending
         self.rewards = rewards        # scores accepted chunks on arrival (see learner/rewards.py)
         self._lock = threading.Condition()
@@ -109,8 +109,7 @@ class ChunkPool:
                     log.warning("rejected chunk from %s: %s", key, exc)
                     continue
                 returns += list(msg.episode_returns)
-            if self.rewards is not None:
-                self.rewards.score_on_arrival(accepted)
+            self.rewards.score_on_arrival(accepted)
             with self._lock:
                 self._pending = self.learner.trim_pending(self._pending + accepted, self.max_pending)
                 self._episode_returns += returns
