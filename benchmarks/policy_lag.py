@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from nonblocking import SMALL, run_all  # noqa: E402  (same runner and small settings)
+from _systems import SMALL, run_all  # noqa: E402
 
 TARGET_MEDIAN = 1.0
 
