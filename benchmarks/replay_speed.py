@@ -4,7 +4,8 @@ The thesis' learner (before its broken "batch fix") recomputed log-probs by feed
 32-step minibatch one at a time, carrying the recurrent state (§3.3.1 "Each observation and action in the
 mini-batch must be iterated"). Ours replays whole chunks ``[B,T]`` from their stored start state in one
 forward. Both do the same work here: one PPO policy-loss forward + backward + Adam step over every step of
-the same chunks with the same policy; we time both and report time(per-step) / time(batched).
+the same chunks with the same policy; after an untimed pass of each on the same shapes, we time both
+``--repeats`` times, alternating, and report median time(per-step) / median time(batched).
 
     python benchmarks/replay_speed.py [--quick]
 """
@@ -88,8 +89,11 @@ def train_per_step(policy, data, steps_per_mb: int) -> float:
 def main(argv: list[str]) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--quick", action="store_true", help="2 chunks × 32 steps instead of 8 × 64")
-    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--threads", type=int, default=2, help="torch CPU threads for both ways")
+    parser.add_argument("--repeats", type=int, default=3, help="timed runs of each way (the ratio of the medians)")
     args = parser.parse_args(argv)
+    if args.repeats < 1 or args.threads < 1:
+        parser.error("--repeats and --threads must be >= 1")
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     cfg = Config()
@@ -99,17 +103,22 @@ def main(argv: list[str]) -> int:
     env.close()
     data = make_data(policy, n_chunks, T, int(env.action_space.n))
     chunks_per_mb = n_chunks if args.quick else n_chunks // 2
-    warm = tuple(x[:1, :2] if torch.is_tensor(x) and x.dim() >= 2 else x for x in data[:5]) + (
-        unflatten_state(data[5], [None if t is None else t[:1] for t in flatten_state(data[5])]),)
-    train_batched(copy.deepcopy(policy), warm, 1)             # warm-up: first-call allocations, untimed
-    train_per_step(copy.deepcopy(policy), warm, 2)
-    batched = train_batched(copy.deepcopy(policy), data, chunks_per_mb=chunks_per_mb)
-    per_step = train_per_step(copy.deepcopy(policy), data, steps_per_mb=32)
-    ratio = per_step / batched
+    # warm-up on the very shapes timed (oneDNN and the allocator pay first-call costs per shape), untimed
+    train_batched(copy.deepcopy(policy), data, chunks_per_mb=chunks_per_mb)
+    train_per_step(copy.deepcopy(policy), data, steps_per_mb=32)
+    batched, per_step = [], []
+    for r in range(args.repeats):  # alternate which goes first, so a change in machine load hits both
+        for name in (("batched", "per_step") if r % 2 == 0 else ("per_step", "batched")):
+            if name == "batched":
+                batched.append(train_batched(copy.deepcopy(policy), data, chunks_per_mb=chunks_per_mb))
+            else:
+                per_step.append(train_per_step(copy.deepcopy(policy), data, steps_per_mb=32))
+    ratio = float(np.median(per_step) / np.median(batched))
     print(json.dumps({"bench": "replay_speed", "ratio": round(ratio, 2), "target": TARGET, "met": ratio >= TARGET,
-                      "batched_s": round(batched, 3), "per_step_s": round(per_step, 3), "steps": n_chunks * T,
-                      "chunks": n_chunks, "chunk_len": T, "chunks_per_minibatch": chunks_per_mb, "policy": cfg.policy.arch, "threads": args.threads,
-                      "quick": args.quick}))
+                      "repeat_ratios": [round(p / b, 2) for p, b in zip(per_step, batched)],
+                      "batched_s": round(float(np.median(batched)), 3), "per_step_s": round(float(np.median(per_step)), 3),
+                      "steps": n_chunks * T, "chunks": n_chunks, "chunk_len": T, "chunks_per_minibatch": chunks_per_mb,
+                      "policy": cfg.policy.arch, "threads": args.threads, "repeats": args.repeats, "quick": args.quick}))
     return 0
 
 
