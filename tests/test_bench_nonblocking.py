@@ -1,0 +1,57 @@
+"""The nonblocking benchmark's timing and placement on hand-made metric lines and real processes."""
+from __future__ import annotations
+
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "benchmarks"))
+import nonblocking  # noqa: E402
+from _systems import Placement  # noqa: E402
+
+
+def line(t: float, steps: int, reward_version: int = 0) -> dict:
+    return {"time": t, "env_steps": steps, "reward_version": reward_version}
+
+
+def test_steps_between_interpolates_inside_iterations():
+    lines = [line(0.0, 0), line(10.0, 100), line(20.0, 300)]
+    assert nonblocking.steps_between(lines, 5.0, 15.0) == pytest.approx(150.0)   # 50 -> 200
+    assert nonblocking.steps_between(lines, 0.0, 20.0) == pytest.approx(300.0)
+
+
+def test_labelled_modes_are_timed_from_their_first_scored_iteration():
+    lines = [line(1.0, 128), line(2.0, 256), line(3.0, 384, reward_version=2), line(4.0, 512, reward_version=2)]
+    assert nonblocking.timed_from(lines, labelled=True) == 3.0
+    assert nonblocking.timed_from(lines, labelled=False) == 1.0
+    assert nonblocking.timed_from(lines[:2], labelled=True) is None
+
+
+def test_a_waiting_mode_measures_slower_over_the_common_window():
+    steady = [line(float(t), 100 * t) for t in range(11)]
+    waits = [line(0.0, 0), line(5.0, 100), line(10.0, 200)]       # trains one step in five seconds' worth
+    rates = nonblocking.rates({"none": steady, "seed_mode": waits}, 2.0, 8.0)
+    assert rates["none"] == pytest.approx(100.0)
+    assert rates["seed_mode"] == pytest.approx(20.0)
+
+
+def test_placement_tells_each_runs_sides_apart(tmp_path):
+    run, sibling = tmp_path / "run", tmp_path / "run-2"
+    sleeper = "import time; time.sleep(60)"
+    procs = [subprocess.Popen([sys.executable, "-c", sleeper, "launch.py", role, "--config", str(d / "config.toml")])
+             for role, d in (("learner", run), ("reward", run), ("actor", sibling))]
+    try:
+        placement = Placement({"a": run}, pin=False)
+        deadline = time.monotonic() + 10
+        sides = [None] * len(procs)
+        while time.monotonic() < deadline and None in sides[:2]:
+            sides = [placement._side(Path(f"/proc/{p.pid}")) for p in procs]
+            time.sleep(0.05)
+        assert sides == [("a", "training"), ("a", "labelling"), None]   # run-2 is not a part of run
+    finally:
+        for p in procs:
+            p.kill()
+            p.wait()
