@@ -1,6 +1,6 @@
 """Env steps trained per second by `launch.py all` on Crafter ÷ raw env stepping (target ≥ 0.5).
 
-Side by side in one run: (1) `launch.py all` with a synthetic labeller, its trained-steps rate taken from the
+In one run, one after the other: (1) `launch.py all` with a synthetic labeller, its trained-steps rate taken from the
 learner's metrics between its first and last iteration (start-up excluded); (2) the same number of actor
 processes stepping Crafter with random actions and nothing else, for the same wall time.
 """

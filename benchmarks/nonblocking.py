@@ -10,7 +10,8 @@ work between runs). Each system is placed as if on separate hosts (``_systems.Pl
 labeller, router) the other half, and every side of every system has its own CPU control group of equal weight.
 So the three training sides split their CPUs evenly: a learner that waits for labels hands its share to the
 others (and so measures as slower), a learner that does extra work for the labels (scoring r̂(o_t), loading
-new reward weights) pays for it from its own share.
+new reward weights) pays for it from its own share. Control groups need root (cgroup v1 ``cpu`` or v2); without
+them the systems share by thread count and the result line says ``"cpu_groups": false``.
 
 Throughput is read from the learner's metrics (``metrics/learner.jsonl``): env steps trained, interpolated
 between iterations, over one window common to all modes. The window opens when every labelled mode has trained
