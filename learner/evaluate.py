@@ -7,6 +7,11 @@ Without ``--config``, a checkpoint is evaluated under the config its learner sav
 (``config.learner.toml``), so the policy is built exactly as the learner built it; ``--set`` overrides
 apply on top (e.g. ``--set env.max_episode_steps=500``). Actions are sampled (stochastic policy), one env, one step at a time, carrying state.
 Prints one JSON line.
+
+Episode k starts from seed ``--seed + k``: the same worlds for every policy evaluated. Crafter itself is not
+reproducible step for step across processes (its creature balancing picks from sets of objects, which iterate
+in memory-address order), so two runs of the same command give the same worlds but not the same episodes; with
+few episodes the mean moves accordingly (random actions, 5 episodes: 0.7 to 1.7 here).
 """
 from __future__ import annotations
 
