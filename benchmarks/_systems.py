@@ -88,7 +88,7 @@ class Placement:
         self.groups = CpuGroups([f"{n}-{side}" for n in run_dirs for side in ("training", "labelling")]
                                 if group else [])
         self._stop = threading.Event()
-        self._done: set[int] = set()
+        self._placed: dict[int, tuple[str, str]] = {}   # pid -> (system, side) it was placed as
         self._thread = threading.Thread(target=self._loop, daemon=True)
 
     def __enter__(self) -> "Placement":
@@ -101,20 +101,20 @@ class Placement:
         self.groups.close()
 
     def _loop(self) -> None:
+        """Place each process by its command as it is now: a child seen between fork and exec still shows its
+        parent's command (``all``, the labelling side), so a process whose side changes is placed again."""
         training, labelling = cpu_halves()
         while not self._stop.wait(0.5):
             for proc in Path("/proc").iterdir():
-                if not proc.name.isdigit() or int(proc.name) in self._done:
-                    continue
-                placed = self._side(proc)
-                if placed is None:
+                placed = self._side(proc) if proc.name.isdigit() else None
+                if placed is None or self._placed.get(int(proc.name)) == placed:
                     continue
                 name, side = placed
                 self.groups.add(f"{name}-{side}", int(proc.name))
                 if self.pin:
                     cpus = training if side == "training" else labelling
                     subprocess.run(["taskset", "-a", "-p", "-c", cpus, proc.name], capture_output=True)
-                self._done.add(int(proc.name))
+                self._placed[int(proc.name)] = placed
 
     def _side(self, proc: Path) -> tuple[str, str] | None:
         """(system name, "training" | "labelling") of a ``launch.py`` process of one of the runs, else None."""

@@ -1,6 +1,7 @@
 """The nonblocking benchmark's timing and placement on hand-made metric lines and real processes."""
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 import time
@@ -10,7 +11,7 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "benchmarks"))
 import nonblocking  # noqa: E402
-from _systems import Placement  # noqa: E402
+from _systems import Placement, cpu_halves  # noqa: E402
 
 
 def line(t: float, steps: int, reward_version: int = 0) -> dict:
@@ -55,3 +56,33 @@ def test_placement_tells_each_runs_sides_apart(tmp_path):
         for p in procs:
             p.kill()
             p.wait()
+
+
+def _cpus(text: str) -> set[int]:
+    return {int(c) for c in text.split(",")}
+
+
+def _wait_for_affinity(pid: int, cpus: set[int], seconds: float = 10.0) -> set[int]:
+    deadline = time.monotonic() + seconds
+    while time.monotonic() < deadline and os.sched_getaffinity(pid) != cpus:
+        time.sleep(0.05)
+    return os.sched_getaffinity(pid)
+
+
+def test_placement_moves_a_child_whose_command_changes_at_exec(tmp_path):
+    """A child seen between fork and exec shows its parent's command (``all``: labelling side); once it has
+    exec'd into a learner it must be moved to the training CPUs."""
+    run, go = tmp_path / "run", tmp_path / "go"
+    exec_learner = (f"import os, sys, time\nwhile not os.path.exists({str(go)!r}): time.sleep(0.05)\n"
+                    f"os.execv(sys.executable, [sys.executable, '-c', 'import time; time.sleep(60)', 'launch.py', "
+                    f"'learner', '--config', {str(run / 'config.toml')!r}])")
+    proc = subprocess.Popen([sys.executable, "-c", exec_learner, "launch.py", "all", "--run-dir", str(run)])
+    training, labelling = (_cpus(c) for c in cpu_halves())
+    try:
+        with Placement({"a": run}, pin=True):
+            assert _wait_for_affinity(proc.pid, labelling) == labelling
+            go.touch()
+            assert _wait_for_affinity(proc.pid, training) == training
+    finally:
+        proc.kill()
+        proc.wait()
