@@ -71,6 +71,8 @@ def main(argv: list[str]) -> int:
     args = parser.parse_args(argv)
     if args.labels_per_aux < 1:
         parser.error("--labels-per-aux must be >= 1")
+    if args.seconds is not None and args.seconds <= 0:
+        parser.error("--seconds must be > 0")
     seconds = args.seconds or (240.0 if args.quick else 600.0)
     base = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="hppg-nonblocking-"))
     slow = ["label.delay_s=5"]
@@ -97,6 +99,10 @@ def main(argv: list[str]) -> int:
         return 1
     t0, t1 = max(starts), min(ends)
     whole = rates(runs, t0, t1)
+    if whole["none"] <= 0:
+        report("nonblocking", 0.0, TARGET, error="the no-labeller mode trained nothing inside the window; see "
+               "the logs", runs_dir=str(base), window_s=round(t1 - t0, 1))
+        return 1
     cuts = np.linspace(t0, t1, 4)
     thirds = [rates(runs, a, b) for a, b in zip(cuts[:-1], cuts[1:])]
     in_window = {name: [l for l in lines if t0 <= l["time"] <= t1] for name, lines in runs.items()}

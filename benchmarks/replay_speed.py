@@ -92,8 +92,9 @@ def main(argv: list[str]) -> int:
     parser.add_argument("--threads", type=int, default=2, help="torch CPU threads for both ways")
     parser.add_argument("--repeats", type=int, default=3, help="timed runs of each way (the ratio of the medians)")
     args = parser.parse_args(argv)
-    if args.repeats < 1 or args.threads < 1:
-        parser.error("--repeats and --threads must be >= 1")
+    for name in ("repeats", "threads"):
+        if getattr(args, name) < 1:
+            parser.error(f"--{name} must be >= 1, got {getattr(args, name)}")
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     cfg = Config()
@@ -103,16 +104,19 @@ def main(argv: list[str]) -> int:
     env.close()
     data = make_data(policy, n_chunks, T, int(env.action_space.n))
     chunks_per_mb = n_chunks if args.quick else n_chunks // 2
-    # warm-up on the very shapes timed (oneDNN and the allocator pay first-call costs per shape), untimed
-    train_batched(copy.deepcopy(policy), data, chunks_per_mb=chunks_per_mb)
-    train_per_step(copy.deepcopy(policy), data, steps_per_mb=32)
+
+    def run_batched() -> float:
+        return train_batched(copy.deepcopy(policy), data, chunks_per_mb=chunks_per_mb)
+
+    def run_per_step() -> float:
+        return train_per_step(copy.deepcopy(policy), data, steps_per_mb=32)
+
+    run_batched(), run_per_step()  # warm-up on the very shapes timed (oneDNN, allocator: first-call costs), untimed
     batched, per_step = [], []
+    ways = [(batched, run_batched), (per_step, run_per_step)]
     for r in range(args.repeats):  # alternate which goes first, so a change in machine load hits both
-        for name in (("batched", "per_step") if r % 2 == 0 else ("per_step", "batched")):
-            if name == "batched":
-                batched.append(train_batched(copy.deepcopy(policy), data, chunks_per_mb=chunks_per_mb))
-            else:
-                per_step.append(train_per_step(copy.deepcopy(policy), data, steps_per_mb=32))
+        for times, run in (ways if r % 2 == 0 else ways[::-1]):
+            times.append(run())
     ratio = float(np.median(per_step) / np.median(batched))
     print(json.dumps({"bench": "replay_speed", "ratio": round(ratio, 2), "target": TARGET, "met": ratio >= TARGET,
                       "repeat_ratios": [round(p / b, 2) for p, b in zip(per_step, batched)],

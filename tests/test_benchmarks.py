@@ -1,4 +1,5 @@
-"""The nonblocking benchmark's timing and placement on hand-made metric lines and real processes."""
+"""The benchmarks' own logic: nonblocking's timing and placement (hand-made metric lines, real processes) and
+the benchmarks' settings checks."""
 from __future__ import annotations
 
 import os
@@ -86,3 +87,20 @@ def test_placement_moves_a_child_whose_command_changes_at_exec(tmp_path):
     finally:
         proc.kill()
         proc.wait()
+
+
+@pytest.mark.parametrize("argv, setting", [(["--labels-per-aux", "0"], "--labels-per-aux"),
+                                           (["--seconds", "-5"], "--seconds")])
+def test_bad_benchmark_settings_fail_at_start_naming_the_setting(argv, setting, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        nonblocking.main(argv)
+    assert exit_info.value.code == 2 and f"{setting} must be" in capsys.readouterr().err   # not just the usage line
+
+
+@pytest.mark.parametrize("argv, setting", [(["--repeats", "0"], "--repeats"), (["--threads", "0"], "--threads")])
+def test_bad_replay_speed_settings_fail_at_start_naming_the_setting(argv, setting, capsys):
+    import replay_speed
+    with pytest.raises(SystemExit) as exit_info:
+        replay_speed.main(argv)
+    err = capsys.readouterr().err
+    assert exit_info.value.code == 2 and f"{setting} must be >= 1" in err
