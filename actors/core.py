@@ -8,6 +8,7 @@ learner replays it exactly (ratio π/π_old = 1 before an update).
 from __future__ import annotations
 
 import hashlib
+import time
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -40,6 +41,7 @@ class RolloutCore:
         self.envs, self.policy, self.actor_id = envs, policy, actor_id
         self.chunk_len, self.segment_len, self.segment_every = chunk_len, segment_len, segment_every
         self.deterministic = deterministic
+        self.record_segments = True   # the shell turns this off while nobody subscribes to segments
         self.policy_version = 0
         self.env_steps = 0
         self.chunks_made = 0
@@ -54,6 +56,7 @@ class RolloutCore:
         self._recorders: list[_SegmentRecorder | None] = [None] * n
         self._segments_made = 0
         self._state = policy.initial_state(n)
+        self.seconds = {"inference": 0.0, "env_step": 0.0, "segments": 0.0}   # where collect_chunk's time went
 
     def set_policy_version(self, version: int) -> None:
         self.policy_version = version
@@ -74,6 +77,7 @@ class RolloutCore:
         for t in range(T):
             obs_bhwc = np.stack(self._obs)
             obs_nthwc[:, t], first_nt[:, t] = obs_bhwc, self._first
+            started = time.perf_counter()
             out, self._state = self.policy(torch.from_numpy(obs_bhwc[:, None]),
                                            torch.from_numpy(self._first[:, None].copy()), self._state)
             action = policy_api.sample_actions(out.logp, self.generator, self.deterministic)
@@ -81,14 +85,18 @@ class RolloutCore:
             value_nt[:, t] = out.value[:, 0].numpy()
             for head, a_b1 in action.items():
                 actions.setdefault(head, np.zeros((n, T), np.int64))[:, t] = a_b1[:, 0].numpy()
+            self.seconds["inference"] += time.perf_counter() - started
             for i, env in enumerate(self.envs):
                 env_action = int(action["action"][i, 0]) if set(action) == {"action"} else \
                     {h: int(a[i, 0]) for h, a in action.items()}
+                started = time.perf_counter()
                 self._maybe_start_segment(i)
                 recorder = self._recorders[i]
                 if recorder is not None:
                     recorder.obs.append(self._obs[i])
                     recorder.view.append(env.view())
+                stepped = time.perf_counter()
+                self.seconds["segments"] += stepped - started
                 obs, reward, terminated, truncated, info = env.step(env_action)
                 reward_nt[i, t] = reward
                 self._ep_return[i] += reward
@@ -108,6 +116,7 @@ class RolloutCore:
                     obs, _ = env.reset()
                     self._first[i] = True
                 self._obs[i] = obs
+                self.seconds["env_step"] += time.perf_counter() - stepped   # step, bookkeeping and any reset
         self.env_steps += n * T
         heads = list(actions)
         chunks = []
@@ -124,7 +133,7 @@ class RolloutCore:
         return chunks, segments
 
     def _maybe_start_segment(self, i: int) -> None:
-        if self._recorders[i] is None and self._ep_step[i] % self.segment_every == 0:
+        if self.record_segments and self._recorders[i] is None and self._ep_step[i] % self.segment_every == 0:
             self._recorders[i] = _SegmentRecorder(start_step=int(self._ep_step[i]))
 
     def _finish_segment(self, i: int, rec: _SegmentRecorder) -> Segment:

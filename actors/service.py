@@ -50,7 +50,8 @@ def main(argv: list[str]) -> int:
         "env_steps": core.env_steps, "policy_version": core.policy_version, "chunks": core.chunks_made,
         "episodes": len(core.episodes.returns),
         "mean_return_last20": (sum(core.episodes.returns[-20:]) / len(core.episodes.returns[-20:])
-                               if core.episodes.returns else 0.0)})
+                               if core.episodes.returns else 0.0),
+        **{f"seconds/{part}": s for part, s in core.seconds.items()}})
     try:
         traj_pub = node.publisher(node.keys.traj(args.id), reliable=True)
         seg_pub = node.publisher(node.keys.segments(args.id), reliable=False)
@@ -62,11 +63,14 @@ def main(argv: list[str]) -> int:
 
         credit = ChunkCredit(share(), cfg.actor.chunks_ahead)
         while not node.stop.is_set():
+            core.record_segments = seg_pub.has_subscribers()   # no preference service: no viewing frames rendered
             chunks, segments = core.collect_chunk()
+            started = time.perf_counter()
             for chunk in chunks:
                 traj_pub.put(chunk)
             for segment in segments:
                 seg_pub.put(segment)
+            node.counters.inc("seconds/publish", time.perf_counter() - started)
             credit.spend()
             version = core.policy_version
             _apply(follower.poll(), policy, core, node)
@@ -111,8 +115,10 @@ def _wait_for_newer_weights(node: Node, follower: WeightsFollower, policy, core,
 def _apply(blob, policy, core: RolloutCore, node: Node) -> bool:
     if blob is None:
         return False
+    started = time.perf_counter()
     try:
         load_policy_blob(policy, blob.blob)
+        node.counters.inc("seconds/load_weights", time.perf_counter() - started)
     except WeightsBlobError as exc:
         node.counters.inc("rejected/weights/policy/latest")
         log.warning("ignoring policy weights v%d: %s", blob.version, exc)

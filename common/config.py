@@ -65,11 +65,12 @@ class PolicyConfig:
     img_size: int = 64          # vpt_small: model-input frame side (match env.size)
     impala_width: int = 1       # vpt_small: multiplier on impala_chans (VPT 1x uses 4)
     impala_chans: list[int] = field(default_factory=lambda: [8, 16, 16])  # vpt_small: ImpalaCNN stack widths (2.5× cheaper to train than 16,32,32 on a CPU)
+    impala_blocks: int = 1      # vpt_small: residual blocks per ImpalaCNN stack (VPT: 2; each costs 2 convs)
     cnn_outsize: int = 256      # vpt_small: ImpalaCNN output features (VPT: 256)
     hidsize: int = 256          # vpt_small: transformer width (VPT 1x: 1024)
-    n_blocks: int = 2           # vpt_small: recurrent transformer blocks (VPT: 4)
+    n_blocks: int = 1           # vpt_small: recurrent transformer blocks (VPT: 4)
     heads: int = 4              # vpt_small: attention heads (hidsize / heads = head dim)
-    memory_len: int = 128       # vpt_small: frames each step attends to, itself included (VPT: 128)
+    memory_len: int = 32        # vpt_small: frames each step attends to, itself included (VPT: 128)
     temperature: float = 0.0    # logits divisor at sampling and training; 0 = the .model file's (vpt_small: 1)
 
     def validate(self) -> None:
@@ -77,7 +78,7 @@ class PolicyConfig:
             raise ConfigError(f"policy.arch: expected vpt_small|vpt, got {self.arch!r}")
         if self.arch == "vpt" and not self.model_file:
             raise ConfigError("policy.model_file is required with policy.arch=vpt")
-        for name in ("img_size", "impala_width", "cnn_outsize", "hidsize", "n_blocks", "heads", "memory_len"):
+        for name in ("img_size", "impala_width", "impala_blocks", "cnn_outsize", "hidsize", "n_blocks", "heads", "memory_len"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"policy.{name} must be >= 1, got {getattr(self, name)}")
         if self.hidsize % self.heads:
@@ -89,7 +90,7 @@ class PolicyConfig:
 @dataclass
 class ActorConfig:
     num_actors: int = 2          # actor processes `launch.py all` starts
-    envs_per_actor: int = 1      # environments stepped in lockstep by one actor
+    envs_per_actor: int = 4      # environments stepped in lockstep by one actor (one batched policy call a step)
     chunk_len: int = 64          # steps per trajectory chunk sent to the learner
     segment_len: int = 25        # steps per clip offered for labelling
     segment_every: int = 100     # offer one segment every this many steps per env (rate limit)
@@ -98,8 +99,8 @@ class ActorConfig:
     # flow control (actors/flow.py): an actor's share of each learner batch, in chunk rounds per policy version.
     # -1 = auto: ceil(learner.batch_chunks / (actors alive * envs_per_actor)); 0 = never wait
     max_chunks_per_version: int = -1
-    chunks_ahead: int = 0        # batches an actor may run ahead of the learner: 0 = wait while it trains
-                                 # (one machine); 1 = produce the next batch meanwhile (actors on other hosts)
+    chunks_ahead: int = 1        # batches an actor may run ahead of the learner: 1 = produce the next batch
+                                 # while it trains (chunks trained at lag 1); 0 = wait (on-policy, actors idle)
     max_wait_for_weights_s: float = 120.0  # a waiting actor goes on anyway after this long (learner gone?)
 
     def validate(self) -> None:
@@ -117,22 +118,22 @@ class LearnerConfig:
     reward: str = "model"        # model (reward service) | env (true reward; baselines only)
     batch_chunks: int = 16       # chunks per policy-phase iteration (one new policy version each)
     minibatch_chunks: int = 4    # whole chunks per minibatch (never flattened steps)
-    lr: float = 2e-5             # policy Adam lr (thesis §3.3.1 text and VPT; table 3.2 prints 2e-6)
-    critic_lr: float = 2e-5      # disjoint critic's Adam lr
-    aux_lr: float = 2e-5         # aux-phase Adam lr (its own optimiser, as official PPG)
+    lr: float = 3e-4             # policy Adam lr (from scratch; fine-tuning VPT: 2e-5, deploy/vpt-finetune.toml)
+    critic_lr: float = 3e-4      # disjoint critic's Adam lr
+    aux_lr: float = 3e-4         # aux-phase Adam lr (its own optimiser, as official PPG)
     weight_decay: float = 0.0    # Adam weight decay (VPT RL used 0.04)
     gamma: float = 0.99          # discount γ (table 3.2)
     gae_lambda: float = 0.95     # GAE λ (table 3.2)
     clip_eps: float = 0.2        # PPO ratio clip ε (table 3.2)
     value_clip_eps: float = 0.2  # value clip ε around V_old (table 3.2); 0 = unclipped
     entropy_coef: float = 0.01   # β_s entropy bonus (table 3.2)
-    kl_prior_coef: float = 0.2   # λ of λ·KL(π_prior ‖ π) (VPT: 0.2)
+    kl_prior_coef: float = 0.0   # λ of λ·KL(π_prior ‖ π) (VPT fine-tuning: 0.2; 0 = no prior, from scratch)
     kl_prior_decay: float = 0.9995  # λ multiplied by this after every iteration (VPT: 0.9995)
     beta_clone: float = 1.0      # β_clone of the aux phase's KL(π_before_aux ‖ π) (PPG: 1)
-    policy_epochs: int = 1       # E_π (table 3.2)
+    policy_epochs: int = 2       # E_π (table 3.2: 1)
     value_epochs: int = 1        # E_V
-    aux_epochs: int = 5          # E_aux (table 3.2)
-    aux_every: int = 2           # N_π: policy iterations per aux phase (table 3.2 "wake cycles pr. auxiliary")
+    aux_epochs: int = 1          # E_aux (table 3.2: 5; an aux phase costs E_aux × (policy + critic) passes per batch)
+    aux_every: int = 4           # N_π: policy iterations per aux phase (table 3.2 "wake cycles pr. auxiliary": 2)
     max_grad_norm: float = 5.0   # gradient-norm clip (table 3.2)
     normalize_advantages: bool = True  # advantages to mean 0 / std 1 over each batch
     normalize_rewards: bool = True     # divide rewards by the running std of discounted returns (official PPG)

@@ -58,8 +58,9 @@ def build_children(cfg, config_path: Path, labeller: str, logs: Path, resume: bo
     """The services of one run. A restarted learner always resumes from its newest checkpoint; with ``resume``
     its first start does too (the reward and preference services always continue from their run dir)."""
     common = ["--config", str(config_path)]
-    specs = [("preference", ["preference"]), ("reward", ["reward"]),
-             ("learner", ["learner"] + (["--resume"] if resume else []))]
+    labels_used = not (labeller == "none" and cfg.learner.reward == "env")   # true-reward baseline: nothing labels
+    specs = [("preference", ["preference"]), ("reward", ["reward"])] if labels_used else []
+    specs += [("learner", ["learner"] + (["--resume"] if resume else []))]
     specs += [(f"actor-{i}", ["actor", "--id", f"actor-{i}"]) for i in range(cfg.actor.num_actors)]
     if labeller == "synthetic":
         specs.append(("labeller", ["label", "--synthetic", cfg.label.synthetic or "oracle", "--id", "synthetic-0"]))
@@ -74,7 +75,8 @@ def main(argv: list[str]) -> int:
                         help="address the router listens on; 0.0.0.0 lets labellers on other hosts connect")
     parser.add_argument("--labeller", choices=["synthetic", "browser", "none"], default="synthetic",
                         help="synthetic: start a simulated teacher (label.synthetic, default oracle); "
-                             "browser/none: start none (connect `launch.py label` yourself)")
+                             "browser/none: start none (connect `launch.py label` yourself); none with "
+                             "learner.reward=env starts no reward or preference service either")
     parser.add_argument("--max-env-steps", type=int, default=None, help="stop after the learner trained on N steps")
     parser.add_argument("--num-actors", type=int, default=None, help="actor processes (actor.num_actors)")
     parser.add_argument("--resume", action="store_true",

@@ -173,6 +173,10 @@ class Publisher:
         self._node.counters.inc(f"sent/{self._node.keys.short(self.key)}")
         return len(payload)
 
+    def has_subscribers(self) -> bool:
+        """Whether any subscriber on the bus matches this key now (zenoh's matching status)."""
+        return bool(self._pub.matching_status.matching)
+
     def close(self) -> None:
         self._pub.undeclare()
 

@@ -16,6 +16,7 @@ from __future__ import annotations
 import collections
 import copy
 import math
+import time
 from dataclasses import dataclass
 from typing import Callable
 
@@ -354,14 +355,23 @@ class PPGLearner:
 
     def iteration(self, chunks: list[Chunk], rewards_t: list[np.ndarray],
                   before_aux: Callable[[], None] | None = None) -> dict[str, float]:
-        """prepare → policy phase → (``before_aux()``, aux phase if due) → new version."""
+        """prepare → policy phase → (``before_aux()``, aux phase if due) → new version.
+
+        The metrics carry each part's wall time (``seconds/prepare``, ``seconds/policy_phase``,
+        ``seconds/aux_phase``; the aux phase's excludes ``before_aux``)."""
+        t0 = time.perf_counter()
         batch = self.prepare(chunks, rewards_t)
+        t1 = time.perf_counter()
         metrics = self.policy_phase(batch)
+        t2 = time.perf_counter()
+        metrics.update({"seconds/prepare": t1 - t0, "seconds/policy_phase": t2 - t1, "seconds/aux_phase": 0.0})
         if self.aux_due():
             try:
                 if before_aux is not None:
                     before_aux()
+                t3 = time.perf_counter()
                 metrics.update(self.aux_phase())
+                metrics["seconds/aux_phase"] = time.perf_counter() - t3
             except IterationInterrupted:
                 self.finish_iteration()   # the policy phase completed and is counted: its weights get a version
                 raise

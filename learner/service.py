@@ -109,7 +109,9 @@ class ChunkPool:
                     log.warning("rejected chunk from %s: %s", key, exc)
                     continue
                 returns += list(msg.episode_returns)
+            started = time.perf_counter()
             self.rewards.score_on_arrival(accepted)
+            self.node.counters.inc("seconds/score_on_arrival", time.perf_counter() - started)
             with self._lock:
                 self._pending = self.learner.trim_pending(self._pending + accepted, self.max_pending)
                 self._episode_returns += returns
@@ -222,7 +224,9 @@ def main(argv: list[str]) -> int:
         last_iteration_end = time.monotonic()
         while not node.stop.is_set():
             rewards.refresh()                  # before take: chunks arriving from now on are scored by it
+            waited = time.perf_counter()
             chunks, episode_returns = pool.take(lc.batch_chunks)
+            node.counters.inc("seconds/wait_for_chunks", time.perf_counter() - waited)
             if chunks is None:
                 continue
             lags = [learner.counters.policy_version - c.policy_version for c in chunks]
@@ -235,12 +239,19 @@ def main(argv: list[str]) -> int:
                     rewards.refresh()
 
             try:
-                result = learner.iteration(chunks, rewards.rewards(chunks), before_aux=before_aux)
+                scored = time.perf_counter()
+                chunk_rewards = rewards.rewards(chunks)
+                scored = time.perf_counter() - scored
+                result = learner.iteration(chunks, chunk_rewards, before_aux=before_aux)
             except IterationInterrupted:
                 log.info("stop requested: iteration abandoned after %d optimiser steps",
                          learner.counters.optimizer_steps)
                 break
+            published = time.perf_counter()
             publish()
+            result.update({"seconds/reward_scoring": scored, "seconds/publish": time.perf_counter() - published})
+            for part in ("prepare", "policy_phase", "aux_phase", "reward_scoring", "publish"):
+                node.counters.inc(f"seconds/{part}", result[f"seconds/{part}"])
             now = time.monotonic()
             with pool.lock:
                 lag_hist = {str(k): v for k, v in sorted(learner.lag_histogram.items())}

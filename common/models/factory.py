@@ -39,7 +39,7 @@ def small_policy_kwargs(cfg) -> dict:
         img_shape=[int(getattr(cfg, "img_size", 64))] * 2 + [3],
         impala_width=int(getattr(cfg, "impala_width", 1)),
         impala_chans=list(getattr(cfg, "impala_chans", [8, 16, 16])),
-        impala_kwargs={"post_pool_groups": 1},
+        impala_kwargs={"post_pool_groups": 1}, impala_nblock=int(getattr(cfg, "impala_blocks", 2)),
         init_norm_kwargs={"batch_norm": False, "group_norm_groups": 1},
         cnn_outsize=int(getattr(cfg, "cnn_outsize", 256)),
         hidsize=int(getattr(cfg, "hidsize", 256)),

@@ -37,6 +37,7 @@ DEFAULT_POLICY_KWARGS = dict(
     use_pointwise_layer=True, pointwise_ratio=4, pointwise_use_activation=False, n_recurrence_layers=1,
     recurrence_is_residual=True, timesteps=None, use_pre_lstm_ln=True, scale_input_img=True,
     img_statistics=None, diff_mlp_embedding=False, cnn_outsize=256,
+    impala_nblock=2,  # residual blocks per ImpalaCNN stack (OpenAI: always 2; small Crafter policies may use 1)
 )
 
 # The three released foundation sizes (vpt-notes §1.1); the 2x kwargs are agent.py's POLICY_KWARGS.
@@ -88,7 +89,7 @@ class VPTNet(nn.Module):
             dense_norm["layer_norm"] = True
         self.img_process = ImgObsProcess(
             cnn_outsize=int(kw["cnn_outsize"]), output_size=hid, dense_init_norm_kwargs=dense_norm,
-            img_shape=self.img_shape, chans=chans, nblock=2, init_norm_kwargs=init_norm,
+            img_shape=self.img_shape, chans=chans, nblock=int(kw["impala_nblock"]), init_norm_kwargs=init_norm,
             first_conv_norm=bool(kw["first_conv_norm"]), **dict(kw["impala_kwargs"]))
         self.pre_lstm_ln = nn.LayerNorm(hid) if kw["use_pre_lstm_ln"] else None
         self.recurrent_layer = ResidualRecurrentBlocks(

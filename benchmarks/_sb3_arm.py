@@ -1,0 +1,73 @@
+"""The stable-baselines3 arm of ``vs_sb3``: PPO on Crafter with the settings a user would pick, then evaluation.
+
+Run by ``benchmarks/vs_sb3.py`` as its own process (so it can be given its own CPU share). Writes
+``progress.jsonl`` ({"time", "steps"} after every rollout) and prints one JSON line with the evaluation.
+Needs the optional extra: ``pip install -e '.[peers]'``.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import _common  # noqa: F401  (makes the repo importable)
+
+# SB3 PPO as issue 13 gives it: CnnPolicy, 2 envs, n_steps 512, batch 256, 4 epochs, lr 3e-4, ent 0.01
+PPO_SETTINGS = dict(n_steps=512, batch_size=256, n_epochs=4, learning_rate=3e-4, ent_coef=0.01)
+N_ENVS = 2
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--steps", type=int, required=True, help="env steps to train on")
+    parser.add_argument("--episodes", type=int, required=True, help="evaluation episodes")
+    parser.add_argument("--eval-seed", type=int, default=12345, help="episode k is played on seed eval-seed + k")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--threads", type=int, default=1, help="torch threads (vs_sb3 gives each arm one core's share)")
+    parser.add_argument("--out", type=Path, required=True)
+    args = parser.parse_args()
+    import torch
+    torch.set_num_threads(args.threads)
+    try:
+        from stable_baselines3 import PPO
+        from stable_baselines3.common.callbacks import BaseCallback
+        from stable_baselines3.common.env_util import make_vec_env
+    except ImportError:
+        sys.exit("vs_sb3 needs stable-baselines3: pip install -e '.[peers]'")
+    from common.envs import make_env
+    from learner.evaluate import run_episodes
+
+    args.out.mkdir(parents=True, exist_ok=True)
+    progress = (args.out / "progress.jsonl").open("w")
+
+    class Progress(BaseCallback):
+        def _on_rollout_end(self) -> None:
+            progress.write(json.dumps({"time": time.time(), "steps": int(self.num_timesteps)}) + "\n")
+            progress.flush()
+
+        def _on_step(self) -> bool:
+            return True
+
+    started = time.time()
+    progress.write(json.dumps({"time": started, "steps": 0}) + "\n")
+    vec = make_vec_env(lambda: make_env("crafter"), n_envs=N_ENVS, seed=args.seed)
+    model = PPO("CnnPolicy", vec, seed=args.seed, verbose=0, **PPO_SETTINGS)
+    model.learn(total_timesteps=args.steps, callback=Progress())
+    progress.write(json.dumps({"time": time.time(), "steps": int(model.num_timesteps), "done": True}) + "\n")
+    progress.close()
+    model.save(args.out / "ppo_crafter")
+
+    env = make_env("crafter", seed=args.eval_seed)
+
+    def act(obs, first):   # stochastic, like launch.py eval; SB3's CNN policy is memoryless
+        return None if obs is None else int(model.predict(obs, deterministic=False)[0])
+
+    returns = run_episodes(env, act, args.episodes, args.eval_seed, 10000)
+    print(json.dumps({"arm": "sb3", "train_seconds": round(time.time() - started, 1),
+                      "env_steps": int(model.num_timesteps), "returns": [round(r, 2) for r in returns]}), flush=True)
+
+
+if __name__ == "__main__":
+    main()

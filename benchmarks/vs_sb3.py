@@ -1,0 +1,132 @@
+"""HPPG's PPG learner against stable-baselines3 PPO on Crafter: env steps/s and mean true return (target ≥ 1.0).
+
+In one run and side by side: SB3 PPO (``_sb3_arm.py``: CnnPolicy, 2 envs, n_steps 512, batch 256, 4 epochs,
+lr 3e-4, ent 0.01) and ``launch.py all --labeller none --set learner.reward=env`` with the default Crafter
+settings, the same env-step budget each. Each arm runs in its own CPU control group of equal weight, so while both
+train each gets half the machine whatever its process and thread counts, and the machine's drift falls on both.
+Speed is env steps trained per second over the window in which both train (from the later first progress point
+to the earlier last one); the ratio is HPPG's ÷ SB3's. Afterwards each arm's final policy plays
+``--episodes`` episodes on the same seeds (stochastic actions; HPPG through ``launch.py eval``). Prints one JSON
+line per arm and the result line. Needs ``pip install -e '.[peers]'``.
+
+    python benchmarks/vs_sb3.py                 # 200k env steps each (about an hour on 2 cores)
+    python benchmarks/vs_sb3.py --quick         # 15k steps, 5 episodes: a pipeline check (< 10 min)
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from _common import ROOT, report
+from _systems import CpuGroups
+
+EVAL_SEED = 12345
+
+
+def interpolate(points: list[tuple[float, float]], t: float) -> float:
+    """Env steps at time ``t`` from (time, steps) points, linear between them, clamped at the ends."""
+    times, steps = zip(*sorted(points))
+    return float(np.interp(t, times, steps))
+
+
+def window_rates(progress: dict[str, list[tuple[float, float]]]) -> tuple[dict[str, float], float]:
+    """Steps/s of each arm over the window in which all arms train: from the latest first point after the
+    start (an arm's start-up is not training) to the earliest last point. Returns (rates, window seconds)."""
+    start = max(pts[1][0] if len(pts) > 1 else pts[0][0] for pts in progress.values())
+    end = min(pts[-1][0] for pts in progress.values())
+    if end <= start:
+        raise ValueError("the arms never trained at the same time")
+    rates = {arm: (interpolate(pts, end) - interpolate(pts, start)) / (end - start) for arm, pts in progress.items()}
+    return rates, end - start
+
+
+def hppg_progress(run_dir: Path) -> list[tuple[float, float]]:
+    path = run_dir / "metrics" / "learner.jsonl"
+    lines = [json.loads(l) for l in path.read_text().splitlines()] if path.is_file() else []
+    return [(l["time"], l["step"]) for l in lines if "time" in l and "step" in l]
+
+
+def sb3_progress(out: Path) -> list[tuple[float, float]]:
+    path = out / "progress.jsonl"
+    lines = [json.loads(l) for l in path.read_text().splitlines()] if path.is_file() else []
+    return [(l["time"], l["steps"]) for l in lines][1:]   # the first point is the process start
+
+
+def summarise(returns: list[float]) -> dict:
+    return {"mean_return": round(float(np.mean(returns)), 3), "std_return": round(float(np.std(returns)), 3),
+            "episodes": len(returns)}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--quick", action="store_true", help="15k steps and 5 episodes per arm (pipeline check)")
+    parser.add_argument("--steps", type=int, default=None, help="env steps per arm (default 200000; quick 15000)")
+    parser.add_argument("--episodes", type=int, default=None, help="evaluation episodes (default 20; quick 5)")
+    parser.add_argument("--config", default=None, help="HPPG config file (default: the built-in Crafter defaults)")
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                        help="HPPG setting, passed to launch.py all (e.g. --set learner.device=cuda)")
+    parser.add_argument("--keep", type=Path, default=None, help="keep both arms' run directories here")
+    parser.add_argument("--sb3-threads", type=int, default=1,
+                        help="SB3's torch threads (default 1: its share is one core; more threads only spin)")
+    args = parser.parse_args()
+    steps = args.steps or (15000 if args.quick else 200000)
+    episodes = args.episodes or (5 if args.quick else 20)
+    if steps < 2048 or episodes < 1:
+        parser.error("--steps must be >= 2048 and --episodes >= 1")
+    tmp = None if args.keep else tempfile.TemporaryDirectory()
+    base = args.keep or Path(tmp.name)
+    base.mkdir(parents=True, exist_ok=True)
+    hppg_dir, sb3_dir = base / "hppg", base / "sb3"
+    groups = CpuGroups(["hppg", "sb3"])
+    hppg_argv = [sys.executable, str(ROOT / "launch.py"), "all", "--run-dir", str(hppg_dir), "--labeller", "none",
+                 "--max-env-steps", str(steps), "--set", "learner.reward=env"]
+    hppg_argv += (["--config", args.config] if args.config else []) + [x for o in args.overrides for x in ("--set", o)]
+    sb3_argv = [sys.executable, str(ROOT / "benchmarks" / "_sb3_arm.py"), "--steps", str(steps),
+                "--episodes", str(episodes), "--eval-seed", str(EVAL_SEED), "--out", str(sb3_dir),
+                "--threads", str(args.sb3_threads)]
+    started = time.time()
+    with open(base / "hppg.log", "wb") as hppg_log, open(base / "sb3.log", "wb") as sb3_log:
+        hppg = subprocess.Popen(hppg_argv, cwd=ROOT, stdout=hppg_log, stderr=subprocess.STDOUT)
+        groups.add("hppg", hppg.pid)                # children inherit the group
+        sb3 = subprocess.Popen(sb3_argv, cwd=ROOT, stdout=subprocess.PIPE, stderr=sb3_log, text=True)
+        groups.add("sb3", sb3.pid)
+        try:
+            hppg.wait()
+            evaluation = subprocess.Popen([sys.executable, str(ROOT / "launch.py"), "eval", "--run-dir", str(hppg_dir),
+                                           "--episodes", str(episodes), "--seed", str(EVAL_SEED)], cwd=ROOT,
+                                          stdout=subprocess.PIPE, stderr=hppg_log, text=True)
+            groups.add("hppg", evaluation.pid)      # its evaluation runs on the arm's own share too
+            hppg_eval = json.loads(evaluation.communicate()[0].strip().splitlines()[-1])
+            sb3_out, _ = sb3.communicate()
+        finally:
+            for proc in (hppg, sb3):
+                if proc.poll() is None:
+                    proc.kill()
+            groups.close()
+    if sb3.returncode != 0:
+        sys.exit(f"the SB3 arm failed (exit {sb3.returncode}); see {base / 'sb3.log'}")
+    sb3_eval = json.loads(sb3_out.strip().splitlines()[-1])
+    rates, window = window_rates({"hppg": hppg_progress(hppg_dir), "sb3": sb3_progress(sb3_dir)})
+    arms = {"hppg": summarise(hppg_eval["returns"]), "sb3": summarise(sb3_eval["returns"])}
+    for arm in ("hppg", "sb3"):
+        print(json.dumps({"bench": "vs_sb3", "arm": arm, "steps_per_s": round(rates[arm], 1), **arms[arm]}), flush=True)
+    report("vs_sb3", rates["hppg"] / rates["sb3"], 1.0,
+           return_met=arms["hppg"]["mean_return"] >= arms["sb3"]["mean_return"],
+           hppg_return=arms["hppg"]["mean_return"], sb3_return=arms["sb3"]["mean_return"],
+           steps_per_s={arm: round(r, 1) for arm, r in rates.items()}, window_s=round(window, 1),
+           env_steps=steps, episodes=episodes, cpu_groups=groups.available, wall_s=round(time.time() - started),
+           hppg_config=args.config or "defaults", overrides=args.overrides, sb3_threads=args.sb3_threads,
+           quick=args.quick)
+    if tmp is not None:
+        tmp.cleanup()
+
+
+if __name__ == "__main__":
+    main()
