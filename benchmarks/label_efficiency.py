@@ -2,7 +2,7 @@
 Crafter return at equal env steps; target ≥ 0.8.
 
 Side by side in one run, both from the same randomly initialised default policy and the same learner
-settings (``deploy/crafter-from-scratch.toml``): (1) ``launch.py all`` with the synthetic labeller (oracle
+settings (the built-in Crafter defaults): (1) ``launch.py all`` with the synthetic labeller (oracle
 teacher on the true return of each clip) and the learner on the reward model, (2) ``launch.py all`` with
 ``learner.reward=env``, then each run's newest checkpoint and uniformly random actions are evaluated over
 the same seeds. The full run is 200k env steps per arm (hours on 2 CPU cores); ``--quick`` is 12k, where
@@ -20,13 +20,11 @@ import time
 from pathlib import Path
 
 import _common
-from _common import ROOT, evaluate, launch, report
-
-PRESET = str(ROOT / "deploy" / "crafter-from-scratch.toml")
+from _common import evaluate, launch, report
 
 
 def train(run_dir: Path, steps: int, *extra: str) -> dict:
-    launch("all", "--config", PRESET, "--run-dir", str(run_dir), "--max-env-steps", str(steps), *extra)
+    launch("all", "--run-dir", str(run_dir), "--max-env-steps", str(steps), *extra)
     return json.loads((run_dir / "summary.json").read_text())
 
 

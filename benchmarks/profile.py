@@ -9,7 +9,9 @@ Runs the system (by default with the synthetic labeller and the reward model in 
 - actors (summed): ``inference``, ``env_step`` (step and resets), ``segments`` (viewing frames), ``publish``,
   ``load_weights``, and ``waited_for_weights_s``.
 
-Prints one JSON line: per part, seconds per 1k env steps and share of that process's wall time.
+Prints one JSON line: per part, seconds per 1k env steps and share of that process's wall time, and every
+service's process CPU seconds per 1k env steps (``seconds/process_cpu``: what each costs the host, whatever the
+contention).
 """
 from __future__ import annotations
 
@@ -41,6 +43,8 @@ def breakdown(summary: dict) -> dict:
         secs = sum(a.get(key, 0.0) for a in actors)
         result["actors"][part.removesuffix("_s")] = {"s_per_1k_steps": round(1000 * secs / steps, 3),
                                                      "share": round(secs / (wall * max(1, len(actors))), 3)}
+    result["process_cpu_s_per_1k_steps"] = {
+        name: round(1000 * c.get("seconds/process_cpu", 0.0) / steps, 3) for name, c in sorted(nodes.items())}
     return result
 
 

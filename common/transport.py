@@ -284,6 +284,7 @@ class Node:
     # ---- stats
     def stats_message(self, final: bool = False) -> Stats:
         counters = self.counters.snapshot()
+        counters["seconds/process_cpu"] = time.process_time()   # all threads: what this service costs the host
         if self.extra_stats is not None:
             counters.update({k: float(v) for k, v in self.extra_stats().items()})
         return Stats(service=self.service, node_id=self.node_id, counters=counters, final=final)
