@@ -15,8 +15,10 @@ them the systems share by thread count and the result line says ``"cpu_groups": 
 
 Throughput is read from the learner's metrics (``metrics/learner.jsonl``): env steps trained, interpolated
 between iterations, over one window common to all modes. The window opens when every labelled mode has trained
-its first iteration on reward-model scores (before it they train on zero reward and score nothing, as the
-no-labeller mode always does, so the ratio charges them for scoring) and closes at the earliest last iteration.
+its first iteration (a model-reward learner trains nothing before the first reward model; the no-labeller mode
+trains on the env reward, which costs no scoring, so the ratio charges the labelled modes for scoring) and closes
+at the earliest last iteration. Seed mode waits before each aux phase for a reward model trained on K new labels
+(algorithm 3.1), so its ratio measures the thesis' blocking loop itself.
 The window is also cut in thirds, each with its own ratio, to show how steady the ratio was.
 
     python benchmarks/nonblocking.py [--quick]
@@ -77,7 +79,7 @@ def main(argv: list[str]) -> int:
     base = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="hppg-nonblocking-"))
     slow = ["label.delay_s=5"]
     modes = {
-        "none": (SMALL, "none"),
+        "none": (SMALL + ["learner.reward=env"], "none"),   # no labels at all: a model-reward learner would wait
         "slow_labeller": (SMALL + slow, "synthetic"),
         "seed_mode": (SMALL + slow + [f"learner.wait_for_labels={args.labels_per_aux}"], "synthetic"),
     }

@@ -1,11 +1,15 @@
-"""Turn validated wire ``TrajChunk`` messages into the core's :class:`learner.replay.Chunk`.
+"""The learner's intake: wire chunks → the core's :class:`learner.replay.Chunk` (:class:`ChunkIntake`), and
+which of them are trained when (:class:`BatchSelector`: future versions rejected, stale dropped, freshest first).
 
+``ChunkIntake`` turns validated wire ``TrajChunk`` messages into chunks.
 The wire layer already checked types, dtypes, finiteness and symbolic shapes; this checks what only the
 learner knows: the chunk length, the frame shape, the action heads and their ranges, and that the policy
 state has this policy's layout. A chunk that fails is rejected with a reason (counted by the shell) and
 never reaches training.
 """
 from __future__ import annotations
+
+import collections
 
 import numpy as np
 import torch
@@ -67,3 +71,73 @@ class ChunkIntake:
                      behaviour_logp_t=msg.behaviour_logp_t.astype(np.float32), next_obs_hwc=msg.next_obs_hwc,
                      next_first=bool(msg.next_first), policy_state=list(msg.state_arrays),
                      env_reward_t=msg.env_reward_t.astype(np.float32))
+
+
+class BatchSelector:
+    """Intake policy between arrival and training: which pending chunks are kept, dropped, trained next.
+
+    * A chunk claiming a policy version above the learner's (lag < 0: a version this learner never
+      published, e.g. an actor still holding weights of another run) is rejected and counted
+      (``chunks_future_rejected``); it would otherwise sort first as the "freshest" and be trained first.
+    * A chunk more than ``max_policy_lag`` versions old is dropped and counted (``chunks_dropped``, with its
+      lag in ``dropped_lag_histogram``); so is the oldest beyond ``max_pending`` (a learner slower than its
+      actors must not buffer without bound).
+    * Freshest first: when the learner is the bottleneck it trains on data from the newest policies and lets
+      old data age out, instead of working through a FIFO backlog whose lag only grows. Ties keep each
+      stream's chunks in order. Each trained chunk's lag goes into ``lag_histogram``.
+
+    Pure (no Zenoh, no torch); the shell calls it under its pool lock. What corrects for chunks trained at
+    lag ≥ 1 is the learner's PPO ratio π/π_behaviour (docs/architecture.md, "Lag").
+    """
+
+    def __init__(self, max_policy_lag: int):
+        self.max_policy_lag = int(max_policy_lag)
+        self.chunks_dropped = 0            # stale or beyond the pending cap
+        self.chunks_future_rejected = 0    # claimed a version the learner never published
+        self.lag_histogram: collections.Counter[int] = collections.Counter()          # trained chunks
+        self.dropped_lag_histogram: collections.Counter[int] = collections.Counter()  # dropped chunks
+
+    def trim(self, pending: list[Chunk], version: int, max_pending: int | None = None) -> list[Chunk]:
+        """Reject future chunks, drop stale ones and the oldest beyond ``max_pending``; the rest freshest first."""
+        fresh = []
+        for chunk in pending:
+            lag = version - chunk.policy_version
+            if lag < 0:
+                self.chunks_future_rejected += 1
+            elif lag > self.max_policy_lag:
+                self._drop(lag)
+            else:
+                fresh.append(chunk)
+        fresh.sort(key=lambda c: (-c.policy_version, c.actor_id, c.seq))
+        if max_pending is not None and len(fresh) > max_pending:
+            for chunk in fresh[max_pending:]:
+                self._drop(version - chunk.policy_version)
+            fresh = fresh[:max_pending]
+        return fresh
+
+    def select(self, pending: list[Chunk], n: int, version: int,
+               max_pending: int | None = None) -> tuple[list[Chunk] | None, list[Chunk]]:
+        """The ``n`` freshest chunks to train on next: (batch or None, chunks kept waiting)."""
+        fresh = self.trim(pending, version, max_pending)
+        if len(fresh) < n:
+            return None, fresh
+        batch, rest = fresh[:n], fresh[n:]
+        for chunk in batch:
+            self.lag_histogram[version - chunk.policy_version] += 1
+        return batch, rest
+
+    def _drop(self, lag: int) -> None:
+        self.chunks_dropped += 1
+        self.dropped_lag_histogram[lag] += 1
+
+    def state_dict(self) -> dict:
+        return {"chunks_dropped": self.chunks_dropped, "chunks_future_rejected": self.chunks_future_rejected,
+                "lag_histogram": {int(k): int(v) for k, v in self.lag_histogram.items()},
+                "dropped_lag_histogram": {int(k): int(v) for k, v in self.dropped_lag_histogram.items()}}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.chunks_dropped = int(state.get("chunks_dropped", 0))
+        self.chunks_future_rejected = int(state.get("chunks_future_rejected", 0))
+        self.lag_histogram = collections.Counter({int(k): int(v) for k, v in state.get("lag_histogram", {}).items()})
+        self.dropped_lag_histogram = collections.Counter(
+            {int(k): int(v) for k, v in state.get("dropped_lag_histogram", {}).items()})

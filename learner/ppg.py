@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import collections
 import copy
+import dataclasses
 import math
 from dataclasses import dataclass
 from typing import Callable
@@ -75,7 +76,6 @@ class Counters:
     aux_phases: int = 0
     optimizer_steps: int = 0
     env_steps: int = 0          # steps trained on (dropped chunks not counted)
-    chunks_dropped: int = 0     # chunks older than max_policy_lag (or beyond the pending cap)
     kl_prior_coef: float = 0.0  # λ now (decays per iteration)
 
 
@@ -113,51 +113,8 @@ class PPGLearner:
         self.reward_normalizer = RewardNormalizer(cfg.gamma)
         self.critic_carry, self.prior_carry = StateCarry(), StateCarry()
         self.buffer = ReplayBuffer()
-        self.lag_histogram: collections.Counter[int] = collections.Counter()          # trained chunks
-        self.dropped_lag_histogram: collections.Counter[int] = collections.Counter()  # dropped chunks
         self.stop_requested: Callable[[], bool] = lambda: False  # checked after every optimiser step
         self.generator = torch.Generator().manual_seed(seed)
-
-    # ------------------------------------------------------------ intake
-
-    def trim_pending(self, pending: list[Chunk], max_pending: int | None = None) -> list[Chunk]:
-        """Drop (and count) chunks more than ``max_policy_lag`` versions behind, then the oldest beyond
-        ``max_pending``; return the rest freshest first (ties keep each stream's chunks in order)."""
-        version = self.counters.policy_version
-        fresh = []
-        for chunk in pending:
-            lag = version - chunk.policy_version
-            if lag > self.cfg.max_policy_lag:
-                self._drop(lag)
-            else:
-                fresh.append(chunk)
-        fresh.sort(key=lambda c: (-c.policy_version, c.actor_id, c.seq))
-        if max_pending is not None and len(fresh) > max_pending:
-            for chunk in fresh[max_pending:]:
-                self._drop(version - chunk.policy_version)
-            fresh = fresh[:max_pending]
-        return fresh
-
-    def select_batch(self, pending: list[Chunk], n: int,
-                     max_pending: int | None = None) -> tuple[list[Chunk] | None, list[Chunk]]:
-        """Pick the ``n`` freshest chunks to train on next; returns (batch or None, chunks kept waiting).
-
-        Stale chunks and the oldest beyond ``max_pending`` are dropped first (:meth:`trim_pending`; a learner
-        slower than its actors must not buffer without bound). Freshest first: when the learner is the
-        bottleneck it trains on data from the newest policies and lets old data age out, instead of working
-        through a FIFO backlog whose lag only grows. Each trained chunk's lag goes into ``lag_histogram``.
-        """
-        fresh = self.trim_pending(pending, max_pending)
-        if len(fresh) < n:
-            return None, fresh
-        batch, rest = fresh[:n], fresh[n:]
-        for chunk in batch:
-            self.lag_histogram[self.counters.policy_version - chunk.policy_version] += 1
-        return batch, rest
-
-    def _drop(self, lag: int) -> None:
-        self.counters.chunks_dropped += 1
-        self.dropped_lag_histogram[lag] += 1
 
     @torch.no_grad()
     def prepare(self, chunks: list[Chunk], rewards_t: list[np.ndarray]) -> ChunkBatch:
@@ -193,7 +150,7 @@ class PPGLearner:
         template = self.policy.initial_state(1)
         policy_state = cat_states([state_from_arrays(template, c.policy_state) for c in chunks])
 
-        critic_state, critic_first, value_old, value_next = self._carry_forward(
+        critic_state, critic_first, (value_old, value_old_head), value_next = self._carry_forward(
             self.critic, self.critic_carry, chunks, obs, first, next_obs, next_first, want_value=True)
         prior_logp = {}
         if self.counters.kl_prior_coef > 0:   # λ = 0: the prior's forward pass would be wasted
@@ -203,8 +160,9 @@ class PPGLearner:
         done = dones_from_first(first, next_first)
         advantage, value_target = gae_advantages(tensors["reward"], value_old, value_next, done,
                                                  self.cfg.gamma, self.cfg.gae_lambda)
-        tensors.update(critic_first=critic_first, value_old=value_old, value_target=value_target,
-                       advantage_raw=advantage)
+        # value_old_head: V_old as the critic's head output it (normalised for VPT), the centre of the clip window
+        tensors.update(critic_first=critic_first, value_old=value_old, value_old_head=value_old_head,
+                       value_target=value_target, advantage_raw=advantage)
         if self.cfg.normalize_advantages and advantage.numel() > 1:
             advantage = (advantage - advantage.mean()) / (advantage.std() + 1e-8)
         tensors["advantage"] = advantage
@@ -217,7 +175,8 @@ class PPGLearner:
         """Run ``model`` over each actor's chunks in order, carrying its state (see learner.replay).
 
         Chunks are processed in rounds (round k = the k-th chunk of every actor in the batch) so each
-        forward is batched. Returns (start states [N], first flags used [N,T], value or logp, next value).
+        forward is batched. Returns (start states [N], first flags used [N,T], (value, head-space value) or
+        logp, next value).
         """
         n = len(chunks)
         rank, seen = [], collections.Counter()
@@ -242,14 +201,18 @@ class PPGLearner:
             out, state_out = model(obs[idx].to(self.device), first_used[idx].to(self.device), state_in)
             for j, i in enumerate(idx):
                 carry.store(chunks[i].actor_id, chunks[i].seq, _index_cpu(state_out, j))
-                outputs[i] = out.value[j].float().cpu() if want_value else {h: lp[j].cpu() for h, lp in out.logp.items()}
+                if want_value:
+                    head = out.value if out.value_normalized is None else out.value_normalized
+                    outputs[i] = (out.value[j].float().cpu(), head[j].float().cpu())
+                else:
+                    outputs[i] = {h: lp[j].cpu() for h, lp in out.logp.items()}
             if want_value:
                 boot, _ = model(next_obs[idx][:, None].to(self.device), next_first[idx][:, None].to(self.device),
                                 state_out)
                 next_values[idx] = boot.value[:, 0].float().cpu()
         start = cat_states([_to_device(s, "cpu") for s in start_states])
-        if want_value:
-            return start, first_used, torch.stack(outputs), next_values
+        if want_value:   # (value, value in the head's own space)
+            return start, first_used, tuple(torch.stack(v) for v in zip(*outputs)), next_values
         return start, first_used, {h: torch.stack([o[h] for o in outputs]) for h in outputs[0]}, None
 
     # ------------------------------------------------------------ phases
@@ -292,8 +255,10 @@ class PPGLearner:
             for idx in minibatch_indices(batch.n_chunks, cfg.minibatch_chunks, self.generator):
                 mb = batch.select(idx)
                 out = self._forward(self.critic, mb, "critic", mb.tensors["critic_first"])
-                value, (value_old, target) = _value_space(self.critic, out, mb.tensors["value_old"].to(self.device),
-                                                          mb.tensors["value_target"].to(self.device))
+                # eq. 3.6-3.8 in the head's space: V_old as the head output it (before this batch's normaliser
+                # update), so the clip window starts centred on V; the target is mapped with the current stats
+                value, (target,) = _value_space(self.critic, out, mb.tensors["value_target"].to(self.device))
+                value_old = mb.tensors["value_old_head"].to(self.device)
                 value_loss = losses.clipped_value_loss(value, value_old, target, cfg.value_clip_eps)
                 stats["value_loss"].append(float(value_loss.detach()))
                 stats["critic_grad_norm"].append(self._step(self.critic_optim, self.critic, value_loss))
@@ -407,8 +372,6 @@ class PPGLearner:
             "policy_optim": self.policy_optim.state_dict(), "aux_optim": self.aux_optim.state_dict(),
             "critic_optim": self.critic_optim.state_dict(),
             "counters": dict(vars(self.counters)), "reward_normalizer": self.reward_normalizer.state_dict(),
-            "lag_histogram": {int(k): int(v) for k, v in self.lag_histogram.items()},
-            "dropped_lag_histogram": {int(k): int(v) for k, v in self.dropped_lag_histogram.items()},
         }
 
     def load_state_dict(self, state: dict) -> None:
@@ -418,11 +381,9 @@ class PPGLearner:
         self.policy_optim.load_state_dict(state["policy_optim"])
         self.aux_optim.load_state_dict(state["aux_optim"])
         self.critic_optim.load_state_dict(state["critic_optim"])
-        self.counters = Counters(**state["counters"])
+        known = {f.name for f in dataclasses.fields(Counters)}   # older checkpoints also held intake counters
+        self.counters = Counters(**{k: v for k, v in state["counters"].items() if k in known})
         self.reward_normalizer.load_state_dict(state["reward_normalizer"])
-        self.lag_histogram = collections.Counter({int(k): int(v) for k, v in state["lag_histogram"].items()})
-        self.dropped_lag_histogram = collections.Counter(
-            {int(k): int(v) for k, v in state.get("dropped_lag_histogram", {}).items()})
         self.buffer.clear()          # the aux buffer is not checkpointed: the phase restarts after a resume
         self.critic_carry.reset()
         self.prior_carry.reset()

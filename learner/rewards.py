@@ -7,7 +7,13 @@ still scored by the newest weights the learner holds (DESIGN: "the learner score
 reward weights it holds"). Scoring leaves the training path when chunks arrive before their batch is complete
 (a batch of several actor rounds, or ``actor.chunks_ahead`` ≥ 1) or the host has a spare core; when a whole
 batch arrives at once on a busy core it costs the same as scoring at take. Until the first weights arrive the
-reward is zero (logged as reward version 0).
+learner does not train at all (:attr:`ChunkRewards.ready`): advantage normalisation would turn critic noise
+on a zero reward into full-strength updates and the zeros would shrink the reward normaliser's variance. The
+shell waits instead (stats ``waiting_for_reward``), while actors go on collecting.
+
+Seed mode (``learner.wait_for_labels=K``, :class:`SeedGate`): the aux phase waits until the reward model in use
+was trained on K labels newer than those of the model in use at the previous pass (weights carry the last
+preference sequence number they have seen, ``pref_seq``) — algorithm 3.1's blocking loop.
 
 Precision stays float32: bfloat16 scoring was measured ~3× faster on AMX CPUs but moves normalised rewards by
 6–57 % of their std (an untrained ensemble's per-frame rewards differ far less than their common offset, and
@@ -26,6 +32,34 @@ from learner.replay import Chunk
 log = logging.getLogger("hppg.learner")
 
 
+class NoRewardModel(RuntimeError):
+    """Rewards were asked for before any reward-model weights arrived."""
+
+
+class SeedGate:
+    """Seed mode's condition: a reward model trained on ``k`` labels newer than at the previous pass.
+
+    The first pass counts from the model held when it is first asked (none: 0), so a restarted learner waits
+    for K labels beyond what its reward model has already seen instead of passing at once.
+    """
+
+    def __init__(self, k: int):
+        self.k = int(k)
+        self.mark: int | None = None       # pref_seq of the reward model in use at the previous pass
+
+    def target(self, pref_seq_in_use: int) -> int:
+        """The ``pref_seq`` the reward model in use must reach before the next aux phase."""
+        if self.mark is None:
+            self.mark = int(pref_seq_in_use)
+        return self.mark + self.k
+
+    def passes(self, pref_seq_in_use: int) -> bool:
+        if pref_seq_in_use >= self.target(pref_seq_in_use):
+            self.mark = int(pref_seq_in_use)
+            return True
+        return False
+
+
 class ChunkRewards:
     """Pure core: score chunks with a swappable scorer; re-score what an older scorer scored."""
 
@@ -33,12 +67,22 @@ class ChunkRewards:
         self.mode = mode
         self.scorer = None                 # reward_service.scoring.RewardScorer, swapped whole by set_scorer
         self.frames_scored = 0             # frames through the reward model (arrival + re-scoring)
-        self._warned_missing = False
 
     @property
     def version(self) -> int:
         scorer = self.scorer
         return scorer.version if scorer is not None else 0
+
+    @property
+    def pref_seq(self) -> int:
+        """The last preference sequence number the reward model in use has seen (0 without one)."""
+        scorer = self.scorer
+        return scorer.pref_seq if scorer is not None else 0
+
+    @property
+    def ready(self) -> bool:
+        """Whether there is anything to train on: always with the env reward, else once a reward model is held."""
+        return self.mode == "env" or self.scorer is not None
 
     def set_scorer(self, scorer) -> None:
         self.scorer = scorer               # one reference assignment: the drain thread sees old or new, whole
@@ -63,10 +107,8 @@ class ChunkRewards:
             return [c.env_reward_t for c in chunks]
         scorer = self.scorer
         if scorer is None:
-            if not self._warned_missing:
-                log.warning("no reward weights yet; training on zero reward until version 1 arrives")
-                self._warned_missing = True
-            return [np.zeros(c.length, np.float32) for c in chunks]
+            raise NoRewardModel("no reward weights yet: the learner must wait (ChunkRewards.ready), never train on "
+                                "a made-up reward")
         self._score(scorer, [c for c in chunks if c.reward_version != scorer.version])
         return [c.reward_t for c in chunks]
 

@@ -9,8 +9,11 @@ uses the true env reward, for baselines only), trains
 one PPG iteration per ``learner.batch_chunks`` chunks and publishes each new policy version
 (``weights/policy`` + the ``weights/policy/latest`` queryable for late joiners).
 
-Seed mode (``learner.wait_for_labels=K``): before every auxiliary phase the learner blocks until K new
-labels were stored (counted from the ``prefs`` key), the thesis' blocking loop, kept for comparison.
+With ``learner.reward=model`` nothing is trained until the first reward-model version arrives (stats
+``waiting_for_reward=1``; actors keep collecting). Seed mode (``learner.wait_for_labels=K``): before every
+auxiliary phase the learner blocks until the reward model in use was trained on K labels newer than the one in
+use at the previous aux phase (stats ``waiting_for_labels=1``), algorithm 3.1's blocking loop, kept for
+comparison.
 
 Checkpoints every ``learner.checkpoint_every`` iterations and on SIGTERM/Ctrl-C. ``--resume`` loads the
 newest checkpoint and publishes the next version number (above anything published before the stop).
@@ -25,6 +28,7 @@ import sys
 import threading
 import time
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 import torch
@@ -34,46 +38,15 @@ from common.envs import make_env
 from common.models.factory import make_policy
 from common.transport import Node, WeightsPublisher
 from common.weights_blob import pack_state
-from common.wire import Preference, TrajChunk
+from common.wire import TrajChunk
 from learner import checkpoint
-from learner.intake import ChunkIntake, ChunkRejected, policy_signature
+from learner.intake import BatchSelector, ChunkIntake, ChunkRejected, policy_signature
 from common.metrics import MetricsLog
 from learner.ppg import IterationInterrupted, PPGLearner
-from learner.rewards import ChunkRewards, RewardSource
+from learner.rewards import ChunkRewards, RewardSource, SeedGate
 
 log = logging.getLogger("hppg.learner")
 PUBLISHED_FILE = "learner_published_version"
-
-
-class LabelWaiter:
-    """Seed mode: count labels from the ``prefs`` key; block until K new ones since the last aux phase."""
-
-    def __init__(self, node: Node, k: int):
-        self.node, self.k = node, k
-        self.latest_seq = 0
-        self._mark = 0
-        self._inbox = node.subscribe(node.keys.prefs(), Preference, capacity=64, when_full="drop_oldest")
-
-    def _drain(self) -> None:
-        for _key, pref in self._inbox.drain():
-            self.latest_seq = max(self.latest_seq, pref.seq)
-
-    def wait(self) -> float:
-        """Block until K labels newer than the mark exist; returns seconds waited."""
-        start = time.monotonic()
-        self._drain()
-        logged = False
-        while self.latest_seq - self._mark < self.k and not self.node.stop.is_set():
-            if not logged:
-                log.info("seed mode: waiting for %d new labels before the aux phase", self.k)
-                logged = True
-            got = self._inbox.get(timeout=0.5)
-            if got is not None:
-                self.latest_seq = max(self.latest_seq, got[1].seq)
-        self._mark = self.latest_seq
-        waited = time.monotonic() - start
-        self.node.counters.inc("label_wait_seconds", waited)
-        return waited
 
 
 class ChunkPool:
@@ -84,12 +57,13 @@ class ChunkPool:
     chunks, then the oldest beyond ``max_pending``, all counted) and trains on the freshest.
     """
 
-    def __init__(self, node: Node, inbox, intake: ChunkIntake, learner: PPGLearner, max_pending: int,
-                 rewards: ChunkRewards):
-        self.node, self.inbox, self.intake, self.learner, self.max_pending = node, inbox, intake, learner, max_pending
+    def __init__(self, node: Node, inbox, intake: ChunkIntake, selector: BatchSelector,
+                 version: Callable[[], int], max_pending: int, rewards: ChunkRewards):
+        self.node, self.inbox, self.intake, self.selector = node, inbox, intake, selector
+        self.version, self.max_pending = version, max_pending   # version(): the learner's policy version now
         self.rewards = rewards        # scores accepted chunks on arrival (see learner/rewards.py)
         self._lock = threading.Condition()
-        self.lock = self._lock        # hold it to read the learner's drop counters/histograms consistently
+        self.lock = self._lock        # hold it to read the selector's counters/histograms consistently
         self._pending: list = []
         self._episode_returns: list[float] = []
         self._thread = threading.Thread(target=self._drain_loop, name="traj-drain", daemon=True)
@@ -111,17 +85,17 @@ class ChunkPool:
                 returns += list(msg.episode_returns)
             self.rewards.score_on_arrival(accepted)
             with self._lock:
-                self._pending = self.learner.trim_pending(self._pending + accepted, self.max_pending)
+                self._pending = self.selector.trim(self._pending + accepted, self.version(), self.max_pending)
                 self._episode_returns += returns
                 self._lock.notify_all()
 
     def take(self, n: int, timeout: float = 0.5):
         """(n freshest chunks or None, true episode returns reported since the last take)."""
         with self._lock:
-            batch, self._pending = self.learner.select_batch(self._pending, n, self.max_pending)
+            batch, self._pending = self.selector.select(self._pending, n, self.version(), self.max_pending)
             if batch is None:
                 self._lock.wait(timeout)
-                batch, self._pending = self.learner.select_batch(self._pending, n, self.max_pending)
+                batch, self._pending = self.selector.select(self._pending, n, self.version(), self.max_pending)
             if batch is None:
                 return None, []
             returns, self._episode_returns = self._episode_returns, []
@@ -156,6 +130,157 @@ def build_learner(cfg, seed: int) -> tuple[PPGLearner, tuple[int, ...]]:
     return PPGLearner(policy, critic, cfg.learner, prior=prior, device=cfg.learner.device, seed=seed), obs_shape
 
 
+def restore(learner: PPGLearner, selector: BatchSelector, run_dir: Path, resume: bool) -> None:
+    """``--resume``: load the newest checkpoint. Either way, publish above any version published in this run dir
+    (actors ignore versions older than the one they hold)."""
+    found = checkpoint.load_latest(run_dir) if resume else None
+    published = _read_published(run_dir)
+    if found is not None:
+        state, path = found
+        learner.load_state_dict(state["learner"])
+        selector.load_state_dict(state.get("intake", state["learner"]))   # older checkpoints: inside "learner"
+        learner.counters.policy_version = max(learner.counters.policy_version, published) + 1
+        log.info("resumed from %s: %d env steps, %d updates; publishing version %d", path,
+                 learner.counters.env_steps, learner.counters.iterations, learner.counters.policy_version)
+        return
+    if resume:
+        log.info("--resume: no checkpoint in %s; starting fresh", checkpoint.checkpoint_dir(run_dir))
+    if published >= 0:
+        learner.counters.policy_version = published + 1
+        log.warning("starting a fresh policy in a run dir whose learner published version %d: it is version "
+                    "%d (--resume continues the old one)", published, learner.counters.policy_version)
+
+
+def wait_for_rewards(node: Node, rewards: RewardSource, flag: str, done: Callable[[], bool], message: str) -> float:
+    """Refresh the reward weights until ``done()`` (or stop); stats ``<flag>=1`` meanwhile; seconds waited."""
+    start = time.monotonic()
+    rewards.refresh()
+    if done():
+        return 0.0
+    log.info("%s", message)
+    node.counters.set(flag, 1)
+    while not done() and not node.stop.wait(0.5):
+        rewards.refresh()
+    node.counters.set(flag, 0)
+    return time.monotonic() - start
+
+
+class LearnerShell:
+    """Wires the core (:class:`PPGLearner`, :class:`BatchSelector`, :class:`ChunkRewards`) to the bus: one
+    method per step of the loop, so :meth:`run` reads as the algorithm."""
+
+    def __init__(self, cfg, learner: PPGLearner, selector: BatchSelector, intake: ChunkIntake, node: Node,
+                 run_dir: Path, metrics: MetricsLog):
+        self.cfg, self.lc, self.learner, self.selector, self.node = cfg, cfg.learner, learner, selector, node
+        self.run_dir, self.metrics = run_dir, metrics
+        lc = self.lc
+        inbox = node.subscribe(node.keys.traj_all(), TrajChunk, capacity=max(8, 2 * lc.batch_chunks),
+                               when_full="block")           # BLOCK: nothing lost before the learner sees it
+        self.weights = WeightsPublisher(node, "policy")
+        self.rewards = RewardSource(node, lc.reward, lc.device)
+        self.seed_gate = SeedGate(lc.wait_for_labels) if lc.wait_for_labels > 0 else None
+        self.publish()
+        self.rewards.refresh(force=True)
+        self.pool = ChunkPool(node, inbox, intake, selector, lambda: learner.counters.policy_version,
+                              lc.max_pending_chunks or 4 * lc.batch_chunks, self.rewards)
+        self._last_iteration_end = time.monotonic()
+        self._label_wait: list[float] = []
+
+    def stats(self) -> dict:
+        c = self.learner.counters
+        return {"env_steps": c.env_steps, "learner_updates": c.iterations, "policy_version": c.policy_version,
+                "reward_version": self.rewards.version, "reward_pref_seq": self.rewards.pref_seq,
+                "aux_phases": c.aux_phases, "chunks_stale_dropped": self.selector.chunks_dropped,
+                "chunks_future_rejected": self.selector.chunks_future_rejected}
+
+    def publish(self) -> None:
+        version = self.learner.counters.policy_version
+        self.weights.publish(version, policy_blob(self.learner.policy, version))
+        _write_published(self.run_dir, version)
+
+    def save(self) -> None:
+        with self.pool.lock:
+            state = {"learner": self.learner.state_dict(), "intake": self.selector.state_dict()}
+        path = checkpoint.save_checkpoint(self.run_dir, state, self.learner.counters.policy_version,
+                                          self.lc.keep_checkpoints)
+        log.info("checkpoint %s", path)
+
+    def wait_for_reward_model(self) -> None:
+        """reward=model: train on nothing until the first reward-model weights are held."""
+        wait_for_rewards(self.node, self.rewards, "waiting_for_reward", lambda: self.rewards.ready,
+                   "waiting for the first reward model (nothing is trained on a zero reward)")
+
+    def before_aux(self) -> None:
+        """Seed mode: block until the reward model in use was trained on K labels newer than at the last pass."""
+        if self.seed_gate is None:
+            return
+        target = self.seed_gate.target(self.rewards.pref_seq)
+        waited = wait_for_rewards(self.node, self.rewards, "waiting_for_labels",
+                                  lambda: self.seed_gate.passes(self.rewards.pref_seq),
+                                  f"seed mode: waiting for a reward model trained on labels up to #{target}")
+        self.node.counters.inc("label_wait_seconds", waited)
+        self._label_wait.append(waited)
+
+    def train_once(self) -> bool:
+        """One PPG iteration on the freshest batch, published; False when the loop should end."""
+        self.wait_for_reward_model()
+        if self.node.stop.is_set():
+            return False
+        self.rewards.refresh()                 # before take: chunks arriving from now on are scored by it
+        chunks, episode_returns = self.pool.take(self.lc.batch_chunks)
+        if chunks is None:
+            return True
+        lags = [self.learner.counters.policy_version - c.policy_version for c in chunks]
+        t0, cpu0 = time.monotonic(), time.thread_time()
+        self._label_wait = []
+        try:
+            result = self.learner.iteration(chunks, self.rewards.rewards(chunks), before_aux=self.before_aux)
+        except IterationInterrupted:
+            log.info("stop requested: iteration abandoned after %d optimiser steps",
+                     self.learner.counters.optimizer_steps)
+            return False
+        self.publish()
+        self.record(result, chunks, episode_returns, lags, t0, cpu0)
+        c = self.learner.counters
+        if c.iterations % self.lc.checkpoint_every == 0:
+            self.save()
+        if self.lc.max_env_steps and c.env_steps >= self.lc.max_env_steps:
+            log.info("trained on %d env steps (max %d): stopping", c.env_steps, self.lc.max_env_steps)
+            return False
+        return True
+
+    def record(self, result: dict, chunks, episode_returns: list[float], lags: list[int], t0: float,
+               cpu0: float) -> None:
+        now = time.monotonic()
+        with self.pool.lock:
+            lag_hist = {str(k): v for k, v in sorted(self.selector.lag_histogram.items())}
+            dropped_hist = {str(k): v for k, v in sorted(self.selector.dropped_lag_histogram.items())}
+        c = self.learner.counters
+        record = {**result, "env_steps": c.env_steps, "learner_updates": c.iterations,
+                  "reward_version": self.rewards.version, "reward_mode": self.lc.reward,
+                  "lags": lags, "lag_mean": float(np.mean(lags)), "lag_max": int(max(lags)),
+                  "lag_histogram": lag_hist, "dropped_lag_histogram": dropped_hist,
+                  "chunks_stale_dropped": self.selector.chunks_dropped,
+                  "chunks_future_rejected": self.selector.chunks_future_rejected,
+                  "train_seconds": now - t0, "iteration_seconds": now - self._last_iteration_end,
+                  "train_cpu_seconds": time.thread_time() - cpu0,   # this thread's CPU: < train_seconds = contention
+                  "label_wait_seconds": float(sum(self._label_wait)),
+                  "env_reward_mean": float(np.mean([ch.env_reward_t.mean() for ch in chunks]))}
+        if episode_returns:
+            record["episode_return_mean"] = float(np.mean(episode_returns))
+            record["episodes"] = len(episode_returns)
+        self._last_iteration_end = now
+        if c.iterations % self.lc.log_every == 0:
+            self.metrics.write(c.env_steps, record)
+
+    def run(self) -> None:
+        log.info("learner up: version %d, reward=%s, batch %d chunks × %d steps", self.learner.counters.policy_version,
+                 self.lc.reward, self.lc.batch_chunks, self.cfg.actor.chunk_len)
+        while not self.node.stop.is_set() and self.train_once():
+            pass
+        self.save()                                   # on SIGTERM / Ctrl-C / max steps
+
+
 def main(argv: list[str]) -> int:
     parser = build_arg_parser("launch.py learner", __doc__)
     parser.add_argument("--id", default="learner", help="node id (stats/learner/<id>)")
@@ -167,105 +292,17 @@ def main(argv: list[str]) -> int:
     torch.set_num_threads(cfg.learner.threads or max(1, (os.cpu_count() or 2) // 2))
     run_dir = Path(cfg.run.run_dir)
     save_resolved(cfg, run_dir, "learner")
-    lc = cfg.learner
     learner, obs_shape = build_learner(cfg, seed=cfg.run.seed * 7919 + 17)
-    head_sizes, state_template = policy_signature(learner.policy, obs_shape)
-    intake = ChunkIntake(head_sizes, state_template, obs_shape, cfg.actor.chunk_len)
-
-    found = checkpoint.load_latest(run_dir) if args.resume else None
-    published = _read_published(run_dir)   # versions only grow within a run dir: actors ignore older ones
-    if found is not None:
-        state, path = found
-        learner.load_state_dict(state["learner"])
-        learner.counters.policy_version = max(learner.counters.policy_version, published) + 1
-        log.info("resumed from %s: %d env steps, %d updates; publishing version %d", path,
-                 learner.counters.env_steps, learner.counters.iterations, learner.counters.policy_version)
-    else:
-        if args.resume:
-            log.info("--resume: no checkpoint in %s; starting fresh", checkpoint.checkpoint_dir(run_dir))
-        if published >= 0:
-            learner.counters.policy_version = published + 1
-            log.warning("starting a fresh policy in a run dir whose learner published version %d: it is version "
-                        "%d (--resume continues the old one)", published, learner.counters.policy_version)
-
-    rewards: RewardSource | None = None
-    node = Node(cfg, "learner", args.id, extra_stats=lambda: {
-        "env_steps": learner.counters.env_steps, "learner_updates": learner.counters.iterations,
-        "policy_version": learner.counters.policy_version,
-        "reward_version": rewards.version if rewards is not None else 0,
-        "aux_phases": learner.counters.aux_phases, "chunks_stale_dropped": learner.counters.chunks_dropped})
+    intake = ChunkIntake(*policy_signature(learner.policy, obs_shape), obs_shape, cfg.actor.chunk_len)
+    selector = BatchSelector(cfg.learner.max_policy_lag)
+    restore(learner, selector, run_dir, args.resume)
+    shell: LearnerShell | None = None
+    node = Node(cfg, "learner", args.id, extra_stats=lambda: shell.stats() if shell is not None else {})
     metrics = MetricsLog(run_dir, "learner")
     learner.stop_requested = node.stop.is_set      # SIGTERM mid-iteration: stop at the next optimiser step
     try:
-        inbox = node.subscribe(node.keys.traj_all(), TrajChunk, capacity=max(8, 2 * lc.batch_chunks),
-                               when_full="block")           # BLOCK: nothing lost before the learner sees it
-        weights = WeightsPublisher(node, "policy")
-        rewards = RewardSource(node, lc.reward, lc.device)
-        waiter = LabelWaiter(node, lc.wait_for_labels) if lc.wait_for_labels > 0 else None
-
-        def publish() -> None:
-            version = learner.counters.policy_version
-            weights.publish(version, policy_blob(learner.policy, version))
-            _write_published(run_dir, version)
-
-        def save() -> None:
-            with pool.lock:
-                state = {"learner": learner.state_dict()}
-            path = checkpoint.save_checkpoint(run_dir, state, learner.counters.policy_version, lc.keep_checkpoints)
-            log.info("checkpoint %s", path)
-
-        publish()
-        rewards.refresh(force=True)
-        log.info("learner up: version %d, reward=%s, batch %d chunks × %d steps", learner.counters.policy_version,
-                 lc.reward, lc.batch_chunks, cfg.actor.chunk_len)
-        pool = ChunkPool(node, inbox, intake, learner, lc.max_pending_chunks or 4 * lc.batch_chunks, rewards)
-        last_iteration_end = time.monotonic()
-        while not node.stop.is_set():
-            rewards.refresh()                  # before take: chunks arriving from now on are scored by it
-            chunks, episode_returns = pool.take(lc.batch_chunks)
-            if chunks is None:
-                continue
-            lags = [learner.counters.policy_version - c.policy_version for c in chunks]
-            t0, cpu0 = time.monotonic(), time.thread_time()
-            label_wait = []
-
-            def before_aux():
-                if waiter is not None:
-                    label_wait.append(waiter.wait())
-                    rewards.refresh()
-
-            try:
-                result = learner.iteration(chunks, rewards.rewards(chunks), before_aux=before_aux)
-            except IterationInterrupted:
-                log.info("stop requested: iteration abandoned after %d optimiser steps",
-                         learner.counters.optimizer_steps)
-                break
-            publish()
-            now = time.monotonic()
-            with pool.lock:
-                lag_hist = {str(k): v for k, v in sorted(learner.lag_histogram.items())}
-                dropped_hist = {str(k): v for k, v in sorted(learner.dropped_lag_histogram.items())}
-            record = {**result, "env_steps": learner.counters.env_steps, "learner_updates": learner.counters.iterations,
-                      "reward_version": rewards.version, "reward_mode": lc.reward,
-                      "lags": lags, "lag_mean": float(np.mean(lags)), "lag_max": int(max(lags)),
-                      "lag_histogram": lag_hist, "dropped_lag_histogram": dropped_hist,
-                      "chunks_stale_dropped": learner.counters.chunks_dropped,
-                      "train_seconds": now - t0, "iteration_seconds": now - last_iteration_end,
-                      "train_cpu_seconds": time.thread_time() - cpu0,   # this thread's CPU: < train_seconds = contention
-                      "label_wait_seconds": float(sum(label_wait)),
-                      "env_reward_mean": float(np.mean([c.env_reward_t.mean() for c in chunks]))}
-            if episode_returns:
-                record["episode_return_mean"] = float(np.mean(episode_returns))
-                record["episodes"] = len(episode_returns)
-            last_iteration_end = now
-            if learner.counters.iterations % lc.log_every == 0:
-                metrics.write(learner.counters.env_steps, record)
-            if learner.counters.iterations % lc.checkpoint_every == 0:
-                save()
-            if lc.max_env_steps and learner.counters.env_steps >= lc.max_env_steps:
-                log.info("trained on %d env steps (max %d): stopping", learner.counters.env_steps, lc.max_env_steps)
-                break
-        save()                                   # on SIGTERM / Ctrl-C / max steps
+        shell = LearnerShell(cfg, learner, selector, intake, node, run_dir, metrics)
+        shell.run()
     finally:
         metrics.close()
         node.close()

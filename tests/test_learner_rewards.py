@@ -2,11 +2,12 @@
 import time
 
 import numpy as np
+import pytest
 import torch
 
 from common.wire import TrajChunk
 from learner.replay import Chunk
-from learner.rewards import ChunkRewards
+from learner.rewards import ChunkRewards, NoRewardModel, SeedGate
 from reward_service.ensemble import RewardEnsemble
 from reward_service.normalise import RewardNormaliser
 from reward_service.scoring import RewardScorer
@@ -35,9 +36,11 @@ def test_chunks_scored_on_arrival_are_not_scored_again_until_newer_weights():
     frames = np.concatenate([c.obs_thwc for c in early + late])
     v1, v2 = _scorer(1, 0, frames), _scorer(2, 1, frames)
     source = ChunkRewards("model")
-    source.score_on_arrival(early)                               # no weights yet: nothing scored, zero reward
+    source.score_on_arrival(early)                               # no weights yet: nothing scored, nothing to train
     assert source.frames_scored == 0 and all(c.reward_version == -1 for c in early)
-    assert all(np.all(r == 0) for r in source.rewards(early)) and source.version == 0
+    assert not source.ready and source.version == 0 and source.pref_seq == 0
+    with pytest.raises(NoRewardModel):                           # never a made-up (zero) reward
+        source.rewards(early)
 
     source.set_scorer(v1)
     source.score_on_arrival(early)
@@ -67,7 +70,7 @@ def test_env_mode_uses_the_env_reward_and_never_scores():
 def test_the_learner_shell_scores_chunks_as_they_arrive(bus):
     """ChunkPool's drain thread scores each accepted chunk with the scorer held then; taking the batch costs
     no second pass while the weights stay the same."""
-    from learner.intake import ChunkIntake, policy_signature
+    from learner.intake import BatchSelector, ChunkIntake, policy_signature
     from learner.service import ChunkPool, build_learner
     from tests.test_learner_service import InProcessActor
 
@@ -82,7 +85,8 @@ def test_the_learner_shell_scores_chunks_as_they_arrive(bus):
                                                                                      "hidden": 16})
     rewards = ChunkRewards("model")
     rewards.set_scorer(scorer)
-    pool = ChunkPool(node, inbox, intake, learner, 8, rewards)
+    pool = ChunkPool(node, inbox, intake, BatchSelector(learner.cfg.max_policy_lag),
+                     lambda: learner.counters.policy_version, 8, rewards)
     try:
         T = bus.cfg.actor.chunk_len
         deadline = time.monotonic() + 30
@@ -100,3 +104,13 @@ def test_the_learner_shell_scores_chunks_as_they_arrive(bus):
     finally:
         node.stop.set()
         pool._thread.join(timeout=5)
+
+
+def test_seed_gate_waits_for_a_model_trained_on_k_newer_labels_also_after_a_restart():
+    gate = SeedGate(3)                       # a restarted learner: its reward model has already seen 10 labels
+    assert gate.target(10) == 13
+    assert not gate.passes(10) and not gate.passes(12)
+    assert gate.passes(13) and gate.mark == 13
+    assert gate.target(13) == 16 and not gate.passes(15) and gate.passes(17) and gate.mark == 17
+    fresh = SeedGate(2)                      # no reward model yet: K labels from the start
+    assert not fresh.passes(0) and not fresh.passes(1) and fresh.passes(2)

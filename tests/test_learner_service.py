@@ -139,7 +139,7 @@ def test_reward_source_scores_with_the_newest_reward_weights(bus):
                     behaviour_logp_t=np.zeros(4, np.float32), next_obs_hwc=np.zeros((16, 16, 3), np.uint8),
                     next_first=False, policy_state=[], env_reward_t=np.full(4, 7.0, np.float32)) for i in range(2)]
     source.refresh(force=True)
-    assert source.version == 0 and all(np.all(r == 0) for r in source.rewards(chunks))   # none yet: zero reward
+    assert source.version == 0 and not source.ready          # none yet: nothing to train on
     for version, seed in ((1, 0), (2, 1)):
         ensemble = RewardEnsemble("small", {"input_hw": 16, "channels": [8, 8], "hidden": 16}, 2, seed=seed)
         normaliser = RewardNormaliser(2)
@@ -155,42 +155,80 @@ def test_reward_source_scores_with_the_newest_reward_weights(bus):
     assert [r.tolist() for r in RewardSource(learner_node, "env", "cpu").rewards(chunks)] == [[7.0] * 4] * 2
 
 
-def test_seed_mode_blocks_until_k_new_labels(bus):
+def _publish_reward(publisher, version: int, pref_seq: int) -> None:
+    from reward_service.ensemble import RewardEnsemble
+    from reward_service.normalise import RewardNormaliser
+    from reward_service.scoring import export_weights
+    ensemble = RewardEnsemble("small", {"input_hw": 64, "channels": [4, 4], "hidden": 8}, 1, seed=version)
+    publisher.publish(version, export_weights(ensemble, RewardNormaliser(1), version, pref_seq=pref_seq))
+
+
+def test_seed_mode_waits_for_a_reward_model_trained_on_k_new_labels(bus):
+    """Algorithm 3.1: the aux phase waits until the model *in use* has seen K labels more than at the last
+    pass; a restarted learner (reward model already at label 10) does not pass at once."""
     import threading
 
-    from common.wire import Preference
-    from learner.service import LabelWaiter
+    from common.transport import WeightsPublisher
+    from learner.rewards import RewardSource, SeedGate
+    from learner.service import wait_for_rewards
 
-    learner_node, pref_node = bus.node("learner", "l0"), bus.node("preference", "p0")
-    waiter = LabelWaiter(learner_node, 3)
-    pub = pref_node.publisher(pref_node.keys.prefs(), reliable=True)
-    frames = np.zeros((2, 8, 8, 3), np.uint8)
-    time.sleep(0.5)                                                # let the subscription reach the router
+    reward_node, learner_node = bus.node("reward", "r0"), bus.node("learner", "l0")
+    publisher = WeightsPublisher(reward_node, "reward")
+    _publish_reward(publisher, 1, pref_seq=10)
+    source, gate = RewardSource(learner_node, "model", "cpu"), SeedGate(3)
+    assert _wait(lambda: source.pref_seq == 10, 20, lambda: (time.sleep(0.2), source.refresh(force=True)))
+    done, waited = threading.Event(), []
 
-    def label(seq):
-        pub.put(Preference(seq=seq, label_id=f"l{seq}", pair_id=f"p{seq}", segment_a_id="a", segment_b_id="b",
-                           mu=1.0, labeller="t", obs_a_thwc=frames, obs_b_thwc=frames))
+    def aux_wait():
+        waited.append(wait_for_rewards(learner_node, source, "waiting_for_labels",
+                                       lambda: gate.passes(source.pref_seq), "test"))
+        done.set()
 
-    def slowly(seqs, delay):
-        for seq in seqs:
-            time.sleep(delay)
-            label(seq)
-
-    thread = threading.Thread(target=slowly, args=([1, 2, 3], 0.4))
-    thread.start()
-    waited = waiter.wait()
-    thread.join()
-    assert waited >= 1.0 and waiter.latest_seq == 3
-    thread = threading.Thread(target=slowly, args=([4, 5], 0.2))   # only 2 new: must still be waiting
-    thread.start()
-    thread.join()
-    done = threading.Event()
-    worker = threading.Thread(target=lambda: (waiter.wait(), done.set()))
+    worker = threading.Thread(target=aux_wait)
     worker.start()
-    assert not done.wait(1.5)
-    label(6)
-    assert done.wait(10) and waiter.latest_seq == 6
+    assert not done.wait(1.5) and learner_node.counters.get("waiting_for_labels") == 1
+    _publish_reward(publisher, 2, pref_seq=12)                  # two new labels: not enough
+    assert not done.wait(2.0) and source.pref_seq == 12
+    _publish_reward(publisher, 3, pref_seq=13)                  # trained on the third: the aux phase may run
+    assert done.wait(10) and source.version == 3 and waited[0] > 3.0
     worker.join()
+    assert learner_node.counters.get("waiting_for_labels") == 0 and gate.mark == 13
+
+
+def test_learner_trains_nothing_until_the_first_reward_model(bus):
+    """reward=model without reward weights: chunks arrive, no update is made (no zero-reward training);
+    stats say it is waiting; the first published reward version starts training, every update scored by it."""
+    from common.transport import WeightsPublisher
+
+    run_dir = Path(bus.cfg.run.run_dir)
+    bus.cfg.actor.chunk_len = 8
+    pc = bus.cfg.policy
+    pc.impala_chans, pc.cnn_outsize, pc.hidsize, pc.n_blocks, pc.heads, pc.memory_len = [8, 8, 8], 32, 32, 1, 2, 16
+    lc = bus.cfg.learner
+    lc.reward, lc.batch_chunks, lc.minibatch_chunks, lc.aux_every, lc.aux_epochs = "model", 2, 1, 100, 0
+    lc.max_policy_lag = 100
+    actor = InProcessActor(bus)
+    stats = actor.node.subscribe(actor.node.keys.stats("learner", "learner"), Stats, when_full="drop_oldest")
+    learner = bus.spawn("learner", log_name="learner-wait")
+    assert _wait(lambda: actor.versions, 90, lambda: actor.follow(force=True)), bus.log("learner-wait")
+    for _ in range(6):                                          # three batches' worth of chunks
+        actor.send_chunk()
+    waiting = []
+    assert _wait(lambda: waiting.append(_stats_counter(stats, "waiting_for_reward")) or 1 in waiting, 20,
+                 lambda: time.sleep(0.3)), bus.log("learner-wait")
+    time.sleep(2.0)
+    actor.follow(force=True)
+    metrics_file = run_dir / "metrics" / "learner.jsonl"
+    assert actor.versions == [0] and not (metrics_file.exists() and metrics_file.read_text()), bus.log("learner-wait")
+
+    publisher = WeightsPublisher(bus.node("reward", "r0"), "reward")
+    _publish_reward(publisher, 1, pref_seq=5)
+    assert _wait(lambda: actor.versions[-1] >= 2, 60, actor.send_chunk), bus.log("learner-wait")
+    learner.terminate()
+    assert learner.wait(timeout=30) == 0, bus.log("learner-wait")
+    lines = [json.loads(l) for l in (run_dir / "metrics" / "learner.jsonl").read_text().splitlines()]
+    assert lines and all(l["reward_version"] == 1 for l in lines), lines
+    assert _stats_counter(stats, "waiting_for_reward") in (0, None)
 
 
 def test_learner_starts_from_bc_output_and_keeps_it_as_the_prior(bus, tmp_path):

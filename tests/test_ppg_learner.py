@@ -7,6 +7,7 @@ import torch
 
 from common.config import LearnerConfig
 from common.models.policy_api import action_logp, flatten_state
+from learner.intake import BatchSelector
 from learner.ppg import PPGLearner, RewardNormalizer
 from learner.replay import ChunkBatch, minibatch_indices
 from tests.ppg_fixtures import GRUPolicy, collect_round, make_streams, small_vpt_policy
@@ -157,22 +158,55 @@ def test_lambda_decays_per_iteration():
 
 def test_stale_chunks_are_dropped_counted_and_freshest_trained_first():
     learner, _ = make_learner(max_policy_lag=2)
+    selector = BatchSelector(learner.cfg.max_policy_lag)
     chunks, _ = rollout(learner, n_streams=1, rounds=6)
-    learner.counters.policy_version = 5
     for c, v in zip(chunks, (2, 3, 3, 4, 5, 5)):
         c.policy_version = v
-    batch, rest = learner.select_batch(chunks, 2)
+    batch, rest = selector.select(chunks, 2, version=5)
     assert [(c.policy_version, c.seq) for c in batch] == [(5, 4), (5, 5)]       # freshest, stream order kept
     assert [(c.policy_version, c.seq) for c in rest] == [(4, 3), (3, 1), (3, 2)]
-    assert learner.counters.chunks_dropped == 1 and dict(learner.dropped_lag_histogram) == {3: 1}
-    assert dict(learner.lag_histogram) == {0: 2}
-    batch, rest = learner.select_batch(rest, 4)                                  # not enough: nothing trained
-    assert batch is None and len(rest) == 3 and dict(learner.lag_histogram) == {0: 2}
-    batch, rest = learner.select_batch(rest, 1, max_pending=2)                   # cap: the oldest is dropped
+    assert selector.chunks_dropped == 1 and dict(selector.dropped_lag_histogram) == {3: 1}
+    assert dict(selector.lag_histogram) == {0: 2}
+    batch, rest = selector.select(rest, 4, version=5)                            # not enough: nothing trained
+    assert batch is None and len(rest) == 3 and dict(selector.lag_histogram) == {0: 2}
+    batch, rest = selector.select(rest, 1, version=5, max_pending=2)             # cap: the oldest is dropped
     assert [c.policy_version for c in batch] == [4] and [c.seq for c in rest] == [1]
-    assert learner.counters.chunks_dropped == 2 and dict(learner.lag_histogram) == {0: 2, 1: 1}
+    assert selector.chunks_dropped == 2 and dict(selector.lag_histogram) == {0: 2, 1: 1}
     prepared = learner.prepare(batch, [c.env_reward_t for c in batch])
     assert prepared.n_chunks == 1
+    restored = BatchSelector(2)
+    restored.load_state_dict(selector.state_dict())
+    assert restored.state_dict() == selector.state_dict()
+
+
+def test_chunks_claiming_an_unpublished_version_are_rejected_not_trained_first():
+    learner, _ = make_learner(max_policy_lag=2)
+    selector = BatchSelector(learner.cfg.max_policy_lag)
+    chunks, _ = rollout(learner, n_streams=1, rounds=3)
+    for c, v in zip(chunks, (3, 9, 3)):     # the learner is at version 3; version 9 was never published
+        c.policy_version = v
+    batch, rest = selector.select(chunks, 1, version=3)
+    assert [c.policy_version for c in batch + rest] == [3, 3]
+    assert selector.chunks_future_rejected == 1 and selector.chunks_dropped == 0
+    assert min(selector.lag_histogram) >= 0
+
+
+def test_value_clip_window_is_centred_on_the_critic_head_output():
+    """VPT's critic predicts a normalised value and its normaliser moves with each batch's targets. V_old must
+    be taken as the head output it, so before any critic step V − V_old = 0 and clipping changes nothing."""
+    learner, _ = make_learner("vpt", critic_lr=0.0, value_epochs=1, minibatch_chunks=6, policy_epochs=1,
+                              value_clip_eps=0.01, normalize_rewards=False)
+    chunks, _ = rollout(learner, rounds=2)
+    rewards = [10.0 + 5.0 * c.env_reward_t for c in chunks]     # targets far from the fresh normaliser's stats
+    batch = learner.prepare(chunks, rewards)
+    with torch.no_grad():
+        out, _ = learner.critic(batch.tensors["obs"], batch.tensors["critic_first"], batch.states["critic"])
+    torch.testing.assert_close(batch.tensors["value_old_head"], out.value_normalized, atol=1e-5, rtol=0)
+    metrics = learner.policy_phase(batch)                       # critic_lr = 0: the critic stays where it was
+    normalizer = learner.critic.value_head.normalizer
+    target = normalizer.normalize(batch.tensors["value_target"])
+    unclipped = 0.5 * float(((out.value_normalized - target) ** 2).mean())
+    assert metrics["value_loss"] == pytest.approx(unclipped, rel=1e-4)
 
 
 def test_stop_request_interrupts_between_optimiser_steps():
