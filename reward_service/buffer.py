@@ -6,7 +6,9 @@
   (the shell asks ``prefs/since/<n>``).
 * :class:`PreferenceBuffer` — the most recent ``capacity`` preferences (Christiano et al. keep the last 3000),
   split into train / validation by sequence number, each with its per-member bootstrap counts; segment frames
-  are stored once per segment id even when a segment appears in several pairs.
+  are stored once per segment id even when a segment appears in several pairs. Pairs added as ``extra``
+  (demonstration-vs-agent pairs while pretraining) sit beside the labels, outside the capacity: they never
+  push a real label out.
 """
 from __future__ import annotations
 
@@ -117,6 +119,7 @@ class PreferenceBuffer:
         self._val: list[int] = []
         self._frames: dict[str, np.ndarray] = {}
         self._refs: dict[str, int] = {}
+        self._extra: set[int] = set()       # seqs outside the capacity (demonstration pairs)
         self.frame_shape: tuple[int, ...] | None = None
 
     def __len__(self) -> int:
@@ -130,7 +133,9 @@ class PreferenceBuffer:
     def n_val(self) -> int:
         return len(self._val)
 
-    def add(self, sample: PreferenceSample) -> None:
+    def add(self, sample: PreferenceSample, extra: bool = False) -> None:
+        """Buffer one preference; beyond ``capacity`` labels the oldest label goes. ``extra`` pairs (not labels:
+        demonstration pairs) are kept outside the capacity until :meth:`discard`\ ed."""
         sample.validate()
         if self.frame_shape is None:
             self.frame_shape = sample.obs_a_thwc.shape[1:]
@@ -148,11 +153,13 @@ class PreferenceBuffer:
                        bootstrap_counts(self.seed, sample.seq, self.n_members))
         self._entries[sample.seq] = entry
         (self._val if is_validation(self.seed, sample.seq, self.val_fraction) else self._train).append(sample.seq)
-        while len(self._entries) > self.capacity:
-            self._evict_oldest()
+        if extra:
+            self._extra.add(sample.seq)
+        while len(self._entries) - len(self._extra) > self.capacity:
+            self._evict_oldest_label()
 
-    def _evict_oldest(self) -> None:
-        self._remove(next(iter(self._entries)))
+    def _evict_oldest_label(self) -> None:
+        self._remove(next(seq for seq in self._entries if seq not in self._extra))
 
     def discard(self, seqs: list[int]) -> None:
         """Remove these preferences (e.g. demonstration pairs after pretraining)."""
@@ -162,6 +169,7 @@ class PreferenceBuffer:
 
     def _remove(self, seq: int) -> None:
         entry = self._entries.pop(seq)
+        self._extra.discard(seq)
         for split in (self._train, self._val):
             if split and split[0] == seq:   # the usual case: preferences arrive in seq order
                 split.pop(0)

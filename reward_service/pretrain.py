@@ -4,8 +4,8 @@
   :func:`pretrain` does that with validation after every epoch and early stopping.
 * From demonstrations — the thesis' future work: a demonstration segment should be preferred over an agent
   segment.  :func:`demo_preferences` builds such pairs (demo ≻ agent, μ on whichever side the demo is drawn);
-  they join the buffer (train and validation, split as usual) for pretraining only and are removed afterwards,
-  so continuous training sees only real labels.
+  they join the buffer (train and validation, split as usual) outside its capacity, for pretraining only, and
+  are removed afterwards, so continuous training sees only real labels and has lost none to them.
 """
 from __future__ import annotations
 
@@ -74,8 +74,8 @@ def pretrain(trainer: RewardTrainer, epochs: int, patience: int = 0,
     from tqdm import tqdm
 
     demo_prefs = demo_prefs or []
-    for sample in demo_prefs:       # straight into the buffer: they are not labels and carry no real seq
-        trainer.buffer.add(sample)
+    for sample in demo_prefs:       # beside the labels, outside the capacity: no real label is pushed out
+        trainer.buffer.add(sample, extra=True)
     try:
         with tqdm(total=epochs, desc="reward pretrain", unit="epoch", disable=not show_progress) as bar:
             logs = trainer.fit_epochs(epochs, patience=patience, progress=bar, should_stop=should_stop)

@@ -75,3 +75,27 @@ def test_demonstration_pairs_teach_demo_over_agent(tmp_path):
 
     path = plot_reward_over_episode(scorer, fresh_agent, tmp_path / "fig4_2.png", fresh_demo)
     assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_demonstration_pairs_never_evict_real_labels():
+    """The buffer is capacity-bounded; demo pairs join it for pretraining only and must not push labels out."""
+    rng = np.random.default_rng(3)
+    demos = [_demo_and_agent_frames(rng, 20, good=True)]
+    agent_segments = [_demo_and_agent_frames(rng, 4, good=False) for _ in range(5)]
+    prefs = demo_preferences(demos, agent_segments, 10, np.random.default_rng(0))
+    trainer = trainer_for(buffer_size=6, val_fraction=0.0)
+    for sample in known_reward_preferences(6, seed=1):
+        trainer.add(sample)
+    labels_before = trainer.buffer.seqs("train")
+    seen_during = []
+    fit_epochs = trainer.fit_epochs                              # the real training, observed as it starts
+
+    def observed(*args, **kwargs):
+        seen_during.append(trainer.buffer.seqs("train"))
+        return fit_epochs(*args, **kwargs)
+    trainer.fit_epochs = observed
+    pretrain(trainer, epochs=1, demo_prefs=prefs, show_progress=False)
+    assert set(labels_before) <= set(seen_during[0]) and len(seen_during[0]) == 16   # trained on both
+    assert trainer.buffer.seqs("train") == labels_before and len(trainer.buffer) == 6
+    trainer.add(known_reward_preferences(7, seed=1)[-1])         # capacity still applies to labels afterwards
+    assert trainer.buffer.seqs("train") == labels_before[1:] + [7]
