@@ -4,7 +4,9 @@ The shell feeds preferences in sequence order with :meth:`RewardTrainer.add`; ea
 ``steps_per_pref`` training steps, spent by :meth:`train_some`.  Every ``eval_every`` steps the trainer validates
 (ensemble accuracy and loss on held-out preferences, agreement with the oracle where true returns exist),
 adapts each member's L2 strength, and refits the reward normalisation on recent segments.  :meth:`should_publish`
-says when the weights are worth publishing (validation improved, or ``publish_every`` steps passed), and
+says when the weights are worth publishing (validation improved, or ``publish_every`` steps passed; "improved" is
+judged on one fixed set — the validation pairs the published model was scored on, with its per-pair losses kept
+— because the newest-pairs window moves and its losses are not comparable from one evaluation to the next), and
 :meth:`export_weights` stamps a new version.  :meth:`state_dict` / :meth:`load_state_dict` checkpoint everything
 needed to resume (ensemble, optimiser, L2 strengths, normaliser, counters, last sequence number).
 """
@@ -49,7 +51,7 @@ class RewardTrainer:
         self.prefs_trained = 0        # preferences added since the start of the run (survives restarts)
         self.budget = 0               # training steps still earned by preferences
         self.pretrained = 0           # 1 once `--pretrain` finished (a restart does not pretrain again)
-        self.best_val_loss = math.inf
+        self.published_val_loss: dict[int, float] = {}   # the published model's loss per validation pair (gate)
         self.steps_at_publish = 0
         self.last_eval: dict = {}
 
@@ -157,7 +159,8 @@ class RewardTrainer:
 
         def frac(x):
             return float(x.float().mean()) if len(x) else math.nan
-        return {"loss_m": loss_mb.mean(1).cpu().tolist(), "acc": frac(correct), "oracle_agreement": frac(oracle),
+        return {"loss_m": loss_mb.mean(1).cpu().tolist(), "loss_b": loss_mb.mean(0).cpu().tolist(),
+                "acc": frac(correct), "oracle_agreement": frac(oracle),
                 "label_oracle_agreement": frac(label_oracle), "n": len(seqs)}
 
     def evaluate(self) -> dict:
@@ -177,6 +180,9 @@ class RewardTrainer:
                        oracle_agreement=va["oracle_agreement"], label_oracle_agreement=va["label_oracle_agreement"])
             if train_seqs and len(val_seqs) >= 8:  # too few held-out pairs make the ratio noise
                 out["l2"] = [self.l2.update(m, tr["loss_m"][m], va["loss_m"][m]) for m in range(len(va["loss_m"]))]
+        gate = self._gate_comparison()
+        if gate is not None:
+            out["gate_loss"], out["gate_published_loss"], out["gate_n"] = gate
         self.refit_normaliser()
         self.last_eval = out
         return out
@@ -193,12 +199,21 @@ class RewardTrainer:
             self.normaliser.fit(self.scorer().member_rewards(frames))
 
     # ------------------------------------------------------------------ publishing
+    def _gate_comparison(self) -> tuple[float, float, int] | None:
+        """(loss now, loss of the published model, n) on the published model's validation pairs still buffered."""
+        seqs = [seq for seq in self.published_val_loss if seq in set(self.buffer.seqs("val"))]
+        if not seqs:
+            return None
+        now = self._eval_split(seqs)["loss_b"]
+        return float(np.mean(now)), float(np.mean([self.published_val_loss[s] for s in seqs])), len(seqs)
+
     def should_publish(self) -> bool:
-        """Publish when validation improved since the last publication, or ``publish_every`` steps passed."""
+        """Publish when the model beats the published one on the same validation pairs (checked at each
+        evaluation), or ``publish_every`` steps passed."""
         if self.step == 0 or self.step == self.steps_at_publish:
             return False
-        val_loss = self.last_eval.get("val_loss", math.nan)
-        if self.last_eval.get("step") == self.step and math.isfinite(val_loss) and val_loss < self.best_val_loss:
+        ev = self.last_eval
+        if ev.get("step") == self.step and "gate_loss" in ev and ev["gate_loss"] < ev["gate_published_loss"]:
             return True
         return self.step - self.steps_at_publish >= self.cfg.publish_every or self.version == 0
 
@@ -212,9 +227,8 @@ class RewardTrainer:
             self.refit_normaliser()
         self.version += 1
         self.steps_at_publish = self.step
-        val_loss = self.last_eval.get("val_loss", math.nan)
-        if math.isfinite(val_loss):
-            self.best_val_loss = min(self.best_val_loss, val_loss)
+        val_seqs = self.buffer.seqs("val")[-self.cfg.eval_max_pairs:]   # the gate's fixed set until the next version
+        self.published_val_loss = dict(zip(val_seqs, self._eval_split(val_seqs)["loss_b"])) if val_seqs else {}
         return export_weights(self.ensemble, self.normaliser, self.version, self.last_seq, self.cfg.random_response)
 
     def scorer(self) -> RewardScorer:
@@ -229,7 +243,8 @@ class RewardTrainer:
                 "counters": {"step": self.step, "version": self.version, "last_seq": self.last_seq,
                              "prefs_trained": self.prefs_trained, "budget": self.budget,
                              "steps_at_publish": self.steps_at_publish, "pretrained": self.pretrained},
-                "best_val_loss": self.best_val_loss, "arch": self.ensemble.arch,
+                "published_val_loss": [[int(k), float(v)] for k, v in self.published_val_loss.items()],
+                "arch": self.ensemble.arch,
                 "arch_kwargs": json.dumps(self.ensemble.arch_kwargs, sort_keys=True)}
 
     def load_state_dict(self, state: dict) -> None:
@@ -242,4 +257,4 @@ class RewardTrainer:
         self.normaliser = RewardNormaliser.from_json(state["norm"], self.ensemble.n_members)
         for key, value in state["counters"].items():
             setattr(self, key, int(value))
-        self.best_val_loss = float(state["best_val_loss"])
+        self.published_val_loss = {int(k): float(v) for k, v in state.get("published_val_loss", [])}

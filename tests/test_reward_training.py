@@ -175,3 +175,36 @@ def test_bad_reward_settings_fail_naming_the_setting():
     bad_arch = tiny_cfg(arch="resnet")
     with pytest.raises(ValueError, match="unknown reward network 'resnet'"):
         RewardTrainer(bad_arch, net_kwargs(bad_arch))
+
+
+def test_publishing_gate_compares_on_the_published_models_own_validation_pairs():
+    """The newest-pairs validation window moves: hard new pairs make its loss higher although the model got
+    better on the pairs it was judged on. The gate must compare like with like and publish the better model."""
+    cfg = tiny_cfg(val_fraction=0.5, eval_max_pairs=8, eval_every=10_000, publish_every=10_000, steps_per_pref=0)
+    trainer = RewardTrainer(cfg, net_kwargs(cfg), seed=0)
+    for sample in known_reward_preferences(120, segment_len=4, side=16, seed=4):
+        trainer.add(sample)
+    trainer.budget = 20
+    trainer.train_some(20)
+    trainer.evaluate()
+    assert trainer.should_publish()                             # version 0: the first model always goes out
+    trainer.export_weights()
+    assert trainer.version == 1 and len(trainer.published_val_loss) == 8
+    # new held-out pairs labelled against the known reward (a labeller's systematic mistakes): hard to fit
+    hard = [s for s in known_reward_preferences(400, seed=5, first_seq=1000)
+            if is_validation(trainer.seed, s.seq, cfg.val_fraction) and s.mu != 0.5][:8]
+    for sample in hard:
+        sample.mu = 1.0 - sample.mu
+        trainer.add(sample)
+    trainer.budget = 150
+    trainer.train_some(150)                                     # more training on the (correct) training pairs
+    ev = trainer.evaluate()
+    assert ev["gate_n"] == 8 and ev["gate_loss"] < ev["gate_published_loss"]      # better on the same pairs
+    published_window_loss = float(np.mean(list(trainer.published_val_loss.values())))
+    assert ev["val_loss"] > published_window_loss, (ev, published_window_loss)  # the moved window looks worse
+    assert trainer.should_publish()
+    trainer.export_weights()
+    assert trainer.version == 2 and set(trainer.published_val_loss) == {s.seq for s in hard}
+    restored = RewardTrainer(cfg, net_kwargs(cfg), seed=0)
+    restored.load_state_dict(trainer.state_dict())
+    assert restored.published_val_loss == pytest.approx(trainer.published_val_loss)
