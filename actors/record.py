@@ -24,6 +24,7 @@ from tqdm import tqdm
 
 from common.config import ConfigError, build_arg_parser, load_config, save_resolved
 from common.data.crafter_demos import DEFAULT_FOURCC, DiscreteEpisodeWriter
+from common.fsutil import atomic_write
 
 NOOP, LEFT, RIGHT, UP, DOWN, DO = 0, 1, 2, 3, 4, 5
 MOVES = {(-1, 0): LEFT, (1, 0): RIGHT, (0, -1): UP, (0, 1): DOWN}
@@ -174,7 +175,7 @@ def record(env, policy, out_dir: Path, episodes: int, max_steps: int, seed: int,
                    share_with_wood=float(np.mean([r["collect_wood"] > 0 for r in rows])))
     index = out_dir / "record_summary.json"   # not .jsonl, so `launch.py bc` does not take it for an episode
     earlier = json.loads(index.read_text())["episodes"] if index.is_file() else []
-    index.write_text(json.dumps({"summary": summary, "episodes": earlier + rows}, indent=1))
+    atomic_write(index, json.dumps({"summary": summary, "episodes": earlier + rows}, indent=1))
     return summary
 
 

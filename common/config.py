@@ -14,6 +14,8 @@ import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from common.fsutil import atomic_write
+
 
 class ConfigError(ValueError):
     """A setting is unknown or has a bad value; the message names the setting."""
@@ -479,8 +481,7 @@ def save_resolved(cfg: Config, run_dir: str | Path, service: str = "") -> Path:
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     path = run_dir / (f"config.{service}.toml" if service else "config.toml")
-    path.write_text(dump_toml(cfg))
-    return path
+    return atomic_write(path, dump_toml(cfg))
 
 
 def parse_config(parser: argparse.ArgumentParser, argv: list[str],

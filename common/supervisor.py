@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from common.config import build_arg_parser, parse_config, save_resolved
+from common.fsutil import atomic_write
 from common.progress import RunProgress
 from common.summary import StatsBoard
 from common.transport import free_port, open_router
@@ -115,7 +116,7 @@ class Supervisor:
             time.sleep(0.5)  # let the last final stats arrive
             summary = board.summary(wall_seconds=time.time() - started, reason=self.reason)
             summary["restarts"] = {c.name: c.restarts for c in children}
-            (self.run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+            atomic_write(self.run_dir / "summary.json", json.dumps(summary, indent=2))
             board.close()
             router.close()
         print(f"{self.reason}; summary in {self.run_dir / 'summary.json'}", flush=True)

@@ -189,7 +189,7 @@ class Node:
         self.keys = Keys(cfg.run.name)
         self.counters = Counters()
         self.stop = threading.Event()
-        self._warned: set[str] = set()
+        self._warned: set[tuple[str, str]] = set()
         self._closers: list[Callable[[], None]] = []
         self.extra_stats = extra_stats
         if handle_signals and threading.current_thread() is threading.main_thread():
@@ -203,15 +203,23 @@ class Node:
 
     # ---- decoding with counting
     def decode_or_count(self, msg_type, raw: bytes, short_key: str):
+        """The decoded message, or None after counting and logging the rejection (see :meth:`reject`)."""
         try:
             return decode(msg_type, raw)
         except WireError as exc:
-            self.counters.inc(f"rejected/{short_key}")
-            kind = short_key.split("/")[0]
-            if kind not in self._warned:
-                self._warned.add(kind)
-                log.warning("%s/%s: rejected a message on %s: %s", self.service, self.node_id, short_key, exc)
+            self.reject(short_key, exc.cause, str(exc))
             return None
+
+    def reject(self, short_key: str, cause: str, detail: str) -> None:
+        """Count one rejected message under ``rejected/<key>`` and ``rejected_cause/<key kind>/<cause>``; the
+        first of each cause on each key kind is logged with its reason (later ones are counted only)."""
+        kind = short_key.split("/")[0]
+        self.counters.inc(f"rejected/{short_key}")
+        self.counters.inc(f"rejected_cause/{kind}/{cause}")
+        if (kind, cause) not in self._warned:
+            self._warned.add((kind, cause))
+            log.warning("%s/%s: rejected a message on %s (%s): %s", self.service, self.node_id, short_key, cause,
+                        detail[:300])
 
     # ---- entities
     def publisher(self, key: str, reliable: bool = True) -> Publisher:
@@ -243,7 +251,7 @@ class Node:
                 try:
                     replies = handler(request, short)
                 except WireError as exc:  # the request (its key, say) breaks the contract
-                    self.counters.inc(f"rejected/{short}")
+                    self.reject(short, exc.cause, str(exc))
                     query.reply_err(f"rejected: {exc}".encode())
                     return
                 except Exception as exc:  # a bad request must never take the service down
@@ -251,8 +259,15 @@ class Node:
                     log.exception("%s: handler for %s failed", self.service, short)
                     query.reply_err(f"{type(exc).__name__}: {exc}".encode())
                     return
-                for reply in (replies if isinstance(replies, list) else [replies]):
-                    query.reply(query.key_expr, encode(reply))
+                try:
+                    payloads = [encode(r) for r in (replies if isinstance(replies, list) else [replies])]
+                except WireError as exc:  # our own reply breaks the contract: an error, never a crash
+                    self.counters.inc(f"errors/{short}")
+                    log.error("%s: reply on %s not sent: %s", self.service, short, exc)
+                    query.reply_err(f"reply not encodable: {exc}".encode())
+                    return
+                for payload in payloads:
+                    query.reply(query.key_expr, payload)
         queryable = self.session.declare_queryable(key, on_query, complete=complete)
         self._closers.append(queryable.undeclare)
         return queryable
@@ -355,7 +370,8 @@ class WeightsFollower:
         if best is None or best.version <= self.held_version:
             return None
         if digest_of(best.blob) != best.digest:
-            self.node.counters.inc(f"rejected/{self.node.keys.short(self.node.keys.weights_latest(self.kind))}")
+            self.node.reject(self.node.keys.short(self.node.keys.weights_latest(self.kind)), "digest",
+                             f"v{best.version}: blob digest does not match {best.digest}")
             return None
         self.held_version = best.version
         self._announced = max(self._announced, best.version)

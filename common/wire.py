@@ -22,14 +22,21 @@ MAX_MESSAGE_BYTES = 1 << 30          # hard cap on any payload (weights blobs ar
 MAX_FRAME_SIDE = 1024                # H, W of any frame array
 MAX_STEPS = 4096                     # T / L of any chunk or segment
 MAX_STR = 4096                       # any plain string field
+MAX_DIMS = 8                         # ndim of any array (numpy's own limit, 64, raises ValueError)
+MAX_SEQ = (1 << 62) - 1              # sequence numbers, versions, counters: every int field stays below 2**62
 PREFS_PAGE = 32                      # preferences per reply batch of prefs/since/<n> (~20 MB at 25×64×64)
 _ID_RE = re.compile(r"^[A-Za-z0-9_.\-]{1,128}$")
-_DIM_CAPS = {"T": MAX_STEPS, "L": MAX_STEPS, "H": MAX_FRAME_SIDE, "W": MAX_FRAME_SIDE,
+_DIM_CAPS = {"T": MAX_STEPS, "L": MAX_STEPS, "LB": MAX_STEPS, "H": MAX_FRAME_SIDE, "W": MAX_FRAME_SIDE,
              "VH": MAX_FRAME_SIDE, "VW": MAX_FRAME_SIDE, "C": 4, "A": 16}
 
 
 class WireError(ValueError):
-    """A payload that does not satisfy the contract."""
+    """A payload that does not satisfy the contract; ``cause`` names the kind of fault for counters
+    (``not_msgpack``, ``wrong_type``, ``fields``, ``dtype``, ``shape``, ``nonfinite``, ``seq`` ...)."""
+
+    def __init__(self, message: str, cause: str = "invalid"):
+        super().__init__(message)
+        self.cause = cause
 
 
 # ---------------------------------------------------------------- keys
@@ -67,8 +74,8 @@ class Keys:
     @staticmethod
     def seq_from_prefs_since(key: str) -> int:
         tail = key.rsplit("/", 1)[-1]
-        if not tail.isdigit():
-            raise WireError(f"prefs/since: expected a sequence number, got {tail!r}")
+        if not (tail.isascii() and tail.isdigit()) or len(tail) > 19 or int(tail) > MAX_SEQ:
+            raise WireError(f"prefs/since: expected a sequence number 0..{MAX_SEQ}, got {tail[:40]!r}", cause="seq")
         return int(tail)
 
 
@@ -83,7 +90,7 @@ def _kind(kind: str) -> str:
 
 def check_id(value: str) -> str:
     if not isinstance(value, str) or not _ID_RE.match(value):
-        raise WireError(f"bad id {value!r}: 1-128 of [A-Za-z0-9_.-]")
+        raise WireError(f"bad id {value!r}: 1-128 of [A-Za-z0-9_.-]", cause="id")
     return value
 
 
@@ -235,9 +242,22 @@ class Preference(Message):
     mu: float = 0.5                  # P(a ≻ b): 1 a preferred, 0 b preferred, 0.5 equal (eq. 3.11)
     labeller: str = ident()
     obs_a_thwc: np.ndarray = array("uint8", ("L", "H", "W", "C"))
-    obs_b_thwc: np.ndarray = array("uint8", ("L", "H", "W", "C"))
+    obs_b_thwc: np.ndarray = array("uint8", ("LB", "H", "W", "C"))   # segments may differ in length, not in frame size
     true_return_a: float = 0.0       # oracle metrics only
     true_return_b: float = 0.0
+
+
+@dataclass
+class PreferenceSkip(Message):
+    """``prefs`` and replies of ``prefs/since/<n>``: sequence number ``seq`` holds no usable preference (its
+    frames are gone, or the pair cannot be sent); the reward service moves past it instead of waiting."""
+    TYPE: ClassVar[str] = "preference_skip"
+    seq: int = 0
+    label_id: str = ident()
+    reason: str = ""
+
+
+PREFERENCE_TYPES = (Preference, PreferenceSkip)   # what ``prefs`` and ``prefs/since/<n>`` carry
 
 
 @dataclass
@@ -253,7 +273,7 @@ class Stats(Message):
 
 MESSAGE_TYPES: dict[str, type[Message]] = {
     cls.TYPE: cls for cls in (TrajChunk, Segment, WeightsAnnounce, WeightsBlob, PairRequest, PairOffer,
-                              LabelSubmit, LabelAck, Preference, Stats)}
+                              LabelSubmit, LabelAck, Preference, PreferenceSkip, Stats)}
 
 
 # ---------------------------------------------------------------- codec
@@ -266,19 +286,26 @@ def _pack_array(a: np.ndarray) -> dict:
 def _unpack_array(path: str, value) -> np.ndarray:
     if not (isinstance(value, dict) and set(value) == {"__nd__"} and isinstance(value["__nd__"], list)
             and len(value["__nd__"]) == 3):
-        raise WireError(f"{path}: expected an array")
+        raise WireError(f"{path}: expected an array", cause="array")
     dtype_str, shape, data = value["__nd__"]
     if not isinstance(dtype_str, str) or not isinstance(shape, list) or not isinstance(data, bytes):
-        raise WireError(f"{path}: malformed array header")
+        raise WireError(f"{path}: malformed array header", cause="array")
+    if len(dtype_str) > 8 or len(shape) > MAX_DIMS or not all(
+            isinstance(d, int) and not isinstance(d, bool) and 0 <= d <= MAX_SEQ for d in shape):
+        raise WireError(f"{path}: bad dtype or shape {dtype_str[:16]!r} {shape[:MAX_DIMS + 1]}", cause="shape")
     try:
         dtype = np.dtype(dtype_str)
-    except TypeError:
-        raise WireError(f"{path}: unknown dtype {dtype_str!r}") from None
-    if dtype.hasobject or not all(isinstance(d, int) and not isinstance(d, bool) and 0 <= d for d in shape):
-        raise WireError(f"{path}: bad dtype or shape {dtype_str} {shape}")
+    except Exception:   # numpy raises TypeError, ValueError, SyntaxError ... for odd strings
+        raise WireError(f"{path}: unknown dtype {dtype_str!r}", cause="dtype") from None
+    # plain numbers and bools only: no objects, records, subarrays ("(2,)<i4"), void ("V0"), strings
+    if dtype.kind not in "biuf" or dtype.shape != () or dtype.names is not None or dtype.itemsize == 0:
+        raise WireError(f"{path}: dtype {dtype_str!r} is not a plain numeric dtype", cause="dtype")
     if math.prod(shape) * dtype.itemsize != len(data):
-        raise WireError(f"{path}: {len(data)} bytes do not fit shape {shape} of {dtype}")
-    return np.frombuffer(data, dtype=dtype).reshape(shape).copy()
+        raise WireError(f"{path}: {len(data)} bytes do not fit shape {shape} of {dtype}", cause="shape")
+    try:
+        return np.frombuffer(data, dtype=dtype).reshape(shape).copy()
+    except (ValueError, TypeError, OverflowError) as exc:
+        raise WireError(f"{path}: {type(exc).__name__}: {exc}", cause="array") from None
 
 
 def _encode_value(value):
@@ -293,7 +320,7 @@ def _encode_value(value):
 
 def encode(msg: Message) -> bytes:
     """Pack ``msg`` (validated first, so a sender cannot emit what receivers would reject)."""
-    _validate(msg)
+    validate(msg)
     body = {"_t": msg.TYPE, "_v": msg.VERSION}
     for f in dataclasses.fields(msg):
         body[f.name] = _encode_value(getattr(msg, f.name))
@@ -303,33 +330,38 @@ def encode(msg: Message) -> bytes:
 def decode(expected: type[Message] | tuple[type[Message], ...], raw: bytes) -> Message:
     """Unpack and validate one payload of the expected type(s); raises WireError."""
     if len(raw) > MAX_MESSAGE_BYTES:
-        raise WireError(f"payload of {len(raw)} bytes exceeds the {MAX_MESSAGE_BYTES} cap")
+        raise WireError(f"payload of {len(raw)} bytes exceeds the {MAX_MESSAGE_BYTES} cap", cause="too_big")
     try:
         body = msgpack.unpackb(raw, raw=False, strict_map_key=True, use_list=True,
                                max_bin_len=MAX_MESSAGE_BYTES, max_str_len=1 << 20)
     except Exception as exc:  # msgpack raises several types for truncated/garbage input
-        raise WireError(f"not a msgpack payload: {type(exc).__name__}: {exc}") from None
+        raise WireError(f"not a msgpack payload: {type(exc).__name__}: {exc}", cause="not_msgpack") from None
     if not isinstance(body, dict):
-        raise WireError("payload is not a map")
+        raise WireError("payload is not a map", cause="not_map")
     types = expected if isinstance(expected, tuple) else (expected,)
     cls = MESSAGE_TYPES.get(body.get("_t")) if isinstance(body.get("_t"), str) else None
     if cls is None or cls not in types:
-        raise WireError(f"expected {'/'.join(t.TYPE for t in types)}, got type {body.get('_t')!r}")
+        raise WireError(f"expected {'/'.join(t.TYPE for t in types)}, got type {body.get('_t')!r}", cause="wrong_type")
     if body.get("_v") != cls.VERSION:
-        raise WireError(f"{cls.TYPE}: schema version {body.get('_v')!r}, this build speaks {cls.VERSION}")
+        raise WireError(f"{cls.TYPE}: schema version {body.get('_v')!r}, this build speaks {cls.VERSION}", cause="version")
     fields = {f.name: f for f in dataclasses.fields(cls)}
     extra = set(body) - set(fields) - {"_t", "_v"}
     if extra:
-        raise WireError(f"{cls.TYPE}: unknown fields {sorted(extra)}")
+        raise WireError(f"{cls.TYPE}: unknown fields {sorted(extra)}", cause="fields")
     missing = set(fields) - set(body)
     if missing:
-        raise WireError(f"{cls.TYPE}: missing fields {sorted(missing)}")
+        raise WireError(f"{cls.TYPE}: missing fields {sorted(missing)}", cause="fields")
     hints = typing.get_type_hints(cls)
-    values = {}
-    for name, f in fields.items():
-        values[name] = _decode_field(f"{cls.TYPE}.{name}", body[name], hints[name], f)
-    msg = cls(**values)
-    _validate(msg)
+    try:
+        values = {}
+        for name, f in fields.items():
+            values[name] = _decode_field(f"{cls.TYPE}.{name}", body[name], hints[name], f)
+        msg = cls(**values)
+        validate(msg)
+    except WireError:
+        raise
+    except Exception as exc:   # a check above missed a case: still only WireError leaves decode
+        raise WireError(f"{cls.TYPE}: {type(exc).__name__}: {exc}", cause="invalid") from None
     return msg
 
 
@@ -338,7 +370,7 @@ def _decode_field(path, value, hint, f):
         return None if value is None else _unpack_array(path, value)
     if typing.get_origin(hint) is list and typing.get_args(hint)[0] is np.ndarray:
         if not isinstance(value, list) or len(value) > 256:
-            raise WireError(f"{path}: expected a list of arrays")
+            raise WireError(f"{path}: expected a list of arrays", cause="array")
         return [_unpack_array(f"{path}[{i}]", v) for i, v in enumerate(value)]
     return value
 
@@ -350,7 +382,7 @@ def _check_scalar(path: str, value, hint) -> None:
     if hint is bool:
         ok = isinstance(value, bool)
     elif hint is int:
-        ok = isinstance(value, int) and not isinstance(value, bool) and -(1 << 62) < value < (1 << 62)
+        ok = isinstance(value, int) and not isinstance(value, bool) and -MAX_SEQ <= value <= MAX_SEQ
     elif hint is float:
         ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
     elif hint is str:
@@ -371,12 +403,12 @@ def _check_scalar(path: str, value, hint) -> None:
                 _check_scalar(f"{path} key", k, key_t)
                 _check_scalar(f"{path}[{k!r}]", v, val_t)
     else:
-        raise WireError(f"{path}: unsupported field type {hint}")
+        raise WireError(f"{path}: unsupported field type {hint}", cause="invalid")
     if not ok:
-        raise WireError(f"{path}: expected {getattr(hint, '__name__', hint)}, got {type(value).__name__}")
+        raise WireError(f"{path}: expected {getattr(hint, '__name__', hint)}, got {type(value).__name__}", cause="scalar")
 
 
-def _validate(msg: Message) -> None:
+def validate(msg: Message) -> None:
     """Types, ids, choices, array dtype/shape/finiteness with shared symbolic dims, size caps."""
     hints = typing.get_type_hints(type(msg))
     dims: dict[str, int] = {}
@@ -385,12 +417,12 @@ def _validate(msg: Message) -> None:
         if "array" in f.metadata:
             dtypes, shape, finite = f.metadata["array"]
             if value is None:
-                raise WireError(f"{path}: missing array")
+                raise WireError(f"{path}: missing array", cause="array")
             _check_array(path, value, dtypes, shape, finite, dims)
             continue
         if typing.get_origin(hint) is list and typing.get_args(hint)[0] is np.ndarray:
             if not isinstance(value, list) or len(value) > 256:
-                raise WireError(f"{path}: expected a list of arrays")
+                raise WireError(f"{path}: expected a list of arrays", cause="array")
             for i, a in enumerate(value):
                 _check_array(f"{path}[{i}]", a, None, None, True, dims)
             continue
@@ -398,28 +430,30 @@ def _validate(msg: Message) -> None:
         if f.metadata.get("id"):
             check_id(value)
         if "choice" in f.metadata and value not in f.metadata["choice"]:
-            raise WireError(f"{path}: {value!r} not one of {f.metadata['choice']}")
+            raise WireError(f"{path}: {value!r} not one of {f.metadata['choice']}", cause="choice")
 
 
 def _check_array(path, a, dtypes, shape, finite, dims) -> None:
     if not isinstance(a, np.ndarray):
-        raise WireError(f"{path}: expected ndarray, got {type(a).__name__}")
+        raise WireError(f"{path}: expected ndarray, got {type(a).__name__}", cause="array")
     if dtypes is not None and a.dtype not in dtypes:
-        raise WireError(f"{path}: dtype {a.dtype} not in {[str(d) for d in dtypes]}")
-    if a.dtype.hasobject:
-        raise WireError(f"{path}: object arrays are not allowed")
+        raise WireError(f"{path}: dtype {a.dtype} not in {[str(d) for d in dtypes]}", cause="dtype")
+    if a.dtype.kind not in "biuf" or a.dtype.shape != () or a.dtype.names is not None:
+        raise WireError(f"{path}: dtype {a.dtype} is not a plain numeric dtype", cause="dtype")
+    if a.ndim > MAX_DIMS:
+        raise WireError(f"{path}: {a.ndim} dims exceed {MAX_DIMS}", cause="shape")
     if a.nbytes > MAX_MESSAGE_BYTES:
-        raise WireError(f"{path}: {a.nbytes} bytes exceeds the cap")
+        raise WireError(f"{path}: {a.nbytes} bytes exceeds the cap", cause="too_big")
     if shape is not None:
         if a.ndim != len(shape):
-            raise WireError(f"{path}: expected {len(shape)} dims {shape}, got shape {a.shape}")
+            raise WireError(f"{path}: expected {len(shape)} dims {shape}, got shape {a.shape}", cause="shape")
         for want, got in zip(shape, a.shape):
             if isinstance(want, int) and want != got:
-                raise WireError(f"{path}: shape {a.shape} does not match {shape}")
+                raise WireError(f"{path}: shape {a.shape} does not match {shape}", cause="shape")
             if isinstance(want, str):
                 if got > _DIM_CAPS.get(want, MAX_STEPS):
-                    raise WireError(f"{path}: dim {want}={got} exceeds cap {_DIM_CAPS.get(want, MAX_STEPS)}")
+                    raise WireError(f"{path}: dim {want}={got} exceeds cap {_DIM_CAPS.get(want, MAX_STEPS)}", cause="shape")
                 if dims.setdefault(want, got) != got:
-                    raise WireError(f"{path}: dim {want}={got} disagrees with {dims[want]} elsewhere")
+                    raise WireError(f"{path}: dim {want}={got} disagrees with {dims[want]} elsewhere", cause="shape")
     if finite and a.dtype.kind == "f" and not np.isfinite(a).all():
-        raise WireError(f"{path}: contains NaN or Inf")
+        raise WireError(f"{path}: contains NaN or Inf", cause="nonfinite")

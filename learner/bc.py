@@ -26,6 +26,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from common.config import ConfigError, build_arg_parser, load_config, save_resolved
+from common.fsutil import atomic_write
 
 if TYPE_CHECKING:
     from common.data.loader import ReaderSpec
@@ -112,7 +113,7 @@ def main(argv: list[str]) -> int:
     train, val = split_episodes(episodes, cfg.bc.val_fraction, cfg.bc.split_seed)
     out.mkdir(parents=True, exist_ok=True)
     save_resolved(cfg, out, "bc")
-    (out / "split.json").write_text(json.dumps({"format": spec.format, "train": [e.episode_id for e in train],
+    atomic_write(out / "split.json", json.dumps({"format": spec.format, "train": [e.episode_id for e in train],
                                                 "val": [e.episode_id for e in val]}, indent=1))
     write_model_file(out / "bc.model", policy.spec())
     if not from_file and not args.resume:

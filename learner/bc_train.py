@@ -15,7 +15,6 @@ from __future__ import annotations
 
 
 import math
-import os
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -25,6 +24,7 @@ import torch
 from tqdm import tqdm
 
 from common.config import BCConfig
+from common.fsutil import atomic_write
 from common.metrics import MetricsLog
 from common.data.loader import Batch, EpisodeFiles, ReaderSpec, SequenceLoader, count_lines
 from common.models.policy_api import action_logp, kl_divergence
@@ -163,16 +163,15 @@ class BCTrainer:
 
     # ------------------------------------------------------------------ checkpoints
     def save_checkpoint(self) -> Path:
-        """<out>/checkpoint/{policy.safetensors, trainer.pt}; written to temp names, then renamed."""
-        from safetensors.torch import save_file
+        """<out>/checkpoint/{policy.safetensors, trainer.pt}, each written with common.fsutil.atomic_write."""
+        from safetensors.torch import save
         folder = self.out / CHECKPOINT_DIR
         folder.mkdir(parents=True, exist_ok=True)
         state = {k: v.detach().cpu().contiguous() for k, v in self.policy.state_dict().items()}
-        save_file(state, str(folder / "policy.safetensors.tmp"))
-        torch.save({"optimizer": self.optimizer.state_dict(), "scheduler": self.scheduler.state_dict(),
-                    "progress": asdict(self.progress)}, folder / "trainer.pt.tmp")
-        os.replace(folder / "policy.safetensors.tmp", folder / "policy.safetensors")
-        os.replace(folder / "trainer.pt.tmp", folder / "trainer.pt")
+        trainer = {"optimizer": self.optimizer.state_dict(), "scheduler": self.scheduler.state_dict(),
+                   "progress": asdict(self.progress)}
+        atomic_write(folder / "policy.safetensors", save(state))
+        atomic_write(folder / "trainer.pt", lambda fh: torch.save(trainer, fh))
         return folder
 
     def load_checkpoint(self) -> bool:

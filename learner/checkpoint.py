@@ -1,6 +1,6 @@
 """Learner checkpoints: policy, critic, prior, the three optimisers, counters and version (DESIGN §4).
 
-Files are ``<run_dir>/checkpoints/learner-<version>.pt`` written atomically (temp file, fsync, rename), so
+Files are ``<run_dir>/checkpoints/learner-<version>.pt`` written with ``common.fsutil.atomic_write`` (temp file, fsync, rename, fsync dir), so
 a kill -9 at any moment leaves either the old or the new checkpoint, never a torn one. They hold only
 tensors and plain numbers and are read with ``torch.load(weights_only=True)`` (no arbitrary unpickling).
 ``--resume`` loads the newest readable one; the learner then publishes version + 1.
@@ -8,11 +8,12 @@ tensors and plain numbers and are read with ``torch.load(weights_only=True)`` (n
 from __future__ import annotations
 
 import logging
-import os
 import re
 from pathlib import Path
 
 import torch
+
+from common.fsutil import atomic_write
 
 log = logging.getLogger(__name__)
 _NAME = re.compile(r"^learner-(\d{8})\.pt$")
@@ -27,17 +28,7 @@ def save_checkpoint(run_dir: str | Path, state: dict, version: int, keep: int = 
     folder = checkpoint_dir(run_dir)
     folder.mkdir(parents=True, exist_ok=True)
     path = folder / f"learner-{int(version):08d}.pt"
-    tmp = folder / f".{path.name}.tmp-{os.getpid()}"
-    with open(tmp, "wb") as fh:
-        torch.save(state, fh)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
-    dir_fd = os.open(folder, os.O_RDONLY)
-    try:
-        os.fsync(dir_fd)
-    finally:
-        os.close(dir_fd)
+    atomic_write(path, lambda fh: torch.save(state, fh))
     for old in list_checkpoints(run_dir)[:-keep] if keep > 0 else []:
         old.unlink(missing_ok=True)
     return path

@@ -31,10 +31,11 @@ import torch
 
 from common.config import build_arg_parser, parse_config, save_resolved
 from common.envs import make_env
+from common.fsutil import atomic_write
 from common.models.factory import make_policy
 from common.transport import Node, WeightsPublisher
 from common.weights_blob import pack_state
-from common.wire import Preference, TrajChunk
+from common.wire import PREFERENCE_TYPES, TrajChunk
 from learner import checkpoint
 from learner.intake import ChunkIntake, ChunkRejected, policy_signature
 from common.metrics import MetricsLog
@@ -52,7 +53,7 @@ class LabelWaiter:
         self.node, self.k = node, k
         self.latest_seq = 0
         self._mark = 0
-        self._inbox = node.subscribe(node.keys.prefs(), Preference, capacity=64, when_full="drop_oldest")
+        self._inbox = node.subscribe(node.keys.prefs(), PREFERENCE_TYPES, capacity=64, when_full="drop_oldest")
 
     def _drain(self) -> None:
         for _key, pref in self._inbox.drain():
@@ -140,9 +141,7 @@ def _read_published(run_dir: Path) -> int:
 
 
 def _write_published(run_dir: Path, version: int) -> None:
-    tmp = run_dir / f".{PUBLISHED_FILE}.tmp"
-    tmp.write_text(str(version))
-    os.replace(tmp, run_dir / PUBLISHED_FILE)
+    atomic_write(run_dir / PUBLISHED_FILE, str(version))
 
 
 def build_learner(cfg, seed: int) -> tuple[PPGLearner, tuple[int, ...]]:

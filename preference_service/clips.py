@@ -4,8 +4,9 @@ Viewing clips are VP8 in a WebM container, written with opencv-python-headless' 
 (``fourcc VP80``). VP8/WebM plays in every Chromium build (Debian's included, which lacks the
 proprietary H.264 decoder), and needs no extra dependency (FFmpeg prints one harmless line per clip,
 "tag 0x30385056/'VP80' is not supported with codec id 139", then writes VP8); ``tests/test_browser_label.py`` proves it
-in a real headless Chromium. Files are written to a temporary name and renamed, so a crash never
-leaves a half-written clip under a name the database points to.
+in a real headless Chromium. Files are written with :func:`common.fsutil.atomic_write` (temporary name, fsync, rename, fsync of
+the folder), so neither a crash nor a power loss leaves a half-written clip under a name the database
+points to.
 """
 from __future__ import annotations
 
@@ -15,6 +16,8 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+
+from common.fsutil import atomic_write
 
 CLIP_MIME = 'video/webm; codecs="vp8"'
 _FOURCC = cv2.VideoWriter_fourcc(*"VP80")
@@ -61,11 +64,8 @@ class ClipStore:
         """Write both files; returns (obs file name, clip file name, bytes used)."""
         clip = encode_webm(view_thwc, self.fps)
         obs_name, clip_name = f"{segment_id}.obs.npz", f"{segment_id}.webm"
-        _atomic_write(self.root / clip_name, clip)
-        obs_path = self.root / obs_name
-        tmp = obs_path.with_suffix(".tmp.npz")
-        np.savez_compressed(tmp, obs_thwc=obs_thwc)
-        os.replace(tmp, obs_path)
+        atomic_write(self.root / clip_name, clip)
+        obs_path = atomic_write(self.root / obs_name, lambda fh: np.savez_compressed(fh, obs_thwc=obs_thwc))
         return obs_name, clip_name, len(clip) + obs_path.stat().st_size
 
     def read_obs(self, name: str) -> np.ndarray:
@@ -87,12 +87,3 @@ class ClipStore:
 
     def disk_bytes(self) -> int:
         return sum(p.stat().st_size for p in self.root.iterdir() if p.is_file())
-
-
-def _atomic_write(path: Path, data: bytes) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)

@@ -31,9 +31,9 @@ import numpy as np
 
 from common.config import PreferenceConfig
 from common.wire import (LABEL_CHOICES, PREFS_PAGE, LabelAck, LabelSubmit, PairOffer, PairRequest, Preference,
-                         Segment, WireError, check_id)
+                         PreferenceSkip, Segment, WireError, check_id, validate)
 from preference_service.clips import CLIP_MIME, ClipError, ClipStore
-from preference_service.store import LabelRow, LeaseRow, PairRow, SegmentRow, Store
+from preference_service.store import LabelRow, LeaseRow, PairRow, PrefRow, SegmentRow, Store
 
 log = logging.getLogger(__name__)
 
@@ -44,6 +44,14 @@ CHOICE_MU = {"left": 1.0, "right": 0.0, "equal": 0.5, "incomparable": None}
 
 # ranker(candidates as (obs_left_thwc, obs_right_thwc)) -> candidate indices, most disagreement first
 PairRanker = Callable[[Sequence[tuple[np.ndarray, np.ndarray]]], Sequence[int]]
+
+
+def _by_length(rows: list[tuple[str, int]]) -> list[list[str]]:
+    """Segment ids grouped by length, only groups that can make a pair."""
+    groups: dict[int, list[str]] = {}
+    for segment_id, length in rows:
+        groups.setdefault(length, []).append(segment_id)
+    return [ids for ids in groups.values() if len(ids) >= 2]
 
 
 class LabelImportError(ValueError):
@@ -192,17 +200,22 @@ class PreferenceCore:
         return offer
 
     def _draw_candidates(self, n: int) -> list[tuple[str, str]]:
-        """Up to ``n`` distinct new pairs of segments: never-paired ones first, else the reusable ones."""
-        pool = self.store.unpaired_segment_ids()
-        if len(pool) < 2:
-            pool = self.store.reusable_segment_ids(self.cfg.max_pairs_per_segment, max(self.cfg.max_segments, 2))
-        if len(pool) < 2:
+        """Up to ``n`` distinct new pairs of segments of the same length (Bradley–Terry compares sums of
+        rewards, eq. 3.9, which a longer segment would win by length alone): never-paired ones first, else
+        the reusable ones."""
+        groups = _by_length(self.store.unpaired_segment_ids())
+        if not groups:
+            groups = _by_length(self.store.reusable_segment_ids(self.cfg.max_pairs_per_segment,
+                                                                max(self.cfg.max_segments, 2)))
+        if not groups:
             return []
+        sizes = np.array([len(g) for g in groups], np.float64)
         candidates: list[tuple[str, str]] = []
         seen = set()
         for _ in range(n * 4):
             if len(candidates) >= n:
                 break
+            pool = groups[self.rng.choice(len(groups), p=sizes / sizes.sum())]
             a, b = self.rng.choice(len(pool), size=2, replace=False)
             key = frozenset((pool[a], pool[b]))
             if key in seen or self.store.pair_exists(pool[a], pool[b]):
@@ -249,7 +262,7 @@ class PreferenceCore:
 
     # ------------------------------------------------------------ labels
 
-    def submit_label(self, msg: LabelSubmit) -> tuple[LabelAck, Preference | None]:
+    def submit_label(self, msg: LabelSubmit) -> tuple[LabelAck, Preference | PreferenceSkip | None]:
         """Validate and commit one label. The ack is built after the commit; the preference (None for
         duplicates, errors and ``incomparable``) is for the shell to publish on ``prefs``."""
         with self._lock:
@@ -268,7 +281,7 @@ class PreferenceCore:
             # committed: from here on the label survives kill -9
             self.counters["labels_stored"] += 1
             self.counters[f"labels_{msg.choice}"] += 1
-            pref = None if seq is None else self._preference(seq)
+            pref = None if seq is None else self._preference(self.store.pref(seq))
             return LabelAck(label_id=msg.label_id, status="stored", message=f"stored ({msg.choice})"), pref
 
     def _check_label(self, msg: LabelSubmit) -> LabelAck | None:
@@ -301,29 +314,30 @@ class PreferenceCore:
 
     # ------------------------------------------------------------ preferences
 
-    def prefs_since(self, seq: int, limit: int = PREFS_PAGE) -> list[Preference]:
-        """Preferences with sequence number > ``seq`` (replay for a restarted reward service)."""
+    def prefs_since(self, seq: int, limit: int = PREFS_PAGE) -> list[Preference | PreferenceSkip]:
+        """Every sequence number > ``seq`` in order, at most ``limit`` (replay after gaps and restarts): a
+        :class:`Preference`, or a :class:`PreferenceSkip` where it cannot be rebuilt, so no gap stays open."""
         with self._lock:
             rows = self.store.prefs_since(int(seq), limit)
-            return [p for p in (self._preference(r.seq) for r in rows) if p is not None]
+            return [self._preference(r) for r in rows]
 
-    def _preference(self, seq: int) -> Preference | None:
-        rows = self.store.prefs_since(seq - 1, 1)
-        if not rows or rows[0].seq != seq:
-            return None
-        row = rows[0]
+    def _preference(self, row: PrefRow) -> Preference | PreferenceSkip:
         left, right = self.store.segment(row.left_id), self.store.segment(row.right_id)
         label = self.store.label(row.label_id)
         try:
-            return Preference(seq=row.seq, label_id=row.label_id, pair_id=row.pair_id, segment_a_id=row.left_id,
+            if left is None or right is None or label is None:
+                raise ClipError("its segment or label row is gone")
+            pref = Preference(seq=row.seq, label_id=row.label_id, pair_id=row.pair_id, segment_a_id=row.left_id,
                               segment_b_id=row.right_id, mu=row.mu, labeller=label.labeller,
                               obs_a_thwc=self.clips.read_obs(left.obs_file),
                               obs_b_thwc=self.clips.read_obs(right.obs_file),
                               true_return_a=left.true_return, true_return_b=right.true_return)
-        except (ClipError, AttributeError) as exc:
+            validate(pref)   # e.g. two frame sizes in one pair: sent as a skip, never as an encode error later
+            return pref
+        except (ClipError, WireError) as exc:
             self.counters["prefs_unreadable"] += 1
-            log.error("preference %d cannot be rebuilt: %s", seq, exc)
-            return None
+            log.error("preference %d cannot be rebuilt, sent as skipped: %s", row.seq, exc)
+            return PreferenceSkip(seq=row.seq, label_id=row.label_id, reason=str(exc)[:200])
 
     # ------------------------------------------------------------ statistics, export, import
 

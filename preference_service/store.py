@@ -180,21 +180,22 @@ class Store:
         n, b = self.db.execute("SELECT COUNT(*), COALESCE(SUM(bytes),0) FROM segments").fetchone()
         return int(n), int(b)
 
-    def unpaired_segment_ids(self, limit: int = 100000) -> list[str]:
-        rows = self.db.execute("SELECT segment_id FROM segments WHERE times_paired=0 "
+    def unpaired_segment_ids(self, limit: int = 100000) -> list[tuple[str, int]]:
+        """(segment id, length) of the newest never-paired segments."""
+        rows = self.db.execute("SELECT segment_id, length FROM segments WHERE times_paired=0 "
                                "ORDER BY received_at DESC LIMIT ?", (limit,)).fetchall()
-        return [r[0] for r in rows]
+        return [(r[0], int(r[1])) for r in rows]
 
     def count_unpaired(self) -> int:
         (n,) = self.db.execute("SELECT COUNT(*) FROM segments WHERE times_paired=0").fetchone()
         return int(n)
 
-    def reusable_segment_ids(self, max_times_paired: int, limit: int) -> list[str]:
-        """Newest segments in fewer than ``max_times_paired`` pairs (0 = no cap)."""
+    def reusable_segment_ids(self, max_times_paired: int, limit: int) -> list[tuple[str, int]]:
+        """(segment id, length) of the newest segments in fewer than ``max_times_paired`` pairs (0 = no cap)."""
         cap = max_times_paired if max_times_paired > 0 else 1 << 62
-        rows = self.db.execute("SELECT segment_id FROM segments WHERE times_paired<? "
+        rows = self.db.execute("SELECT segment_id, length FROM segments WHERE times_paired<? "
                                "ORDER BY received_at DESC LIMIT ?", (cap, limit)).fetchall()
-        return [r[0] for r in rows]
+        return [(r[0], int(r[1])) for r in rows]
 
     def evictable_segments(self, limit: int) -> list[SegmentRow]:
         """Oldest segments in no pair at all (never shown, never labelled)."""
@@ -286,6 +287,9 @@ class Store:
     def pref_of_label(self, label_id: str) -> PrefRow | None:
         row = self.db.execute("SELECT * FROM prefs WHERE label_id=?", (label_id,)).fetchone()
         return PrefRow(*row) if row else None
+
+    def pref(self, seq: int) -> PrefRow:
+        return PrefRow(*self.db.execute("SELECT * FROM prefs WHERE seq=?", (seq,)).fetchone())
 
     def prefs_since(self, seq: int, limit: int) -> list[PrefRow]:
         """Preferences with sequence number > ``seq``, oldest first."""

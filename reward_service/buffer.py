@@ -10,6 +10,7 @@
 """
 from __future__ import annotations
 
+import time
 from collections import OrderedDict
 from dataclasses import dataclass
 
@@ -30,6 +31,7 @@ class PreferenceSample:
     labeller: str = ""
     true_return_a: float = float("nan")  # oracle only (metrics): NaN where unknown
     true_return_b: float = float("nan")
+    label_id: str = ""          # the label this preference came from (tells two claims on one seq apart)
 
     def validate(self) -> None:
         for name in ("obs_a_thwc", "obs_b_thwc"):
@@ -47,32 +49,83 @@ class PreferenceSample:
             raise ValueError(f"preference seq must be >= 1, got {self.seq}")
 
 
-class PreferenceSequencer:
-    """Releases preferences in contiguous sequence order starting after ``last_seq``."""
+@dataclass
+class SkippedSeq:
+    """A sequence number the preference service says holds no usable preference (its frames are gone)."""
+    seq: int
+    label_id: str = ""
+    reason: str = ""
 
-    def __init__(self, last_seq: int = 0, max_pending: int = 100_000):
+
+class PreferenceSequencer:
+    """Releases preferences in contiguous sequence order starting after ``last_seq``.
+
+    Pushed preferences (``prefs``) are hints; replies of ``prefs/since/<n>`` are authoritative. :meth:`offer`
+    says what became of each one: "queued" (held or released), "duplicate" (seen before, same label),
+    "conflict" (another label claims a seq: while it is still held both are dropped and the seq is fetched
+    from the authoritative source; once released it is only counted), "ahead" (beyond ``max_ahead`` of the
+    position: a real one is fetched in order later). Held hints that an authoritative fill did not confirm
+    are pruned by :meth:`prune_unconfirmed`, so nothing waits forever on a seq the store does not have.
+    """
+
+    def __init__(self, last_seq: int = 0, max_pending: int = 100_000, max_ahead: int = 100_000,
+                 clock=time.monotonic):
         self.last_seq = last_seq
-        self.max_pending = max_pending
-        self._pending: dict[int, PreferenceSample] = {}
+        self.max_pending, self.max_ahead, self.clock = max_pending, max_ahead, clock
+        self._pending: dict[int, tuple[PreferenceSample | SkippedSeq, float, bool]] = {}  # (item, arrived, authoritative)
+        self._released: OrderedDict[int, str] = OrderedDict()   # seq -> label id of recent releases
+        self._disputed: set[int] = set()
         self.duplicates = 0
 
-    def offer(self, sample: PreferenceSample) -> list[PreferenceSample]:
-        """Add one preference; returns those now releasable, in order (possibly none)."""
-        if sample.seq <= self.last_seq or sample.seq in self._pending:
+    def offer(self, item: PreferenceSample | SkippedSeq, authoritative: bool = False
+              ) -> tuple[str, list[PreferenceSample | SkippedSeq]]:
+        """Add one preference (or skip); returns (what became of it, those now releasable in order)."""
+        seq = item.seq
+        if seq <= self.last_seq:
+            known = self._released.get(seq)
+            if known is not None and item.label_id and known != item.label_id:
+                return "conflict", []
             self.duplicates += 1
-            return []
-        if len(self._pending) < self.max_pending:
-            self._pending[sample.seq] = sample
+            return "duplicate", []
+        if seq > self.last_seq + self.max_ahead:
+            return "ahead", []
+        held = self._pending.get(seq)
+        if held is not None and not (authoritative and not held[2]):
+            if held[0].label_id == item.label_id:
+                self.duplicates += 1
+                return "duplicate", []
+            if not authoritative:   # two hints disagree: trust neither, ask the preference service
+                del self._pending[seq]
+                self._disputed.add(seq)
+                return "conflict", []
+        if seq in self._disputed and not authoritative:
+            return "conflict", []
+        self._disputed.discard(seq)
+        if len(self._pending) < self.max_pending or seq in self._pending:
+            self._pending[seq] = (item, self.clock(), authoritative)
         ready = []
         while self.last_seq + 1 in self._pending:
             self.last_seq += 1
-            ready.append(self._pending.pop(self.last_seq))
-        return ready
+            released = self._pending.pop(self.last_seq)[0]
+            self._released[self.last_seq] = released.label_id
+            if len(self._released) > 4096:
+                self._released.popitem(last=False)
+            ready.append(released)
+        replaced_other = held is not None and held[0].label_id != item.label_id
+        return ("conflict" if replaced_other else "queued"), ready
+
+    def prune_unconfirmed(self, asked_at: float) -> int:
+        """After an authoritative fill that reached the store's tail (asked at ``asked_at``): drop held hints
+        that arrived before it; the store would have returned them had they been real. Returns how many."""
+        stale = [seq for seq, (_, arrived, auth) in self._pending.items() if arrived < asked_at and not auth]
+        for seq in stale:
+            del self._pending[seq]
+        return len(stale)
 
     @property
     def gap_after(self) -> int | None:
         """``n`` such that ``prefs/since/<n>`` fills the gap; None when nothing is waiting on a gap."""
-        return self.last_seq if self._pending else None
+        return self.last_seq if self._pending or self._disputed else None
 
     @property
     def n_pending(self) -> int:

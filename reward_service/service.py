@@ -32,20 +32,32 @@ import torch
 from common.config import build_arg_parser, parse_config, save_resolved
 from common.metrics import MetricsLog
 from common.transport import Node, WeightsPublisher
-from common.wire import PREFS_PAGE, Preference
-from reward_service.buffer import PreferenceSample, PreferenceSequencer
-from reward_service.trainer import RewardTrainer, net_kwargs
+from common.fsutil import atomic_write
+from common.wire import PREFERENCE_TYPES, PREFS_PAGE, Preference, PreferenceSkip
+from reward_service.buffer import PreferenceSample, PreferenceSequencer, SkippedSeq
+from reward_service.trainer import CheckpointMismatch, RewardTrainer, net_kwargs
 
 log = logging.getLogger("hppg.reward")
 
 FILL_EVERY_S = 2.0        # query prefs/since/<last> this often even without a visible gap (a lost tail)
 GAP_RETRY_S = 0.3         # retry a gap fill no faster than this
 GAP_WARN_S = 30.0         # warn when a gap in the sequence numbers stays open this long
+PUBLISHED_FILE = "reward/published_version"   # survives a lost checkpoint, so versions only grow
 STEPS_PER_TICK = 2        # training steps between checks of the bus (stops within seconds on SIGTERM)
 
 
-def to_sample(pref: Preference) -> PreferenceSample:
-    return PreferenceSample(seq=pref.seq, obs_a_thwc=pref.obs_a_thwc, obs_b_thwc=pref.obs_b_thwc, mu=float(pref.mu),
+def read_published(run_dir: Path) -> int:
+    """The highest reward version this run dir published (0 if none)."""
+    try:
+        return int((run_dir / PUBLISHED_FILE).read_text().strip())
+    except (FileNotFoundError, ValueError):
+        return 0
+
+
+def to_sample(pref: Preference | PreferenceSkip) -> PreferenceSample | SkippedSeq:
+    if isinstance(pref, PreferenceSkip):
+        return SkippedSeq(seq=pref.seq, label_id=pref.label_id, reason=pref.reason)
+    return PreferenceSample(seq=pref.seq, label_id=pref.label_id, obs_a_thwc=pref.obs_a_thwc, obs_b_thwc=pref.obs_b_thwc, mu=float(pref.mu),
                             segment_a=pref.segment_a_id, segment_b=pref.segment_b_id, pair_id=pref.pair_id,
                             labeller=pref.labeller, true_return_a=float(pref.true_return_a),
                             true_return_b=float(pref.true_return_b))
@@ -61,7 +73,7 @@ class RewardShell:
         self.figure_path = run_dir / "reward" / "fig4_2.png"
         replay_from = max(0, trainer.last_seq - self.rc.buffer_size)   # refill the buffer window after a restart
         self.sequencer = PreferenceSequencer(last_seq=replay_from)
-        self.inbox = node.subscribe(node.keys.prefs(), Preference, capacity=256, when_full="drop_oldest")
+        self.inbox = node.subscribe(node.keys.prefs(), PREFERENCE_TYPES, capacity=256, when_full="drop_oldest")
         self.weights = WeightsPublisher(node, "reward")
         self._last_fill = 0.0
         self._gap_since: tuple[int, float] | None = None   # (gap position, when first seen)
@@ -83,27 +95,47 @@ class RewardShell:
         return out
 
     # ---- preferences in
-    def ingest(self, prefs: list[Preference]) -> int:
+    def ingest(self, prefs: list[Preference | PreferenceSkip], authoritative: bool = False) -> int:
+        """Offer preferences to the sequencer (pushes are hints, ``prefs/since`` replies authoritative) and
+        train on those released in order; every one refused is counted by cause."""
         added = 0
         for pref in prefs:
-            for ready in self.sequencer.offer(to_sample(pref)):
+            outcome, ready = self.sequencer.offer(to_sample(pref), authoritative)
+            if outcome == "duplicate":
+                self.node.counters.inc("prefs_duplicate")
+            elif outcome == "conflict":
+                self.node.reject("prefs", "seq_conflict", f"preference {pref.seq} claimed by label {pref.label_id}, "
+                                 "which is not the one this seq holds")
+            elif outcome == "ahead":
+                self.node.reject("prefs", "seq_ahead", f"preference {pref.seq} is more than "
+                                 f"{self.sequencer.max_ahead} ahead of {self.sequencer.last_seq}")
+            for item in ready:
+                if isinstance(item, SkippedSeq):   # the store cannot rebuild it: move past, never wait on it
+                    self.node.counters.inc("prefs_skipped")
+                    log.warning("preference %d skipped by the preference service: %s", item.seq, item.reason)
+                    continue
                 try:
-                    self.trainer.add(ready)
+                    self.trainer.add(item)
                     added += 1
                 except ValueError as exc:   # e.g. frames of another size: counted, skipped, the service goes on
-                    self.node.counters.inc("rejected/prefs")
-                    log.warning("preference %d skipped: %s", ready.seq, exc)
+                    self.node.reject("prefs", "unusable", f"preference {item.seq} skipped: {exc}")
         return added
 
     def fill(self) -> int:
-        """Fetch every preference after the sequencer's position from ``prefs/since/<n>``, page by page."""
+        """Fetch every preference after the sequencer's position from ``prefs/since/<n>``, page by page.
+        Reaching the store's tail prunes held pushes it did not confirm (a forged or far-ahead seq)."""
         self._last_fill = time.monotonic()
         added = 0
         while not self.node.stop.is_set():
-            after = self.sequencer.last_seq
-            replies = self.node.query(self.node.keys.prefs_since(after), None, Preference, timeout=10.0)
-            added += self.ingest(replies)
-            if len(replies) < PREFS_PAGE or self.sequencer.last_seq == after:
+            after, asked_at = self.sequencer.last_seq, self.sequencer.clock()
+            replies = self.node.query(self.node.keys.prefs_since(after), None, PREFERENCE_TYPES, timeout=10.0)
+            added += self.ingest(replies, authoritative=True)
+            if len(replies) < PREFS_PAGE:
+                pruned = self.sequencer.prune_unconfirmed(asked_at)
+                if pruned:
+                    self.node.counters.inc("prefs_unconfirmed_dropped", pruned)
+                break
+            if self.sequencer.last_seq == after:
                 break
         if added:
             self.node.counters.inc("prefs_filled", added)
@@ -138,6 +170,7 @@ class RewardShell:
     def publish(self) -> None:
         blob = self.trainer.export_weights()
         self.weights.publish(self.trainer.version, blob)
+        atomic_write(self.run_dir / PUBLISHED_FILE, str(self.trainer.version))
         ev = self.trainer.last_eval
         self.metrics.write(self.trainer.step, kind="publish", values={"version": self.trainer.version, "bytes": len(blob),
                                                           "pref_seq": self.trainer.last_seq,
@@ -149,10 +182,8 @@ class RewardShell:
             self.figure()
 
     def checkpoint(self) -> None:
-        self.ckpt_path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = self.ckpt_path.with_suffix(".tmp")
-        torch.save(self.trainer.state_dict(), tmp)
-        os.replace(tmp, self.ckpt_path)   # atomic: a kill -9 leaves the old or the new checkpoint, never half
+        state = self.trainer.state_dict()   # durable: a kill -9 or power loss leaves the old or the new one
+        atomic_write(self.ckpt_path, lambda fh: torch.save(state, fh))
         self._last_ckpt = time.monotonic()
 
     def figure(self) -> None:
@@ -243,19 +274,30 @@ def main(argv: list[str]) -> int:
     torch.set_num_threads(max(1, cfg.reward.threads))
     run_dir = Path(cfg.run.run_dir)
     save_resolved(cfg, run_dir, "reward")
+
+    def new_trainer() -> RewardTrainer:
+        return RewardTrainer(cfg.reward, net_kwargs(cfg.reward, cfg.env.size), seed=cfg.run.seed)
+
     try:
-        trainer = RewardTrainer(cfg.reward, net_kwargs(cfg.reward, cfg.env.size), seed=cfg.run.seed)
+        trainer = new_trainer()
     except ValueError as exc:
         parser.error(str(exc))
     ckpt = run_dir / "reward" / "checkpoint.pt"
     if ckpt.is_file() and not args.fresh:
         try:
             trainer.load_state_dict(torch.load(ckpt, weights_only=True, map_location=cfg.reward.device))
-        except ValueError as exc:
+            log.info("resumed from %s: version %d, step %d, last preference %d", ckpt, trainer.version, trainer.step,
+                     trainer.last_seq)
+        except CheckpointMismatch as exc:   # a checkpoint of another reward net than the config asks for: the user decides
             print(f"launch.py reward: {exc}; use --fresh to start over", file=sys.stderr)
             return 2
-        log.info("resumed from %s: version %d, step %d, last preference %d", ckpt, trainer.version, trainer.step,
-                 trainer.last_seq)
+        except Exception as exc:   # torn or damaged (pickle's, zip's, torch's, a missing key): never a crash loop
+            aside = ckpt.with_name(f"checkpoint.corrupt-{int(time.time())}.pt")
+            os.replace(ckpt, aside)
+            log.error("checkpoint %s unreadable (%s: %s); moved to %s, starting fresh (every preference is "
+                      "replayed from the preference service)", ckpt, type(exc).__name__, exc, aside.name)
+            trainer = new_trainer()
+    trainer.version = max(trainer.version, read_published(run_dir))   # followers ignore versions they passed
     metrics = MetricsLog(run_dir, "reward")
     node = Node(cfg, "reward", args.id)
     try:

@@ -32,6 +32,10 @@ def net_kwargs(cfg: RewardConfig, frame_size: int | None = None) -> dict:
     return kwargs
 
 
+class CheckpointMismatch(ValueError):
+    """A readable checkpoint of another reward net than the config asks for."""
+
+
 class RewardTrainer:
     def __init__(self, cfg: RewardConfig, arch_kwargs: dict | None = None, seed: int = 0):
         self.cfg, self.seed = cfg, seed
@@ -234,7 +238,7 @@ class RewardTrainer:
 
     def load_state_dict(self, state: dict) -> None:
         if state["arch"] != self.ensemble.arch or json.loads(state["arch_kwargs"]) != self.ensemble.arch_kwargs:
-            raise ValueError(f"checkpoint is for reward net {state['arch']} {state['arch_kwargs']}, config asks for "
+            raise CheckpointMismatch(f"checkpoint is for reward net {state['arch']} {state['arch_kwargs']}, config asks for "
                              f"{self.ensemble.arch} {self.ensemble.arch_kwargs}")
         self.ensemble.load_state_dict(state["ensemble"])
         self.optimizer.load_state_dict(state["optimizer"])

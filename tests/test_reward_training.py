@@ -1,5 +1,6 @@
 """The training core: learns a known reward to >= 90 % held-out accuracy, bootstrap and split, adaptive L2,
 buffer and sequencer, checkpoint round trip."""
+import dataclasses
 import io
 import json
 
@@ -8,7 +9,7 @@ import pytest
 import torch
 
 from common.config import RewardConfig
-from reward_service.buffer import PreferenceBuffer, PreferenceSample, PreferenceSequencer
+from reward_service.buffer import PreferenceBuffer, PreferenceSample, PreferenceSequencer, SkippedSeq
 from reward_service.ensemble import AdaptiveL2, bootstrap_counts, is_validation
 from reward_service.synthetic import known_reward_preferences
 from reward_service.trainer import RewardTrainer, net_kwargs
@@ -107,12 +108,54 @@ def test_adaptive_l2_keeps_val_near_train():
 def test_sequencer_orders_dedupes_and_reports_gaps():
     prefs = {p.seq: p for p in known_reward_preferences(6, seed=4)}
     seq = PreferenceSequencer(last_seq=0)
-    assert [p.seq for p in seq.offer(prefs[1])] == [1]
-    assert seq.offer(prefs[3]) == [] and seq.gap_after == 1       # 2 is missing: ask prefs/since/1
-    assert seq.offer(prefs[4]) == []
-    assert [p.seq for p in seq.offer(prefs[2])] == [2, 3, 4] and seq.gap_after is None
-    assert seq.offer(prefs[2]) == [] and seq.duplicates == 1
+
+    def released(p, **kw):
+        return [r.seq for r in seq.offer(p, **kw)[1]]
+
+    assert released(prefs[1]) == [1]
+    assert released(prefs[3]) == [] and seq.gap_after == 1       # 2 is missing: ask prefs/since/1
+    assert released(prefs[4]) == []
+    assert released(prefs[2]) == [2, 3, 4] and seq.gap_after is None
+    assert seq.offer(prefs[2]) == ("duplicate", []) and seq.duplicates == 1
     assert seq.last_seq == 4
+
+
+def _claim(pref: PreferenceSample, seq: int, label: str) -> PreferenceSample:
+    return dataclasses.replace(pref, seq=seq, label_id=label)
+
+
+def test_sequencer_rejects_far_ahead_and_prunes_unconfirmed_hints():
+    pref = known_reward_preferences(1, seed=4)[0]
+    clock = [100.0]
+    seq = PreferenceSequencer(last_seq=0, max_ahead=1000, clock=lambda: clock[0])
+    assert seq.offer(_claim(pref, 10**9, "far")) == ("ahead", [])          # never held at all
+    assert seq.offer(_claim(pref, 500, "hint")) == ("queued", []) and seq.gap_after == 0
+    clock[0] = 101.0
+    assert seq.prune_unconfirmed(asked_at=101.0) == 1                      # the store's tail did not have it
+    assert seq.n_pending == 0 and seq.gap_after is None
+
+
+def test_sequencer_conflicting_claims_are_resolved_by_the_store():
+    pref = known_reward_preferences(1, seed=4)[0]
+    seq = PreferenceSequencer(last_seq=0)
+    assert seq.offer(_claim(pref, 2, "forged")) == ("queued", [])
+    assert seq.offer(_claim(pref, 2, "real")) == ("conflict", [])          # two hints disagree: trust neither
+    assert seq.n_pending == 0 and seq.gap_after == 0                       # ... and fetch it
+    assert seq.offer(_claim(pref, 2, "forged")) == ("conflict", [])
+    outcome, ready = seq.offer(_claim(pref, 1, "one"), authoritative=True)
+    assert outcome == "queued" and [r.label_id for r in ready] == ["one"]
+    outcome, ready = seq.offer(_claim(pref, 2, "real"), authoritative=True)
+    assert outcome == "queued" and [r.label_id for r in ready] == ["real"]
+    assert seq.offer(_claim(pref, 2, "forged")) == ("conflict", [])        # after release: still counted
+    assert seq.offer(_claim(pref, 2, "real")) == ("duplicate", [])
+
+
+def test_sequencer_releases_skipped_seqs_so_nothing_waits():
+    pref = known_reward_preferences(1, seed=4)[0]
+    seq = PreferenceSequencer(last_seq=0)
+    assert seq.offer(_claim(pref, 2, "two"))[1] == []
+    outcome, ready = seq.offer(SkippedSeq(seq=1, label_id="gone", reason="clip missing"), authoritative=True)
+    assert [type(r).__name__ for r in ready] == ["SkippedSeq", "PreferenceSample"] and seq.last_seq == 2
 
 
 def test_buffer_keeps_newest_and_shares_segment_frames():

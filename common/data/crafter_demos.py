@@ -14,6 +14,7 @@ import cv2
 import numpy as np
 
 from common.data.basalt import BadEpisode, iter_video_frames, open_video, prepare_frame, read_jsonl
+from common.fsutil import atomic_write
 
 DEFAULT_FOURCC = "FFV1"   # lossless; "mp4v" gives smaller, lossy files
 
@@ -86,7 +87,7 @@ class DiscreteEpisodeWriter:
         if self._video is not None:
             self._video.release()
             self._video = None
-        self.jsonl_path.write_text("".join(line + "\n" for line in self._lines))
+        atomic_write(self.jsonl_path, "".join(line + "\n" for line in self._lines))
 
 
 def write_episode(stem: str | Path, frames_thwc: np.ndarray, actions_t, fourcc: str = DEFAULT_FOURCC) -> None:

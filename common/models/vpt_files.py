@@ -16,6 +16,8 @@ from typing import Any
 
 import torch
 
+from common.fsutil import atomic_write
+
 GYM3_TYPES = ("DictType", "TensorType", "Discrete", "Real", "ValType")
 
 
@@ -123,7 +125,7 @@ def write_model_file(path: str | Path, spec: ModelSpec) -> None:
          "model": {"function": "hppg:vpt", "args": {"pi_head_opts": dict(spec.pi_head_kwargs),
                                                   "net": {"function": "hppg:vpt", "args": dict(spec.policy_kwargs)}}},
          "extra_args": {"action_heads": dict(spec.action_heads)}}
-    Path(path).write_bytes(pickle.dumps(d, protocol=4))
+    atomic_write(path, pickle.dumps(d, protocol=4))
 
 
 def read_weights(path: str | Path) -> dict[str, torch.Tensor]:
