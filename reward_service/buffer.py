@@ -63,8 +63,9 @@ class PreferenceSequencer:
     Pushed preferences (``prefs``) are hints; replies of ``prefs/since/<n>`` are authoritative. :meth:`offer`
     says what became of each one: "queued" (held or released), "duplicate" (seen before, same label),
     "conflict" (another label claims a seq: while it is still held both are dropped and the seq is fetched
-    from the authoritative source; once released it is only counted), "ahead" (beyond ``max_ahead`` of the
-    position: a real one is fetched in order later). Held hints that an authoritative fill did not confirm
+    from the store; once released the seq goes to ``recheck`` for the shell to ask the store), "replace"
+    (the store's answer for a released seq names another label: the caller swaps it in), "ahead" (beyond
+    ``max_ahead`` of the position: a real one is fetched in order later). Held hints that an authoritative fill did not confirm
     are pruned by :meth:`prune_unconfirmed`, so nothing waits forever on a seq the store does not have.
     """
 
@@ -75,6 +76,7 @@ class PreferenceSequencer:
         self._pending: dict[int, tuple[PreferenceSample | SkippedSeq, float, bool]] = {}  # (item, arrived, authoritative)
         self._released: OrderedDict[int, str] = OrderedDict()   # seq -> label id of recent releases
         self._disputed: set[int] = set()
+        self.recheck: set[int] = set()   # released seqs another claim disputes: the shell asks the store
         self.duplicates = 0
 
     def offer(self, item: PreferenceSample | SkippedSeq, authoritative: bool = False
@@ -83,8 +85,14 @@ class PreferenceSequencer:
         seq = item.seq
         if seq <= self.last_seq:
             known = self._released.get(seq)
-            if known is not None and item.label_id and known != item.label_id:
+            if known is not None and known != item.label_id:
+                if authoritative:   # the store says another label holds this seq: it replaces the released one
+                    self._released[seq] = item.label_id
+                    self.recheck.discard(seq)
+                    return "replace", [item]
+                self.recheck.add(seq)   # ask the store which claim is real
                 return "conflict", []
+            self.recheck.discard(seq)
             self.duplicates += 1
             return "duplicate", []
         if seq > self.last_seq + self.max_ahead:

@@ -106,6 +106,11 @@ class RewardShell:
             elif outcome == "conflict":
                 self.node.reject("prefs", "seq_conflict", f"preference {pref.seq} claimed by label {pref.label_id}, "
                                  "which is not the one this seq holds")
+            elif outcome == "replace":   # a forged claim was released first; the store's preference replaces it
+                self.node.counters.inc("prefs_replaced")
+                log.warning("preference %d: the stored label %s replaces another claim on its seq", pref.seq,
+                            pref.label_id)
+                self.trainer.buffer.discard([pref.seq])
             elif outcome == "ahead":
                 self.node.reject("prefs", "seq_ahead", f"preference {pref.seq} is more than "
                                  f"{self.sequencer.max_ahead} ahead of {self.sequencer.last_seq}")
@@ -141,6 +146,13 @@ class RewardShell:
             self.node.counters.inc("prefs_filled", added)
         return added
 
+    def recheck(self) -> None:
+        """Ask the store for released seqs another claim disputes (one page from the oldest)."""
+        first = min(self.sequencer.recheck)
+        replies = self.node.query(self.node.keys.prefs_since(first - 1), None, PREFERENCE_TYPES, timeout=10.0)
+        self.ingest([r for r in replies if r.seq <= self.sequencer.last_seq], authoritative=True)
+        self.sequencer.recheck.discard(first)   # answered, or the store is away: the next claim asks again
+
     def poll(self, timeout: float) -> int:
         item = self.inbox.get(timeout=timeout)
         batch = [item[1]] if item is not None else []
@@ -150,6 +162,8 @@ class RewardShell:
         gap = self.sequencer.gap_after is not None and now - self._last_fill > GAP_RETRY_S
         if gap or now - self._last_fill > FILL_EVERY_S:
             added += self.fill()
+        if self.sequencer.recheck:
+            self.recheck()
         self._watch_gap(now)
         return added
 
