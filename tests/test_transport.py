@@ -1,10 +1,11 @@
 """Transport helpers on a real router: reliable delivery, malformed input counted, weights for late joiners."""
 from __future__ import annotations
 
+import msgpack
 import numpy as np
 
 from common.transport import WeightsFollower, WeightsPublisher, alive_nodes, wait_for
-from common.wire import Stats, TrajChunk, WeightsBlob
+from common.wire import Stats, TrajChunk, WeightsBlob, encode
 from tests import wire_samples
 
 
@@ -70,3 +71,41 @@ def test_stats_published_with_counters(bus):
     item = inbox.get(timeout=5)
     assert item is not None and item[1].counters["env_steps"] == 5.0
     assert np.isfinite(list(item[1].counters.values())).all()
+
+
+def test_weights_follower_counts_a_reply_with_an_odd_dtype_and_keeps_going(bus, caplog):
+    """A forged ``weights/policy/latest`` reply (dtype "V0" in an array field) used to raise ValueError out of
+    WeightsFollower.poll and crash-loop the actor, learner and preference service (issue 15)."""
+    forger, actor = bus.node("mallory", "m0"), bus.node("actor", "a0")
+    body = msgpack.unpackb(encode(WeightsBlob(kind="policy", version=5, digest="", blob=b"")), raw=False)
+    body["blob"] = {"__nd__": ["V0", [3], b""]}
+
+    def reply_raw(query):
+        with query:
+            query.reply(query.key_expr, msgpack.packb(body, use_bin_type=True))
+    raw_q = forger.session.declare_queryable(forger.keys.weights_latest("policy"), reply_raw)
+    follower = WeightsFollower(actor, "policy")
+    with caplog.at_level("WARNING", logger="hppg.transport"):
+        assert follower.poll(force_query=True) is None and follower.poll(force_query=True) is None
+    raw_q.undeclare()
+    assert actor.counters.get("rejected/weights/policy/latest") == 2
+    snapshot = actor.counters.snapshot()
+    assert sum(v for k, v in snapshot.items() if k.startswith("rejected_cause/weights/")) == 2
+    assert sum("rejected a message" in r.message for r in caplog.records) == 1   # one line per cause
+
+
+def test_each_rejection_cause_is_logged_once_and_counted(bus, caplog):
+    sender, receiver = bus.node("actor", "a0"), bus.node("learner", "l0")
+    inbox = receiver.subscribe(receiver.keys.traj_all(), TrajChunk, capacity=16)
+    assert wait_for(lambda: "alive/learner/l0" in alive_nodes(sender.session, sender.keys), 5)
+    with caplog.at_level("WARNING", logger="hppg.transport"):
+        for raw in (b"\xc1", b"\xc1", b"\x91\x01", encode(wire_samples.segment())):
+            sender.session.put(sender.keys.traj("a0"), raw)
+        assert wait_for(lambda: receiver.counters.get("rejected/traj/a0") == 4, 5)
+    c = receiver.counters.snapshot()
+    assert (c["rejected_cause/traj/not_msgpack"], c["rejected_cause/traj/not_map"],
+            c["rejected_cause/traj/wrong_type"]) == (2, 1, 1)
+    logged = [r.message for r in caplog.records if "rejected a message" in r.message]
+    assert len(logged) == 3 and all(any(cause in m for m in logged) for cause in ("not_msgpack", "not_map", "wrong_type"))
+    assert inbox.qsize() == 0
+

@@ -143,3 +143,52 @@ def test_keys_live_under_run_and_reject_bad_names():
         wire.Keys("a/b")
     with pytest.raises(wire.WireError):
         keys.traj("a*")
+
+
+@pytest.mark.parametrize("dtype_str, shape, data", [
+    ("V0", [8, 16, 16, 3], b""),                    # void of size 0: numpy's frombuffer raises ValueError
+    ("(2,)<i4", [4], b"\0" * 32),                  # a subarray dtype
+    ("|u1", [1] * 65, b"\0"),                      # more dims than numpy allows (ValueError)
+    ("|u1", [1 << 63], b""),                       # a shape int past int64 (OverflowError)
+    ("|u1", [1 << 62, 0], b""),                    # product 0 but a dim past the cap
+    ("<U4", [2], b"\0" * 16),                      # strings
+    ("|b1" * 40, [1], b"\0"),                      # a long dtype string
+    ("[('a','<i4')]", [1], b"\0" * 4),             # a record dtype spelled as a string
+])
+def test_odd_array_headers_raise_only_wire_error(dtype_str, shape, data):
+    """Each of these raised ValueError/OverflowError past decode before (issue 15)."""
+    for msg, field in ((wire_samples.traj_chunk(), "obs_thwc"), (wire_samples.traj_chunk(), "state_arrays")):
+        body = _body(msg)
+        header = {"__nd__": [dtype_str, shape, data]}
+        body[field] = [header] if field == "state_arrays" else header
+        with pytest.raises(wire.WireError) as caught:
+            wire.decode(wire.TrajChunk, _pack(body))
+        assert caught.value.cause in ("dtype", "shape")
+
+
+def test_preference_segments_may_differ_in_length_not_in_frame_size():
+    pref = wire_samples.preference(L=25)
+    pref.obs_b_thwc = pref.obs_b_thwc[:17]
+    back = wire.decode(wire.Preference, wire.encode(pref))
+    assert back.obs_a_thwc.shape[0] == 25 and back.obs_b_thwc.shape[0] == 17
+    pref.obs_b_thwc = np.zeros((17, 8, 8, 3), np.uint8)
+    with pytest.raises(wire.WireError, match="disagrees"):
+        wire.encode(pref)
+
+
+def test_prefs_since_key_rejects_huge_and_odd_numbers():
+    keys = wire.Keys("demo")
+    for tail in ("99999999999999999999999", str(1 << 62), "-1", "١٢", "7a"):
+        with pytest.raises(wire.WireError) as caught:
+            wire.Keys.seq_from_prefs_since(f"{keys.root}/prefs/since/{tail}")
+        assert caught.value.cause == "seq"
+    assert wire.Keys.seq_from_prefs_since(f"{keys.root}/prefs/since/{wire.MAX_SEQ}") == wire.MAX_SEQ
+
+
+def test_rejections_carry_a_cause():
+    causes = {}
+    for name, raw in (("garbage", b"\xc1\xff"), ("list", _pack([1])), ("type", wire.encode(wire_samples.segment()))):
+        with pytest.raises(wire.WireError) as caught:
+            wire.decode(wire.TrajChunk, raw)
+        causes[name] = caught.value.cause
+    assert causes == {"garbage": "not_msgpack", "list": "not_map", "type": "wrong_type"}
