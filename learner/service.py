@@ -35,6 +35,7 @@ import torch
 
 from common.config import build_arg_parser, parse_config, save_resolved
 from common.envs import make_env
+from common.fsutil import atomic_write
 from common.models.factory import make_policy
 from common.transport import Node, WeightsPublisher
 from common.weights_blob import pack_state
@@ -116,9 +117,7 @@ def _read_published(run_dir: Path) -> int:
 
 
 def _write_published(run_dir: Path, version: int) -> None:
-    tmp = run_dir / f".{PUBLISHED_FILE}.tmp"
-    tmp.write_text(str(version))
-    os.replace(tmp, run_dir / PUBLISHED_FILE)
+    atomic_write(run_dir / PUBLISHED_FILE, str(version))
 
 
 def build_learner(cfg, seed: int) -> tuple[PPGLearner, tuple[int, ...]]:
