@@ -120,7 +120,9 @@ class ChunkPool:
         with self._lock:
             batch, self._pending = self.learner.select_batch(self._pending, n, self.max_pending)
             if batch is None:
+                waiting_since = time.monotonic()
                 self._lock.wait(timeout)
+                self.node.counters.inc("waited_for_chunks_s", time.monotonic() - waiting_since)  # for progress
                 batch, self._pending = self.learner.select_batch(self._pending, n, self.max_pending)
             if batch is None:
                 return None, []
