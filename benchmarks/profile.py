@@ -5,7 +5,7 @@ Runs the system (by default with the synthetic labeller and the reward model in 
 (``seconds/<part>`` counters, in ``summary.json`` → ``nodes``):
 
 - learner: ``prepare`` (critic and prior forward, GAE), ``policy_phase``, ``aux_phase``, ``reward_scoring`` (at
-  take), ``score_on_arrival`` (drain thread), ``publish`` (weights), ``wait_for_chunks``;
+  take), ``score_on_arrival`` (drain thread), ``publish`` (weights), and ``waited_for_chunks_s``;
 - actors (summed): ``inference``, ``env_step`` (step and resets), ``segments`` (viewing frames), ``publish``,
   ``load_weights``, and ``waited_for_weights_s``.
 
@@ -22,8 +22,7 @@ from pathlib import Path
 
 from _common import launch
 
-LEARNER_PARTS = ("prepare", "policy_phase", "aux_phase", "reward_scoring", "score_on_arrival", "publish",
-                 "wait_for_chunks")
+LEARNER_PARTS = ("prepare", "policy_phase", "aux_phase", "reward_scoring", "score_on_arrival", "publish")
 ACTOR_PARTS = ("inference", "env_step", "segments", "publish", "load_weights")
 
 
@@ -35,9 +34,10 @@ def breakdown(summary: dict) -> dict:
     learner = next(c for name, c in nodes.items() if name.startswith("learner/"))
     actors = [c for name, c in nodes.items() if name.startswith("actor/")]
     result = {"learner": {}, "actors": {}}
-    for part in LEARNER_PARTS:
-        secs = learner.get(f"seconds/{part}", 0.0)
-        result["learner"][part] = {"s_per_1k_steps": round(1000 * secs / steps, 3), "share": round(secs / wall, 3)}
+    for part in LEARNER_PARTS + ("waited_for_chunks_s",):
+        secs = learner.get(part if part.endswith("_s") else f"seconds/{part}", 0.0)
+        result["learner"][part.removesuffix("_s")] = {"s_per_1k_steps": round(1000 * secs / steps, 3),
+                                                      "share": round(secs / wall, 3)}
     for part in ACTOR_PARTS + ("waited_for_weights_s",):
         key = part if part.endswith("_s") else f"seconds/{part}"
         secs = sum(a.get(key, 0.0) for a in actors)

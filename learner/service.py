@@ -97,7 +97,9 @@ class ChunkPool:
         with self._lock:
             batch, self._pending = self.selector.select(self._pending, n, self.version(), self.max_pending)
             if batch is None:
+                waiting_since = time.monotonic()
                 self._lock.wait(timeout)
+                self.node.counters.inc("waited_for_chunks_s", time.monotonic() - waiting_since)  # for progress
                 batch, self._pending = self.selector.select(self._pending, n, self.version(), self.max_pending)
             if batch is None:
                 return None, []
@@ -228,9 +230,7 @@ class LearnerShell:
         if self.node.stop.is_set():
             return False
         self.rewards.refresh()                 # before take: chunks arriving from now on are scored by it
-        waited = time.perf_counter()
         chunks, episode_returns = self.pool.take(self.lc.batch_chunks)
-        self.node.counters.inc("seconds/wait_for_chunks", time.perf_counter() - waited)
         if chunks is None:
             return True
         lags = [self.learner.counters.policy_version - c.policy_version for c in chunks]
