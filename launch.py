@@ -24,7 +24,7 @@ COMMANDS = {
     "status": ("common.status", "who is on the bus and their counters"),
     "bc": ("learner.bc", "behavioural cloning of a VPT policy on demonstrations"),
     "record": ("actors.record", "record Crafter demonstrations (scripted policy or checkpoint)"),
-    "eval": ("learner.evaluate", "mean episode return of a learner checkpoint's policy (or --random)"),
+    "eval": ("learner.evaluate", "judge a checkpoint (or --random): returns, achievements, Crafter score, videos, r̂ vs r"),
 }
 
 

@@ -23,29 +23,49 @@ class ClipError(RuntimeError):
     """A clip could not be encoded or read."""
 
 
+class WebmWriter:
+    """Streams RGB frames ``[H, W, 3]`` uint8 into a VP8/WebM file at ``path`` (odd sides padded by one pixel),
+    so a long episode's video never has to sit in memory. ``close()`` checks that a WebM was written."""
+
+    def __init__(self, path: str | Path, fps: float, height: int, width: int):
+        self.path = Path(path)
+        self.pad_h, self.pad_w = height % 2, width % 2   # the encoder's 4:2:0 chroma wants even sides
+        self.frames = 0
+        self._writer = cv2.VideoWriter(str(self.path), _FOURCC, float(fps), (width + self.pad_w, height + self.pad_h))
+        if not self._writer.isOpened():
+            raise ClipError("opencv's FFmpeg cannot open a VP8/WebM writer")
+
+    def write(self, frame_hwc: np.ndarray) -> None:
+        if frame_hwc.shape[-1] == 1:
+            frame_hwc = np.repeat(frame_hwc, 3, axis=-1)
+        if self.pad_h or self.pad_w:
+            frame_hwc = np.pad(frame_hwc, ((0, self.pad_h), (0, self.pad_w), (0, 0)), mode="edge")
+        self._writer.write(np.ascontiguousarray(frame_hwc[:, :, ::-1]))   # RGB -> BGR
+        self.frames += 1
+
+    def close(self) -> Path:
+        self._writer.release()
+        with open(self.path, "rb") as f:
+            head = f.read(32)
+        if len(head) < 32 or head[:4] != b"\x1a\x45\xdf\xa3":   # EBML magic of a Matroska/WebM file
+            raise ClipError(f"encoder produced no WebM in {self.path} ({len(head)} bytes)")
+        return self.path
+
+
 def encode_webm(view_thwc: np.ndarray, fps: float) -> bytes:
     """VP8/WebM bytes of RGB frames ``[L, H, W, 3]`` uint8 (odd sides are padded by one pixel)."""
     if view_thwc.ndim != 4 or view_thwc.shape[-1] not in (1, 3) or view_thwc.dtype != np.uint8:
         raise ClipError(f"expected uint8 frames [L,H,W,3], got {view_thwc.dtype} {view_thwc.shape}")
-    frames = view_thwc if view_thwc.shape[-1] == 3 else np.repeat(view_thwc, 3, axis=-1)
-    length, height, width, _ = frames.shape
-    pad_h, pad_w = height % 2, width % 2   # the encoder's 4:2:0 chroma wants even sides
     fd, tmp = tempfile.mkstemp(suffix=".webm")
     os.close(fd)
     try:
-        writer = cv2.VideoWriter(tmp, _FOURCC, float(fps), (width + pad_w, height + pad_h))
-        if not writer.isOpened():
-            raise ClipError("opencv's FFmpeg cannot open a VP8/WebM writer")
-        for frame in frames:
-            if pad_h or pad_w:
-                frame = np.pad(frame, ((0, pad_h), (0, pad_w), (0, 0)), mode="edge")
-            writer.write(np.ascontiguousarray(frame[:, :, ::-1]))   # RGB -> BGR
-        writer.release()
+        writer = WebmWriter(tmp, fps, view_thwc.shape[1], view_thwc.shape[2])
+        for frame in view_thwc:
+            writer.write(frame)
+        writer.close()
         data = Path(tmp).read_bytes()
     finally:
         Path(tmp).unlink(missing_ok=True)
-    if len(data) < 32 or data[:4] != b"\x1a\x45\xdf\xa3":   # EBML magic of a Matroska/WebM file
-        raise ClipError(f"encoder produced no WebM ({len(data)} bytes)")
     return data
 
 

@@ -9,6 +9,7 @@ import sys
 from pathlib import Path
 
 import gymnasium as gym
+import pytest
 import torch
 
 from common.config import Config, save_resolved
@@ -48,3 +49,83 @@ def test_eval_without_checkpoint_fails_naming_the_folder(tmp_path):
 def test_eval_random_baseline(tmp_path):
     line = _eval("--random", "--episodes", "2", "--set", "env.max_episode_steps=25", "--run-dir", str(tmp_path))
     assert line["eval"] == "random" and line["episodes"] == 2 and line["config"] is None
+
+
+# ---------------------------------------------------------------- issue 20: what eval writes
+
+def test_crafter_score_on_hand_made_success_rates():
+    from learner.eval_metrics import CRAFTER_ACHIEVEMENTS, crafter_score, success_rates
+    # exp(mean(ln(1 + s))) - 1: ln 4 and ln 16 average to ln 8, so the score is 7
+    assert crafter_score({"collect_wood": 3.0, "place_table": 15.0}) == pytest.approx(7.0)
+    zeros = dict.fromkeys(CRAFTER_ACHIEVEMENTS, 0.0)
+    assert crafter_score(zeros) == 0.0
+    assert crafter_score({**zeros, "collect_wood": 100.0}) == pytest.approx(101 ** (1 / 22) - 1)
+    assert crafter_score(dict.fromkeys(CRAFTER_ACHIEVEMENTS, 100.0)) == pytest.approx(100.0)
+    rates = success_rates([["collect_wood"], ["collect_wood", "place_table"], [], []])
+    assert rates["collect_wood"] == 50.0 and rates["place_table"] == 25.0 and rates["wake_up"] == 0.0
+    with pytest.raises(ValueError, match="percentages"):
+        crafter_score({"collect_wood": 0.5 * 300})
+    with pytest.raises(ValueError, match="unknown achievements"):
+        success_rates([["fly"]])
+
+
+def _tiny_run(tmp_path, reward_version: int | None = None):
+    cfg = Config()
+    cfg.policy.hidsize, cfg.policy.n_blocks, cfg.policy.heads, cfg.policy.memory_len = 32, 1, 2, 8
+    cfg.policy.impala_chans, cfg.policy.cnn_outsize = [4, 8, 8], 32
+    cfg.env.view_size = 64
+    cfg.reward.ensemble_size = 2
+    save_resolved(cfg, tmp_path, "learner")
+    torch.manual_seed(0)
+    policy = make_policy(cfg.policy, gym.spaces.Discrete(17))
+    save_checkpoint(tmp_path, {"learner": {"policy": policy.state_dict()}}, version=3)
+    if reward_version is not None:
+        from reward_service.trainer import RewardTrainer, net_kwargs
+        trainer = RewardTrainer(cfg.reward, net_kwargs(cfg.reward, cfg.env.size))
+        trainer.version = reward_version
+        (tmp_path / "reward").mkdir()
+        torch.save(trainer.state_dict(), tmp_path / "reward" / "checkpoint.pt")
+    return cfg
+
+
+def test_eval_writes_achievements_score_videos_and_predicted_vs_true_reward(tmp_path):
+    import numpy as np
+    from learner.eval_metrics import crafter_score, pearson
+    _tiny_run(tmp_path, reward_version=4)
+    out = tmp_path / "report"
+    line = _eval("--run-dir", str(tmp_path), "--episodes", "2", "--set", "env.max_episode_steps=40",
+                 "--out", str(out))
+    report = json.loads((out / "eval.json").read_text())
+    assert line["out"] == str(out) and line["crafter_score"] == report["crafter_score"]
+    assert line["reward_version"] == 4 and report["episodes"] == 2
+    episodes = report["per_episode"]
+    rates = report["success_rates"]
+    assert len(rates) == 22
+    for name, rate in rates.items():     # success rate = share of episodes that unlocked it
+        assert rate == pytest.approx(100.0 * sum(name in e["achievements"] for e in episodes) / 2)
+    assert report["crafter_score"] == pytest.approx(crafter_score(rates), abs=1e-4)
+    pooled_pred, pooled_true = [], []
+    for k, e in enumerate(episodes):
+        assert e["seed"] == 12345 + k and 1 <= e["length"] <= 40
+        assert len(e["predicted_reward_t"]) == len(e["true_reward_t"]) == e["length"]
+        assert e["return"] == pytest.approx(sum(e["true_reward_t"]), abs=1e-3)
+        expected = pearson(e["predicted_reward_t"], e["true_reward_t"])
+        assert e["reward_correlation"] == (None if expected is None else pytest.approx(expected, abs=1e-4))
+        video = (out / e["video"]).read_bytes()
+        assert video[:4] == b"\x1a\x45\xdf\xa3" and len(video) > 500            # a WebM file
+        assert (out / e["reward_plot"]).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+        pooled_pred += e["predicted_reward_t"]
+        pooled_true += e["true_reward_t"]
+    assert (out / "achievements.png").read_bytes()[:4] == b"\x89PNG"
+    expected = pearson(pooled_pred, pooled_true)
+    assert report["reward_correlation"] == (None if expected is None else pytest.approx(expected, abs=1e-3))
+    assert len(np.unique(pooled_pred)) > 1          # the reward model really scored each frame
+
+
+def test_eval_without_reward_model_reports_no_correlation(tmp_path):
+    _tiny_run(tmp_path)
+    line = _eval("--run-dir", str(tmp_path), "--episodes", "1", "--set", "env.max_episode_steps=15", "--no-video")
+    report = json.loads((Path(line["out"]) / "eval.json").read_text())
+    assert line["reward_version"] is None and "reward_correlation" not in line
+    assert report["per_episode"][0]["video"] is None and "predicted_reward_t" not in report["per_episode"][0]
+    assert Path(line["out"]).parent == tmp_path / "eval"
