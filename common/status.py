@@ -6,7 +6,7 @@ import sys
 import time
 
 from common.config import build_arg_parser, parse_config
-from common.summary import StatsBoard
+from common.summary import StatsBoard, format_table_4_1
 from common.transport import alive_nodes, open_session
 from common.wire import Keys
 
@@ -33,6 +33,9 @@ def main(argv: list[str]) -> int:
         print(json.dumps({"alive": nodes, **summary}, indent=2))
         return 0
     print("alive:", ", ".join(nodes) or "(nobody)")
+    if board.nodes("preference"):
+        print("labels (thesis table 4.1):")
+        print("\n".join(format_table_4_1(summary["table_4_1"])))
     for name, counters in summary["nodes"].items():
         shown = ", ".join(f"{k}={v:g}" for k, v in sorted(counters.items()) if not k.startswith("sent/"))
         print(f"  {name}: {shown}")

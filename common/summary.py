@@ -4,7 +4,25 @@ from __future__ import annotations
 import threading
 from collections import defaultdict
 
-from common.wire import Keys, Stats, WireError, decode
+from common.wire import LABEL_CHOICES, Keys, Stats, WireError, decode
+
+
+def table_4_1(by_choice: dict[str, int]) -> dict:
+    """The thesis' table 4.1 from label counts by choice: one segment preferred (left or right), no preference
+    (equal), incomparable, total — each with its count and percentage of the total."""
+    rows = {"one_segment_preferred": by_choice.get("left", 0) + by_choice.get("right", 0),
+            "no_preference": by_choice.get("equal", 0), "incomparable": by_choice.get("incomparable", 0)}
+    total = sum(rows.values())
+    out = {name: {"count": int(n), "percent": round(100.0 * n / total, 1) if total else 0.0} for name, n in rows.items()}
+    out["total"] = {"count": int(total), "percent": 100.0 if total else 0.0}
+    return out
+
+
+def format_table_4_1(table: dict) -> list[str]:
+    """Table 4.1 as text lines (preference type, count, percentage)."""
+    names = {"one_segment_preferred": "One segment preferred", "no_preference": "No preference",
+             "incomparable": "Incomparable", "total": "Total"}
+    return [f"  {names[k]:<22} {row['count']:>7} {row['percent']:>6.1f} %" for k, row in table.items()]
 
 
 class StatsBoard:
@@ -63,6 +81,8 @@ class StatsBoard:
             "segments_received": int(self.value("preference", "segments_received")),
             "pairs_served": int(self.value("preference", "pairs_served")),
             "labels_stored": int(self.value("preference", "labels_stored")),
+            # thesis table 4.1 over every label in the database (the newest preference service's count)
+            "table_4_1": table_4_1({c: int(self.max_value("preference", f"labels_total_{c}")) for c in LABEL_CHOICES}),
             "actors": [{"id": s.node_id, "policy_version": int(s.counters.get("policy_version", 0)),
                         "env_steps": int(s.counters.get("env_steps", 0)),
                         "mean_return_last20": s.counters.get("mean_return_last20", 0.0)} for s in self.nodes("actor")],

@@ -335,6 +335,8 @@ class PreferenceCore:
                        labels_stored_here=float(self.counters["labels_stored"]),
                        labels_stored=float(self.store.count_labels()))   # all labels in the database
             out.update({f"agreement_{k}": v for k, v in self.agreement().items()})
+            by_choice = self.store.count_labels_by_choice()   # all labels in the database, for table 4.1
+            out.update({f"labels_total_{c}": float(by_choice.get(c, 0)) for c in LABEL_CHOICES})
             return out
 
     def agreement(self) -> dict[str, float]:

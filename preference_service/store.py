@@ -299,6 +299,11 @@ class Store:
             (n,) = self.db.execute("SELECT COUNT(*) FROM labels WHERE labeller=?", (labeller,)).fetchone()
         return int(n)
 
+    def count_labels_by_choice(self) -> dict[str, int]:
+        """Every label in the database by choice (thesis table 4.1)."""
+        rows = self.db.execute("SELECT choice, COUNT(*) FROM labels GROUP BY choice").fetchall()
+        return {choice: int(n) for choice, n in rows}
+
     def double_labelled(self) -> list[tuple[str, str]]:
         """(choice, choice) of the first two labels of every pair labelled by two labellers."""
         rows = self.db.execute("SELECT pair_id, choice FROM labels WHERE pair_id IN "
