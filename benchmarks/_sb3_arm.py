@@ -37,7 +37,8 @@ def main() -> None:
     except ImportError:
         sys.exit("vs_sb3 needs stable-baselines3: pip install -e '.[peers]'")
     from common.envs import make_env
-    from learner.evaluate import run_episodes
+    from learner.eval_metrics import crafter_score, success_rates
+    from learner.eval_rollout import Agent, rollout
 
     args.out.mkdir(parents=True, exist_ok=True)
     progress = (args.out / "progress.jsonl").open("w")
@@ -60,14 +61,14 @@ def main() -> None:
     model.save(args.out / "ppo_crafter")
 
     env = make_env("crafter", seed=args.eval_seed)
-
-    def act(obs, first):   # stochastic, like launch.py eval; SB3's CNN policy is memoryless
-        return None if obs is None else int(model.predict(obs, deterministic=False)[0])
-
-    returns = run_episodes(env, act, args.episodes, args.eval_seed, 10000)
+    # stochastic actions, like launch.py eval; SB3's CNN policy is memoryless, so reset does nothing
+    agent = Agent("sb3", str(args.out / "ppo_crafter.zip"),
+                  lambda obs, first: int(model.predict(obs, deterministic=False)[0]), lambda: None)
+    episodes = [rollout(env, agent, args.eval_seed + k, 10000) for k in range(args.episodes)]
+    rates = success_rates([ep.unlocked for ep in episodes])
     print(json.dumps({"arm": "sb3", "train_seconds": round(time.time() - started, 1),
-                      "env_steps": int(model.num_timesteps), "returns": [round(r, 2) for r in returns]}), flush=True)
-
+                      "env_steps": int(model.num_timesteps), "returns": [round(ep.total, 2) for ep in episodes],
+                      "crafter_score": round(crafter_score(rates), 4)}), flush=True)
 
 if __name__ == "__main__":
     main()

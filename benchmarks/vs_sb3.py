@@ -59,9 +59,10 @@ def sb3_progress(out: Path) -> list[tuple[float, float]]:
     return [(l["time"], l["steps"]) for l in lines][1:]   # the first point is the process start
 
 
-def summarise(returns: list[float]) -> dict:
+def summarise(evaluation: dict) -> dict:
+    returns = evaluation["returns"]
     return {"mean_return": round(float(np.mean(returns)), 3), "std_return": round(float(np.std(returns)), 3),
-            "episodes": len(returns)}
+            "episodes": len(returns), "crafter_score": evaluation.get("crafter_score")}
 
 
 def main() -> None:
@@ -100,7 +101,8 @@ def main() -> None:
         try:
             hppg.wait()
             evaluation = subprocess.Popen([sys.executable, str(ROOT / "launch.py"), "eval", "--run-dir", str(hppg_dir),
-                                           "--episodes", str(episodes), "--seed", str(EVAL_SEED)], cwd=ROOT,
+                                           "--episodes", str(episodes), "--seed", str(EVAL_SEED), "--no-video"],
+                                          cwd=ROOT,
                                           stdout=subprocess.PIPE, stderr=hppg_log, text=True)
             groups.add("hppg", evaluation.pid)      # its evaluation runs on the arm's own share too
             hppg_eval = json.loads(evaluation.communicate()[0].strip().splitlines()[-1])
@@ -114,12 +116,13 @@ def main() -> None:
         sys.exit(f"the SB3 arm failed (exit {sb3.returncode}); see {base / 'sb3.log'}")
     sb3_eval = json.loads(sb3_out.strip().splitlines()[-1])
     rates, window = window_rates({"hppg": hppg_progress(hppg_dir), "sb3": sb3_progress(sb3_dir)})
-    arms = {"hppg": summarise(hppg_eval["returns"]), "sb3": summarise(sb3_eval["returns"])}
+    arms = {"hppg": summarise(hppg_eval), "sb3": summarise(sb3_eval)}
     for arm in ("hppg", "sb3"):
         print(json.dumps({"bench": "vs_sb3", "arm": arm, "steps_per_s": round(rates[arm], 1), **arms[arm]}), flush=True)
     report("vs_sb3", rates["hppg"] / rates["sb3"], 1.0,
            return_met=arms["hppg"]["mean_return"] >= arms["sb3"]["mean_return"],
            hppg_return=arms["hppg"]["mean_return"], sb3_return=arms["sb3"]["mean_return"],
+           crafter_score={arm: a["crafter_score"] for arm, a in arms.items()},
            steps_per_s={arm: round(r, 1) for arm, r in rates.items()}, window_s=round(window, 1),
            env_steps=steps, episodes=episodes, cpu_groups=groups.available, wall_s=round(time.time() - started),
            hppg_config=args.config or "defaults", overrides=args.overrides, sb3_threads=args.sb3_threads,

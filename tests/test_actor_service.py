@@ -57,7 +57,7 @@ def _wait_counter(stats_inbox, name: str, value: float, tries: int = 200) -> boo
 
 def _actor_on_a_stand_in_learner(bus, share: int, ahead: int):
     """An actor subprocess following weights from a test node; returns (chunk inbox, publish(version))."""
-    bus.cfg.actor.chunk_len = 8
+    bus.cfg.actor.chunk_len, bus.cfg.actor.envs_per_actor = 8, 1   # one chunk per round
     bus.cfg.actor.max_chunks_per_version, bus.cfg.actor.chunks_ahead = share, ahead
     learner = bus.node("learner", "l0")
     chunks = learner.subscribe(learner.keys.traj_all(), TrajChunk)

@@ -62,7 +62,7 @@ def main() -> None:
         launch("all", "--run-dir", str(run_dir), "--max-env-steps", str(steps), *mode,
                *(x for o in args.overrides for x in ("--set", o)))
         summary = json.loads((run_dir / "summary.json").read_text())
-    print(json.dumps({"bench": "profile", "env_steps": summary["env_steps"], "wall_s": summary["wall_seconds"],
+    print(json.dumps({"bench": "time_breakdown", "env_steps": summary["env_steps"], "wall_s": summary["wall_seconds"],
                       "steps_per_s": round(summary["env_steps"] / summary["wall_seconds"], 1),
                       "true_reward": args.true_reward, **breakdown(summary), "overrides": args.overrides}), flush=True)
 
