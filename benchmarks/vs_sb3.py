@@ -1,11 +1,18 @@
 """HPPG's PPG learner against stable-baselines3 PPO on Crafter: env steps/s and mean true return (target ≥ 1.0).
 
-In one run and side by side: SB3 PPO (``_sb3_arm.py``: CnnPolicy, 2 envs, n_steps 512, batch 256, 4 epochs,
-lr 3e-4, ent 0.01) and ``launch.py all --labeller none --set learner.reward=env`` with the default Crafter
-settings, the same env-step budget each. Each arm runs in its own CPU control group of equal weight, so while both
-train each gets half the machine whatever its process and thread counts, and the machine's drift falls on both.
-Speed is env steps trained per second over the window in which both train (from the later first progress point
-to the earlier last one); the ratio is HPPG's ÷ SB3's. Afterwards each arm's final policy plays
+In one run: SB3 PPO (``_sb3_arm.py``: CnnPolicy, 2 envs, n_steps 512, batch 256, 4 epochs, lr 3e-4, ent 0.01)
+and ``launch.py all --labeller none --set learner.reward=env`` with the default Crafter settings, the same
+env-step budget each, with equal CPU in one of two placements:
+
+- ``--placement shared`` (default): both at once, each in its own CPU control group of equal weight, so while
+  both train each gets half the machine whatever its process and thread counts, and the machine's drift falls on
+  both. Speed is env steps trained per second over the window in which both train (from the later first progress
+  point to the earlier last one). SB3 gets 1 torch thread (its share is one core).
+- ``--placement alone``: SB3 first, then HPPG, each with the whole machine (SB3 with torch's default threads),
+  as a user trying both would run them; each speed is over its own training. Drift between the two is not
+  cancelled.
+
+The ratio is HPPG's speed ÷ SB3's. Afterwards each arm's final policy plays
 ``--episodes`` episodes on the same seeds (stochastic actions; HPPG through ``launch.py eval``). Prints one JSON
 line per arm and the result line. Needs ``pip install -e '.[peers]'``.
 
@@ -16,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import sys
 import tempfile
@@ -37,9 +45,9 @@ def interpolate(points: list[tuple[float, float]], t: float) -> float:
 
 
 def window_rates(progress: dict[str, list[tuple[float, float]]]) -> tuple[dict[str, float], float]:
-    """Steps/s of each arm over the window in which all arms train: from the latest first point after the
-    start (an arm's start-up is not training) to the earliest last point. Returns (rates, window seconds)."""
-    start = max(pts[1][0] if len(pts) > 1 else pts[0][0] for pts in progress.values())
+    """Steps/s of each arm over the window in which all arms train: from the latest first progress point (each
+    arm's first point already lies past its start-up) to the earliest last one. Returns (rates, window seconds)."""
+    start = max(pts[0][0] for pts in progress.values())
     end = min(pts[-1][0] for pts in progress.values())
     if end <= start:
         raise ValueError("the arms never trained at the same time")
@@ -65,6 +73,47 @@ def summarise(evaluation: dict) -> dict:
             "episodes": len(returns), "crafter_score": evaluation.get("crafter_score")}
 
 
+def alone_rates(progress: dict[str, list[tuple[float, float]]]) -> tuple[dict[str, float], float]:
+    """Steps/s of each arm over its own training, from its first progress point to its last (start-up excluded);
+    the window returned is the shorter arm's."""
+    rates, spans = {}, []
+    for arm, pts in progress.items():
+        (t0, s0), (t1, s1) = pts[0], pts[-1]
+        if t1 <= t0:
+            raise ValueError(f"the {arm} arm reported too little progress to time")
+        rates[arm], spans = (s1 - s0) / (t1 - t0), spans + [t1 - t0]
+    return rates, min(spans)
+
+
+class Arm:
+    """One arm's training process (and evaluation, for HPPG), in its own CPU group."""
+
+    def __init__(self, name: str, argv: list[str], eval_argv: list[str] | None, log, prints_result: bool):
+        self.name, self.argv, self.eval_argv, self.log, self.prints_result = name, argv, eval_argv, log, prints_result
+        self.proc = self.eval_proc = None
+        self.output, self.evaluation = "", None
+
+    def start(self, groups: CpuGroups) -> None:
+        self.proc = subprocess.Popen(self.argv, cwd=ROOT, stdout=subprocess.PIPE if self.prints_result else self.log,
+                                     stderr=self.log, text=True)
+        groups.add(self.name, self.proc.pid)        # children inherit the group
+
+    def finish(self, groups: CpuGroups) -> None:
+        if self.proc.returncode is not None:
+            return
+        self.output = self.proc.communicate()[0] or ""
+        if self.eval_argv is not None and self.proc.returncode == 0:
+            self.eval_proc = subprocess.Popen(self.eval_argv, cwd=ROOT, stdout=subprocess.PIPE, stderr=self.log,
+                                              text=True)
+            groups.add(self.name, self.eval_proc.pid)   # its evaluation runs on the arm's own share too
+            self.evaluation = json.loads(self.eval_proc.communicate()[0].strip().splitlines()[-1])
+
+    def kill(self) -> None:
+        for proc in (self.proc, self.eval_proc):
+            if proc is not None and proc.poll() is None:
+                proc.kill()
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--quick", action="store_true", help="15k steps and 5 episodes per arm (pipeline check)")
@@ -74,9 +123,14 @@ def main() -> None:
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE",
                         help="HPPG setting, passed to launch.py all (e.g. --set learner.device=cuda)")
     parser.add_argument("--keep", type=Path, default=None, help="keep both arms' run directories here")
-    parser.add_argument("--sb3-threads", type=int, default=1,
-                        help="SB3's torch threads (default 1: its share is one core; more threads only spin)")
+    parser.add_argument("--placement", choices=["shared", "alone"], default="shared",
+                        help="shared: both at once, each in an equal-weight CPU group (drift falls on both); "
+                             "alone: one after the other, each with the whole machine (what a user sees)")
+    parser.add_argument("--sb3-threads", type=int, default=0,
+                        help="SB3's torch threads (default: 1 when shared, its share being one core, where more "
+                             "threads only spin; torch's own default when alone)")
     args = parser.parse_args()
+    sb3_threads = args.sb3_threads or (1 if args.placement == "shared" else (os.cpu_count() or 1))
     steps = args.steps or (15000 if args.quick else 200000)
     episodes = args.episodes or (5 if args.quick else 20)
     if steps < 2048 or episodes < 1:
@@ -91,31 +145,31 @@ def main() -> None:
     hppg_argv += (["--config", args.config] if args.config else []) + [x for o in args.overrides for x in ("--set", o)]
     sb3_argv = [sys.executable, str(ROOT / "benchmarks" / "_sb3_arm.py"), "--steps", str(steps),
                 "--episodes", str(episodes), "--eval-seed", str(EVAL_SEED), "--out", str(sb3_dir),
-                "--threads", str(args.sb3_threads)]
+                "--threads", str(sb3_threads)]
     started = time.time()
+    alone = args.placement == "alone"
     with open(base / "hppg.log", "wb") as hppg_log, open(base / "sb3.log", "wb") as sb3_log:
-        hppg = subprocess.Popen(hppg_argv, cwd=ROOT, stdout=hppg_log, stderr=subprocess.STDOUT)
-        groups.add("hppg", hppg.pid)                # children inherit the group
-        sb3 = subprocess.Popen(sb3_argv, cwd=ROOT, stdout=subprocess.PIPE, stderr=sb3_log, text=True)
-        groups.add("sb3", sb3.pid)
+        hppg_eval_argv = [sys.executable, str(ROOT / "launch.py"), "eval", "--run-dir", str(hppg_dir),
+                          "--episodes", str(episodes), "--seed", str(EVAL_SEED), "--no-video"]
+        runs = [Arm("sb3", sb3_argv, None, sb3_log, prints_result=True),
+                Arm("hppg", hppg_argv, hppg_eval_argv, hppg_log, prints_result=False)]
         try:
-            hppg.wait()
-            evaluation = subprocess.Popen([sys.executable, str(ROOT / "launch.py"), "eval", "--run-dir", str(hppg_dir),
-                                           "--episodes", str(episodes), "--seed", str(EVAL_SEED), "--no-video"],
-                                          cwd=ROOT,
-                                          stdout=subprocess.PIPE, stderr=hppg_log, text=True)
-            groups.add("hppg", evaluation.pid)      # its evaluation runs on the arm's own share too
-            hppg_eval = json.loads(evaluation.communicate()[0].strip().splitlines()[-1])
-            sb3_out, _ = sb3.communicate()
+            for run in runs:
+                run.start(groups)
+                if alone:
+                    run.finish(groups)      # one after the other, each with the whole machine
+            for run in runs:
+                run.finish(groups)
         finally:
-            for proc in (hppg, sb3):
-                if proc.poll() is None:
-                    proc.kill()
+            for run in runs:
+                run.kill()
             groups.close()
-    if sb3.returncode != 0:
-        sys.exit(f"the SB3 arm failed (exit {sb3.returncode}); see {base / 'sb3.log'}")
-    sb3_eval = json.loads(sb3_out.strip().splitlines()[-1])
-    rates, window = window_rates({"hppg": hppg_progress(hppg_dir), "sb3": sb3_progress(sb3_dir)})
+    for run in runs:
+        if run.proc.returncode != 0:
+            sys.exit(f"the {run.name} arm failed (exit {run.proc.returncode}); see {base / (run.name + '.log')}")
+    sb3_eval, hppg_eval = json.loads(runs[0].output.strip().splitlines()[-1]), runs[1].evaluation
+    progress = {"hppg": hppg_progress(hppg_dir), "sb3": sb3_progress(sb3_dir)}
+    rates, window = alone_rates(progress) if alone else window_rates(progress)
     arms = {"hppg": summarise(hppg_eval), "sb3": summarise(sb3_eval)}
     for arm in ("hppg", "sb3"):
         print(json.dumps({"bench": "vs_sb3", "arm": arm, "steps_per_s": round(rates[arm], 1), **arms[arm]}), flush=True)
@@ -125,7 +179,8 @@ def main() -> None:
            crafter_score={arm: a["crafter_score"] for arm, a in arms.items()},
            steps_per_s={arm: round(r, 1) for arm, r in rates.items()}, window_s=round(window, 1),
            env_steps=steps, episodes=episodes, cpu_groups=groups.available, wall_s=round(time.time() - started),
-           hppg_config=args.config or "defaults", overrides=args.overrides, sb3_threads=args.sb3_threads,
+           placement=args.placement, hppg_config=args.config or "defaults", overrides=args.overrides,
+           sb3_threads=sb3_threads,
            quick=args.quick)
     if tmp is not None:
         tmp.cleanup()

@@ -104,3 +104,37 @@ def test_bad_replay_speed_settings_fail_at_start_naming_the_setting(argv, settin
         replay_speed.main(argv)
     err = capsys.readouterr().err
     assert exit_info.value.code == 2 and f"{setting} must be >= 1" in err
+
+
+def test_vs_sb3_shared_rates_are_taken_over_the_window_both_arms_train():
+    import vs_sb3
+    progress = {"hppg": [(10.0, 1000), (30.0, 5000)],               # first iteration done at t=10
+                "sb3": [(5.0, 1000), (25.0, 3000)]}                 # stops at t=25
+    rates, window = vs_sb3.window_rates(progress)
+    assert window == pytest.approx(15.0)                              # t = 10 .. 25
+    assert rates["hppg"] == pytest.approx((4000 - 1000) / 15.0)       # 200 steps/s inside that window
+    assert rates["sb3"] == pytest.approx((3000 - 1500) / 15.0)
+    with pytest.raises(ValueError):
+        vs_sb3.window_rates({"a": [(0.0, 0), (1.0, 10)], "b": [(2.0, 0), (3.0, 10)]})   # never at once
+
+
+def test_vs_sb3_alone_rates_time_each_arm_over_its_own_training():
+    import vs_sb3
+    rates, window = vs_sb3.alone_rates({"hppg": [(100.0, 1024), (110.0, 3072)], "sb3": [(0.0, 0), (40.0, 4096)]})
+    assert rates == {"hppg": pytest.approx(204.8), "sb3": pytest.approx(102.4)} and window == 10.0
+    with pytest.raises(ValueError):
+        vs_sb3.alone_rates({"hppg": [(1.0, 5)], "sb3": [(0.0, 0), (1.0, 1)]})
+
+
+def test_time_breakdown_reports_each_part_per_1k_steps_and_share_of_wall():
+    import time_breakdown
+    summary = {"env_steps": 2000, "wall_seconds": 100.0, "nodes": {
+        "learner/learner": {"seconds/policy_phase": 40.0, "waited_for_chunks_s": 10.0, "seconds/process_cpu": 60.0},
+        "actor/actor-0": {"seconds/env_step": 30.0, "waited_for_weights_s": 20.0, "seconds/process_cpu": 35.0},
+        "actor/actor-1": {"seconds/env_step": 10.0, "seconds/process_cpu": 15.0}}}
+    got = time_breakdown.breakdown(summary)
+    assert got["learner"]["policy_phase"] == {"s_per_1k_steps": 20.0, "share": 0.4}
+    assert got["learner"]["waited_for_chunks"] == {"s_per_1k_steps": 5.0, "share": 0.1}
+    assert got["actors"]["env_step"] == {"s_per_1k_steps": 20.0, "share": 0.2}        # 40 s over 2 actors × 100 s
+    assert got["actors"]["waited_for_weights"]["s_per_1k_steps"] == 10.0
+    assert got["process_cpu_s_per_1k_steps"] == {"actor/actor-0": 17.5, "actor/actor-1": 7.5, "learner/learner": 30.0}
