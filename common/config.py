@@ -270,7 +270,9 @@ class BCConfig:
     format: str = "auto"         # demo format: auto (from the first jsonl line) | basalt | crafter
     frame_size: int = 0          # model-input side; 0 = 128 for BASALT (VPT), env.size for Crafter
     seq_len: int = 64            # steps per training sequence; memory carried across sequences (detached)
-    batch_size: int = 32         # sequences per batch = parallel episode lanes (thesis table 3.1)
+    batch_size: int = 32         # sequences per optimiser step = parallel episode lanes (thesis table 3.1)
+    micro_batch: int = 0         # lanes per forward/backward, gradients summed over the batch (0 = fit the budget)
+    memory_budget_gb: float = 0.0    # activation memory per micro-batch (0 = min(4 GB, half of what is available))
     lr: float = 1e-6             # Adam learning rate (table 3.1)
     weight_decay: float = 0.01   # Adam (L2) weight decay (table 3.1)
     kl_weight: float = 0.5       # λ of NLL + λ·KL(π_θ ‖ π_original) (thesis eq. in §3.2, table 3.1)
@@ -307,7 +309,9 @@ class BCConfig:
         for name in ("seq_len", "batch_size", "epochs", "scheduler_every", "prefetch", "checkpoint_every"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"bc.{name} must be >= 1, got {getattr(self, name)}")
-        for name in ("num_workers", "threads", "max_batches", "val_every", "val_max_batches"):
+        if self.memory_budget_gb < 0:
+            raise ConfigError(f"bc.memory_budget_gb must be >= 0, got {self.memory_budget_gb}")
+        for name in ("num_workers", "threads", "max_batches", "val_every", "val_max_batches", "micro_batch"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"bc.{name} must be >= 0, got {getattr(self, name)}")
 

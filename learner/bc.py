@@ -8,8 +8,16 @@
 
 Loss = NLL + λ·KL(π_θ ‖ π_original) on sequences with first flags; defaults are the thesis' table 3.1
 (λ 0.5, Adam lr 1e-6, weight decay 0.01, batch 32, grad clip 5, 1 epoch, ReduceLROnPlateau 0.1/50/1e-7 stepped
-every 100 batches); ``--set bc.freeze=true`` trains only the π head and the last layer. The episodes are split
-80/20 by episode (``bc.val_fraction``, ``bc.split_seed``); validation NLL is logged before, during and after.
+every 100 batches).
+
+A batch (one optimiser step) is ``bc.batch_size`` lanes × ``bc.seq_len`` frames: each lane plays episodes back
+to back and carries its memory from one batch to the next, so the defaults train on 32 × 64 = 2048 frames per
+step. They go through the network ``bc.micro_batch`` lanes at a time, gradients summed (the same step as one
+pass over the whole batch); by default the micro-batch is the most lanes whose activations fit
+``bc.memory_budget_gb`` (0 = min(4 GB, half the memory available)), measured with one probe forward at start.
+When even one lane cannot fit, bc stops at start with a message naming the setting to change.
+
+``--set bc.freeze=true`` trains only the π head and the last layer. The episodes are split 80/20 by episode (``bc.val_fraction``, ``bc.split_seed``); validation NLL is logged before, during and after.
 
 Writes to --out: ``bc.weights`` (VPT format: torch.save(state_dict)), ``bc.safetensors``, ``bc.model``
 (describes the policy, so ``load_vpt(bc.model, bc.weights)`` loads it), ``initial.weights`` (the start, when
@@ -119,6 +127,14 @@ def main(argv: list[str]) -> int:
         save_weights(policy, out / "initial.weights")
     device = args.device if args.device != "auto" else ("cuda" if torch.cuda.is_available() else "cpu")
     trainer = BCTrainer(policy, reference, cfg.bc, out, device=device, progress_bar=not args.no_progress)
+    try:
+        micro = trainer.plan_memory(spec)
+    except ConfigError as exc:
+        trainer.close()
+        print(f"launch.py bc: {exc}", file=sys.stderr)
+        return 2
+    print(f"bc: batch {cfg.bc.batch_size} lanes × {cfg.bc.seq_len} frames, {micro} lanes per forward/backward "
+          f"(~{trainer.activation_bytes_per_lane / 2**30:.2f} GB of activations per lane)", file=sys.stderr)
     if args.resume and trainer.load_checkpoint():
         print(f"bc: resumed from {out / 'checkpoint'} at batch {trainer.progress.batches}", file=sys.stderr)
     print(f"bc: {spec.format} demonstrations, {len(train)} train / {len(val)} validation episodes, "

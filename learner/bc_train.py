@@ -7,7 +7,8 @@ The frozen original policy runs over the same frames with its *own* memory, so t
 policies on the same history.
 
 Loss per batch = Σ_{b,t valid} [−log π_θ(a_t|o_≤t) + λ·KL(π_θ(·|o_≤t) ‖ π_orig(·|o_≤t))] / #valid, i.e. the
-thesis' per-sample loss averaged like its ``/batch_size``. Adam(lr, weight_decay), grad-norm clip,
+thesis' per-sample loss averaged like its ``/batch_size``. The batch goes through the network ``micro_batch``
+lanes at a time with gradients summed (``learner/bc_memory.py``), so the defaults fit in memory. Adam(lr, weight_decay), grad-norm clip,
 ReduceLROnPlateau on the mean training loss every ``scheduler_every`` batches; validation NLL on held-out
 episodes; resumable checkpoints (policy + optimiser + scheduler + counters + finished episodes).
 """
@@ -27,7 +28,7 @@ from tqdm import tqdm
 from common.config import BCConfig
 from common.metrics import MetricsLog
 from common.data.loader import Batch, EpisodeFiles, ReaderSpec, SequenceLoader, count_lines
-from common.models.policy_api import action_logp, kl_divergence
+from common.models.policy_api import action_logp, cat_states, flatten_state, kl_divergence, unflatten_state
 
 CHECKPOINT_DIR = "checkpoint"
 
@@ -69,8 +70,17 @@ def to_torch(batch: Batch, device) -> tuple[torch.Tensor, torch.Tensor, torch.Te
 
 
 def detach_state(state):
-    from common.models.policy_api import flatten_state, unflatten_state
     return unflatten_state(state, [None if t is None else t.detach() for t in flatten_state(state)])
+
+
+def slice_state(state, lanes: slice):
+    """The recurrent state of some lanes (every state leaf is batch-first)."""
+    return unflatten_state(state, [None if t is None else t[lanes] for t in flatten_state(state)])
+
+
+def slice_batch(batch: Batch, lanes: slice) -> Batch:
+    return Batch(batch.frames_bthwc[lanes], {h: a[lanes] for h, a in batch.actions.items()}, batch.first_bt[lanes],
+                 batch.mask_bt[lanes], batch.finished)
 
 
 @dataclass
@@ -98,6 +108,8 @@ class BCTrainer:
             self.optimizer, mode="min", factor=cfg.scheduler_factor, patience=cfg.scheduler_patience,
             min_lr=cfg.scheduler_min_lr)
         self.progress = Progress()
+        self.micro_batch = cfg.micro_batch or None    # lanes per forward/backward; plan_memory() picks it
+        self.activation_bytes_per_lane = 0
         self.progress_bar = progress_bar
         self.loader_stats: dict = {}
         self.history: list[dict] = []
@@ -115,24 +127,50 @@ class BCTrainer:
         self._metrics.close()
 
     # ------------------------------------------------------------------ one batch
-    def forward_pair(self, batch: Batch, state, ref_state, grad: bool = True):
-        frames, first, mask, actions = to_torch(batch, self.device)
-        with torch.set_grad_enabled(grad):
-            out, state = self.policy(frames, first, state)
-        with torch.no_grad():
-            ref_out, ref_state = self.reference(frames, first, ref_state)
-        loss, metrics = bc_loss(out.logp, ref_out.logp, actions, mask, self.cfg.kl_weight)
-        return loss, metrics, state, ref_state
+    def plan_memory(self, spec: ReaderSpec) -> int:
+        """Choose the lanes per forward/backward (learner/bc_memory.py); ConfigError when nothing fits."""
+        from learner.bc_memory import activation_bytes_per_lane, fixed_bytes, plan_micro_batch
+        per_lane = activation_bytes_per_lane(self.policy, self.cfg.seq_len, (spec.size, spec.size, 3), self.device)
+        fixed = fixed_bytes(self.policy, sum(p.numel() for p in self.params))
+        self.micro_batch = plan_micro_batch(self.cfg, per_lane, fixed)
+        self.activation_bytes_per_lane = per_lane
+        return self.micro_batch
+
+    def forward_pair(self, batch: Batch, state, ref_state, backward: bool = False):
+        """Policy and frozen reference over the batch, ``micro_batch`` lanes at a time. With ``backward`` each
+        micro-batch's loss, weighted by its share of the batch's valid steps, is backpropagated at once (its
+        graph freed), so the gradients add up to those of the whole batch's mean loss.
+        Returns (metrics of the whole batch, policy state, reference state)."""
+        lanes = batch.first_bt.shape[0]
+        step = self.micro_batch or lanes
+        n_valid = int(batch.mask_bt.sum())
+        totals = {"loss": 0.0, "nll": 0.0, "kl": 0.0}
+        states, ref_states = [], []
+        for start in range(0, lanes, step):
+            lane = slice(start, min(start + step, lanes))
+            frames, first, mask, actions = to_torch(slice_batch(batch, lane), self.device)
+            with torch.set_grad_enabled(backward):
+                out, sub_state = self.policy(frames, first, slice_state(state, lane))
+            with torch.no_grad():
+                ref_out, sub_ref = self.reference(frames, first, slice_state(ref_state, lane))
+            loss, m = bc_loss(out.logp, ref_out.logp, actions, mask, self.cfg.kl_weight)
+            share = m["steps"] / max(n_valid, 1)
+            if backward and m["steps"] > 0:
+                (loss * share).backward()
+            for key in totals:
+                totals[key] += m[key] * share
+            states.append(detach_state(sub_state))
+            ref_states.append(sub_ref)
+        return {**totals, "steps": n_valid}, cat_states(states), cat_states(ref_states)
 
     def train_step(self, batch: Batch, state, ref_state):
-        loss, metrics, state, ref_state = self.forward_pair(batch, state, ref_state, grad=True)
+        self.optimizer.zero_grad(set_to_none=True)
+        metrics, state, ref_state = self.forward_pair(batch, state, ref_state, backward=True)
         if metrics["steps"] > 0:
-            self.optimizer.zero_grad(set_to_none=True)
-            loss.backward()
             grad_norm = torch.nn.utils.clip_grad_norm_(self.params, self.cfg.max_grad_norm)
             self.optimizer.step()
             metrics["grad_norm"] = float(grad_norm)
-        return metrics, detach_state(state), ref_state
+        return metrics, state, ref_state
 
     # ------------------------------------------------------------------ validation
     @torch.no_grad()
@@ -151,7 +189,7 @@ class BCTrainer:
             for i, batch in enumerate(loader):
                 if cfg.val_max_batches and i >= cfg.val_max_batches:
                     break
-                _, m, state, ref_state = self.forward_pair(batch, state, ref_state, grad=False)
+                m, state, ref_state = self.forward_pair(batch, state, ref_state)
                 for k in ("nll", "kl", "loss"):
                     totals[k] += m[k] * m["steps"]
                 totals["steps"] += m["steps"]
@@ -192,6 +230,8 @@ class BCTrainer:
     # ------------------------------------------------------------------ the loop
     def fit(self, train: list[EpisodeFiles], val: list[EpisodeFiles], spec: ReaderSpec) -> dict:
         cfg, prog = self.cfg, self.progress
+        if self.micro_batch is None:
+            self.plan_memory(spec)
         total_steps = sum(count_lines(j) for ep in train for _, j in ep.recordings)
         per_epoch = max(1, math.ceil(total_steps / (cfg.batch_size * cfg.seq_len)))
         total = per_epoch * cfg.epochs if not cfg.max_batches else min(cfg.max_batches, per_epoch * cfg.epochs)
@@ -252,6 +292,7 @@ class BCTrainer:
         self.save_checkpoint()
         first_val = next((r for r in self.history if r["kind"] == "val" and r.get("steps")), {})
         summary = {"batches": prog.batches, "train_steps": prog.steps, "epochs_done": prog.epoch,
+                   "micro_batch": self.micro_batch, "activation_gb_per_lane": self.activation_bytes_per_lane / 2**30,
                    "val_nll_first": first_val.get("nll"), "val_nll_final": final_val.get("nll"),
                    "data_wait_frac": wait_s / max(elapsed, 1e-9), "data_wait_s": wait_s,
                    "data_first_batch_wait_s": self.loader_stats.get("first_batch_wait_s", 0.0), "seconds": elapsed,

@@ -201,3 +201,61 @@ def test_bad_settings_and_missing_data_fail_clearly(tmp_path, capsys):
     assert "nowhere" in capsys.readouterr().err
     assert bc.main(["--data", str(tmp_path), "--set=bc.worker_kind=fork"]) == 2
     assert "bc.worker_kind" in capsys.readouterr().err
+
+
+# ---------------------------------------------------------------- memory: micro-batches of lanes
+
+def test_micro_batches_of_lanes_give_the_same_step_as_the_whole_batch(tmp_path):
+    """Gradients summed over micro-batches (weighted by valid steps) = one pass over the batch, lanes with
+    different numbers of valid steps included; the carried state is the same too."""
+    from common.data.loader import Batch
+    rng = np.random.default_rng(0)
+    lanes, T = 4, 6
+    mask = np.ones((lanes, T), bool)
+    mask[1, 3:] = False                                             # a lane that ran dry mid-batch
+    mask[3, :] = False                                              # and one with nothing left
+    batch = Batch(rng.integers(0, 256, (lanes, T, SIZE, SIZE, 3), np.uint8),
+                  {"action": rng.integers(0, 17, (lanes, T))}, rng.random((lanes, T)) < 0.2, mask, [])
+    results = {}
+    for micro in (lanes, 1, 3):
+        policy = tiny_policy(seed=0)
+        cfg = BCConfig(num_workers=0, micro_batch=micro, lr=1e-2, kl_weight=0.3)
+        trainer = BCTrainer(policy, tiny_policy(seed=1), cfg, tmp_path / f"m{micro}", progress_bar=False)
+        metrics, state, _ = trainer.train_step(batch, policy.initial_state(lanes), trainer.reference.initial_state(lanes))
+        trainer.close()
+        results[micro] = (metrics, {k: v.detach().clone() for k, v in policy.state_dict().items()}, state)
+    whole_metrics, whole_params, whole_state = results[lanes]
+    for micro in (1, 3):
+        metrics, params, state = results[micro]
+        assert metrics["steps"] == whole_metrics["steps"] == int(mask.sum())
+        for key in ("loss", "nll", "kl", "grad_norm"):
+            assert metrics[key] == pytest.approx(whole_metrics[key], rel=1e-4, abs=1e-6), key
+        for name in whole_params:
+            torch.testing.assert_close(params[name], whole_params[name], atol=2e-6, rtol=1e-4)
+        from common.models.policy_api import flatten_state
+        for a, b in zip(flatten_state(state), flatten_state(whole_state)):
+            if a is not None:
+                torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-5)
+
+
+def test_micro_batch_is_planned_from_the_memory_budget_and_fails_early_naming_the_setting():
+    from common.config import ConfigError
+    from learner.bc_memory import GB, activation_bytes_per_lane, plan_micro_batch
+    policy = tiny_policy()
+    one = activation_bytes_per_lane(policy, 8, (SIZE, SIZE, 3))
+    assert one > 8 * SIZE * SIZE * 3                                # at least the frames as floats are kept
+    assert activation_bytes_per_lane(policy, 16, (SIZE, SIZE, 3)) == pytest.approx(2 * one, rel=0.15)
+    cfg = BCConfig(batch_size=32, seq_len=64)
+    lane = int(0.5 * GB)                                            # what one 64-frame lane of a small VPT keeps
+    assert plan_micro_batch(cfg, lane, fixed=GB, available=24 * GB) == 5     # 4 GB budget / (0.5 GB × 1.5)
+    cfg.memory_budget_gb = 100.0
+    assert plan_micro_batch(cfg, lane, fixed=GB, available=24 * GB) == 30    # capped by what is available
+    cfg.memory_budget_gb = 0.5
+    with pytest.raises(ConfigError, match=r"bc\.memory_budget_gb"):
+        plan_micro_batch(cfg, lane, fixed=GB, available=24 * GB)
+    cfg.memory_budget_gb, cfg.micro_batch = 0.0, 40
+    with pytest.raises(ConfigError, match=r"bc\.micro_batch"):
+        plan_micro_batch(cfg, lane, fixed=GB, available=24 * GB)
+    cfg.micro_batch = 0
+    with pytest.raises(ConfigError, match=r"bc\.seq_len"):
+        plan_micro_batch(cfg, 20 * GB, fixed=GB, available=24 * GB)
