@@ -21,7 +21,8 @@ from typing import Callable
 import zenoh
 
 from common.config import TransportConfig
-from common.wire import Keys, Message, Stats, WeightsAnnounce, WeightsBlob, WireError, decode, encode
+from common.wire import (WEIGHTS_PART_BYTES, Keys, Message, Stats, WeightsAnnounce, WeightsBlob, WeightsPart,
+                         WeightsPartRequest, WireError, decode, encode)
 
 log = logging.getLogger("hppg.transport")
 
@@ -314,29 +315,46 @@ class Node:
 
 
 class WeightsPublisher:
-    """Announces versioned weights on ``weights/<kind>`` and serves the newest blob on ``.../latest``."""
+    """Announces versioned weights on ``weights/<kind>`` and serves the newest blob on ``.../latest`` in pieces
+    of ``WEIGHTS_PART_BYTES`` (``WeightsPartRequest`` → ``WeightsPart``), so weights of any size travel under
+    the message cap. Only the newest blob is held (one copy besides the model)."""
 
     def __init__(self, node: Node, kind: str):
         self.node, self.kind = node, kind
-        self._latest: WeightsBlob | None = None
+        self._latest: tuple[int, str, bytes] | None = None     # (version, digest, blob)
         self._lock = threading.Lock()
         self._announce = node.publisher(node.keys.weights(kind), reliable=True)
-        node.serve(node.keys.weights_latest(kind), None, self._on_latest)
+        node.serve(node.keys.weights_latest(kind), WeightsPartRequest, self._on_part)
 
-    def _on_latest(self, _request, _key):
+    def _on_part(self, request: WeightsPartRequest, _key):
         with self._lock:
-            return [] if self._latest is None else self._latest  # no reply until the first version
+            latest = self._latest
+        if latest is None:
+            return []                                          # no reply until the first version
+        version, digest, blob = latest
+        if request.version not in (0, version):
+            raise WireError(f"version {request.version} is no longer served (newest: {version})")
+        if not 0 <= request.offset <= max(len(blob) - 1, 0):
+            raise WireError(f"offset {request.offset} outside the {len(blob)}-byte blob")
+        data = bytes(memoryview(blob)[request.offset:request.offset + WEIGHTS_PART_BYTES])
+        return WeightsPart(kind=self.kind, version=version, digest=digest, total_size=len(blob),
+                           offset=request.offset, data=data)
 
     def publish(self, version: int, blob: bytes) -> None:
         digest = digest_of(blob)
         with self._lock:
-            self._latest = WeightsBlob(kind=self.kind, version=version, digest=digest, blob=blob)
+            self._latest = (version, digest, blob)
         self._announce.put(WeightsAnnounce(kind=self.kind, version=version, digest=digest, size=len(blob)))
         self.node.counters.set(f"{self.kind}_version", version)
 
 
 class WeightsFollower:
-    """Keeps track of the newest announced version of ``kind`` and fetches blobs newer than we hold."""
+    """Keeps track of the newest announced version of ``kind`` and fetches blobs newer than we hold.
+
+    A blob is fetched piece by piece into one preallocated buffer and its digest computed as the pieces
+    arrive, so a receiver holds one copy of it (``unpack_state`` reads tensors out of that buffer without
+    copying). If the publisher moves to a newer version mid-transfer, the fetch starts over on the newest.
+    """
 
     def __init__(self, node: Node, kind: str):
         self.node, self.kind = node, kind
@@ -350,16 +368,50 @@ class WeightsFollower:
             self._announced = max(self._announced, ann.version)
         if not force_query and self._announced <= self.held_version:
             return None
-        replies = self.node.query(self.node.keys.weights_latest(self.kind), None, WeightsBlob, timeout=timeout)
-        best = max(replies, key=lambda b: b.version, default=None)
-        if best is None or best.version <= self.held_version:
-            return None
-        if digest_of(best.blob) != best.digest:
-            self.node.counters.inc(f"rejected/{self.node.keys.short(self.node.keys.weights_latest(self.kind))}")
-            return None
-        self.held_version = best.version
-        self._announced = max(self._announced, best.version)
-        return best
+        for _attempt in range(3):            # a newer version replacing the one being fetched: start over
+            first = self._part(0, 0, timeout)
+            if first is None or first.version <= self.held_version:
+                return None
+            try:
+                blob = self._fetch(first, timeout)
+            except WireError as exc:          # counted; fetching the same version again would fail the same way
+                self.node.counters.inc(f"rejected/{self.node.keys.short(self.node.keys.weights_latest(self.kind))}")
+                log.warning("%s weights v%d ignored: %s", self.kind, first.version, exc)
+                return None
+            if blob is not None:
+                self.held_version = blob.version
+                self._announced = max(self._announced, blob.version)
+                return blob
+        return None
+
+    def _part(self, version: int, offset: int, timeout: float) -> WeightsPart | None:
+        replies = self.node.query(self.node.keys.weights_latest(self.kind),
+                                  WeightsPartRequest(kind=self.kind, version=version, offset=offset),
+                                  WeightsPart, timeout=timeout)
+        return max(replies, key=lambda p: p.version, default=None)
+
+    def _fetch(self, first: WeightsPart, timeout: float) -> WeightsBlob | None:
+        """The rest of ``first``'s blob; None if its version went away; WireError if a piece does not fit."""
+        buffer = bytearray(first.total_size)
+        hasher = hashlib.blake2b(digest_size=16)
+        part, offset = first, 0
+        while True:
+            if part.offset != offset or part.version != first.version or part.total_size != first.total_size \
+                    or part.digest != first.digest or offset + len(part.data) > first.total_size \
+                    or (not part.data and offset < first.total_size):
+                raise WireError(f"piece at {part.offset} ({len(part.data)} bytes, v{part.version}) does not continue "
+                                f"the {first.total_size}-byte blob at {offset}")
+            buffer[offset:offset + len(part.data)] = part.data
+            hasher.update(part.data)
+            offset += len(part.data)
+            if offset >= first.total_size:
+                break
+            part = self._part(first.version, offset, timeout)
+            if part is None:
+                return None                   # the publisher moved on (or is gone): the caller starts over
+        if hasher.hexdigest() != first.digest:
+            raise WireError(f"digest {hasher.hexdigest()} does not match the announced {first.digest}")
+        return WeightsBlob(kind=self.kind, version=first.version, digest=first.digest, blob=buffer)
 
 
 def wait_for(predicate: Callable[[], bool], timeout: float, interval: float = 0.05) -> bool:

@@ -22,6 +22,7 @@ MAX_MESSAGE_BYTES = 1 << 30          # hard cap on any payload (weights blobs ar
 MAX_FRAME_SIDE = 1024                # H, W of any frame array
 MAX_STEPS = 4096                     # T / L of any chunk or segment
 MAX_STR = 4096                       # any plain string field
+WEIGHTS_PART_BYTES = 8 << 20          # weights travel in pieces of this size (a 3x VPT state dict is ~2.1 GB)
 PREFS_PAGE = 32                      # preferences per reply batch of prefs/since/<n> (~20 MB at 25×64×64)
 _ID_RE = re.compile(r"^[A-Za-z0-9_.\-]{1,128}$")
 _DIM_CAPS = {"T": MAX_STEPS, "L": MAX_STEPS, "H": MAX_FRAME_SIDE, "W": MAX_FRAME_SIDE,
@@ -161,8 +162,31 @@ class WeightsAnnounce(Message):
 
 
 @dataclass
+class WeightsPartRequest(Message):
+    """Query payload of ``weights/<kind>/latest``: the piece at ``offset`` of ``version`` (0 = the newest)."""
+    TYPE: ClassVar[str] = "weights_part_request"
+    kind: str = choice(*WEIGHT_KINDS)
+    version: int = 0
+    offset: int = 0
+
+
+@dataclass
+class WeightsPart(Message):
+    """Reply of ``weights/<kind>/latest``: ``data`` = bytes [offset, offset + len) of a ``total_size`` blob whose
+    blake2b-128 is ``digest``; at most ``WEIGHTS_PART_BYTES`` each, so weights of any size fit the message cap."""
+    TYPE: ClassVar[str] = "weights_part"
+    kind: str = choice(*WEIGHT_KINDS)
+    version: int = 0
+    digest: str = ""
+    total_size: int = 0
+    offset: int = 0
+    data: bytes = b""
+
+
+@dataclass
 class WeightsBlob(Message):
-    """Reply of ``weights/<kind>/latest``: safetensors bytes (metadata inside the blob)."""
+    """A whole weights blob as :class:`common.transport.WeightsFollower` returns it, reassembled from
+    :class:`WeightsPart` pieces and checked against its digest: safetensors bytes (metadata inside)."""
     TYPE: ClassVar[str] = "weights_blob"
     kind: str = choice(*WEIGHT_KINDS)
     version: int = 0
@@ -252,7 +276,8 @@ class Stats(Message):
 
 
 MESSAGE_TYPES: dict[str, type[Message]] = {
-    cls.TYPE: cls for cls in (TrajChunk, Segment, WeightsAnnounce, WeightsBlob, PairRequest, PairOffer,
+    cls.TYPE: cls for cls in (TrajChunk, Segment, WeightsAnnounce, WeightsPartRequest, WeightsPart, WeightsBlob,
+                              PairRequest, PairOffer,
                               LabelSubmit, LabelAck, Preference, Stats)}
 
 

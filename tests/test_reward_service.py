@@ -14,9 +14,9 @@ import numpy as np
 import pytest
 import torch
 
-from common.transport import wait_for
+from common.transport import WeightsFollower, wait_for
 from common.weights_blob import read_metadata
-from common.wire import PREFS_PAGE, Keys, Preference, Stats, WeightsBlob
+from common.wire import PREFS_PAGE, Keys, Preference, Stats
 from reward_service.scoring import RewardScorer
 from reward_service.synthetic import known_reward_preferences
 
@@ -99,10 +99,11 @@ def test_kill9_and_restart_lose_no_preference(bus):
     assert c["prefs_trained"] == 60                  # every preference once: none lost, none counted twice
     assert c["pending_prefs"] == 0
 
-    node, blobs = bus.nodes[0], []
+    follower, blobs = WeightsFollower(bus.nodes[0], "reward"), []
 
     def latest_has_seen_all() -> bool:   # the next publication after seq 60 carries pref_seq 60
-        blobs[:] = node.query(node.keys.weights_latest("reward"), None, WeightsBlob, timeout=5)
+        blob = follower.poll(force_query=True, timeout=5)
+        blobs[:] = [blob] if blob is not None else blobs
         return bool(blobs) and read_metadata(blobs[0].blob)["pref_seq"] == "60"
     assert wait_for(latest_has_seen_all, 30, interval=0.5), bus.log("reward-2")
     scorer = RewardScorer.from_weights(blobs[0].blob)

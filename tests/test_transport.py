@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from common.transport import WeightsFollower, WeightsPublisher, alive_nodes, wait_for
+from common.transport import WeightsFollower, WeightsPublisher, alive_nodes, digest_of, wait_for
 from common.wire import Stats, TrajChunk, WeightsBlob
 from tests import wire_samples
 
@@ -70,3 +70,37 @@ def test_stats_published_with_counters(bus):
     item = inbox.get(timeout=5)
     assert item is not None and item[1].counters["env_steps"] == 5.0
     assert np.isfinite(list(item[1].counters.values())).all()
+
+
+def test_weights_over_the_part_size_arrive_whole_in_pieces_and_a_newer_version_restarts_the_fetch(bus):
+    from common.wire import WEIGHTS_PART_BYTES
+    learner, actor = bus.node("learner", "l0"), bus.node("actor", "a0")
+    publisher, follower = WeightsPublisher(learner, "policy"), WeightsFollower(actor, "policy")
+    big = np.random.default_rng(0).integers(0, 256, 2 * WEIGHTS_PART_BYTES + 12345, np.uint8).tobytes()
+    publisher.publish(1, big)
+    blob = follower.poll(force_query=True)
+    assert blob.version == 1 and blob.blob == big and blob.digest == digest_of(big)
+
+    newer = big[::-1]
+    fetch_part = follower._part                              # the publisher moves on after the first piece
+
+    def part_then_publish(version, offset, timeout):
+        got = fetch_part(version, offset, timeout)
+        if offset == 0 and got is not None and got.version == 2:
+            publisher.publish(3, newer)
+        return got
+    follower._part = part_then_publish
+    publisher.publish(2, big + b"x")
+    blob = follower.poll(force_query=True)
+    assert blob.version == 3 and blob.blob == newer           # version 2 went away mid-fetch: started over
+    assert actor.counters.get("rejected/weights/policy/latest") == 0
+
+
+def test_weights_whose_pieces_do_not_match_their_digest_are_counted_and_ignored(bus):
+    learner, actor = bus.node("learner", "l0"), bus.node("actor", "a0")
+    publisher, follower = WeightsPublisher(learner, "policy"), WeightsFollower(actor, "policy")
+    publisher.publish(1, b"good" * 10)
+    version, digest, blob = publisher._latest
+    publisher._latest = (version, digest, b"evil" * 10)       # a blob that is not what its digest says
+    assert follower.poll(force_query=True) is None
+    assert actor.counters.get("rejected/weights/policy/latest") == 1 and follower.held_version == -1

@@ -40,6 +40,8 @@ def all_messages() -> list[wire.Message]:
         traj_chunk(), segment(), preference(),
         wire.WeightsAnnounce(kind="policy", version=3, digest="ab", size=10),
         wire.WeightsBlob(kind="reward", version=3, digest="ab", blob=b"\x00" * 10),
+        wire.WeightsPartRequest(kind="policy", version=0, offset=8 << 20),
+        wire.WeightsPart(kind="policy", version=4, digest="ab", total_size=20, offset=10, data=b"\x01" * 10),
         wire.PairRequest(labeller="bob", want_clips=False),
         wire.PairOffer(status="ok", pair_id="p1", lease_id="q1", lease_expires_s=30.0, left_segment_id="sa",
                        right_segment_id="sb", left_clip=b"v1", right_clip=b"v2", clip_mime="video/webm",
