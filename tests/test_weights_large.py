@@ -2,6 +2,7 @@
 through a real router, in pieces, digest-checked, and the receiving side holds one copy of the blob."""
 from __future__ import annotations
 
+import pytest
 import torch
 
 from common.transport import WeightsFollower, WeightsPublisher
@@ -18,6 +19,7 @@ def _rss_bytes(field: str) -> int:
     raise KeyError(field)
 
 
+@pytest.mark.timeout(900)   # ~2 GB built, hashed twice and moved: tens of seconds alone, minutes on a busy host
 def test_3x_foundation_weights_travel_in_pieces_with_one_copy_on_the_receiving_side(bus):
     from common.models.vpt import build_vpt
     from common.models.vpt_files import read_model_file
@@ -47,5 +49,3 @@ def test_3x_foundation_weights_travel_in_pieces_with_one_copy_on_the_receiving_s
     assert meta["kind"] == "policy"
     for name, total in probe.items():
         assert float(policy.state_dict()[name].float().sum()) == total, name
-    del tensors, got
-    torch.cuda.empty_cache() if torch.cuda.is_available() else None
