@@ -8,6 +8,7 @@ learner replays it exactly (ratio π/π_old = 1 before an update).
 from __future__ import annotations
 
 import hashlib
+import os
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -53,6 +54,7 @@ class RolloutCore:
         self._ep_step = np.zeros(n, int)        # step within the current episode
         self._recorders: list[_SegmentRecorder | None] = [None] * n
         self._segments_made = 0
+        self._id_salt = os.urandom(8).hex()     # per process: a restarted actor's segment ids never repeat
         self._state = policy.initial_state(n)
 
     def set_policy_version(self, version: int) -> None:
@@ -129,7 +131,7 @@ class RolloutCore:
 
     def _finish_segment(self, i: int, rec: _SegmentRecorder) -> Segment:
         self._segments_made += 1
-        raw = f"{self.actor_id}/{i}/{self._segments_made}/{self.env_steps}".encode()
+        raw = f"{self.actor_id}/{self._id_salt}/{i}/{self._segments_made}/{self.env_steps}".encode()
         rewards = np.asarray(rec.rewards, np.float32)
         return Segment(segment_id="s" + hashlib.blake2b(raw, digest_size=10).hexdigest(), actor_id=self.actor_id,
                        policy_version=self.policy_version, start_step=rec.start_step,

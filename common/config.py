@@ -140,6 +140,7 @@ class LearnerConfig:
     normalize_rewards: bool = True     # divide rewards by the running std of discounted returns (official PPG)
     wait_for_labels: int = 0     # seed mode: block before each aux phase until this many new labels (0 = never)
     checkpoint_every: int = 50   # iterations between checkpoints (also on SIGTERM)
+    checkpoint_every_s: float = 60.0  # ... and at the first iteration this many seconds after the last (0 = off)
     keep_checkpoints: int = 3    # newest checkpoints kept
     device: str = "cpu"          # torch device of the learner
     threads: int = 0             # torch CPU threads (0 = half the cores, at least 1: services share the CPU)
@@ -153,7 +154,8 @@ class LearnerConfig:
                      "keep_checkpoints", "log_every"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"learner.{name} must be >= 1, got {getattr(self, name)}")
-        for name in ("value_epochs", "aux_epochs", "wait_for_labels", "max_policy_lag", "max_env_steps"):
+        for name in ("value_epochs", "aux_epochs", "wait_for_labels", "max_policy_lag", "max_env_steps",
+                     "checkpoint_every_s"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"learner.{name} must be >= 0, got {getattr(self, name)}")
         if not 0.0 <= self.gamma <= 1.0 or not 0.0 <= self.gae_lambda <= 1.0:

@@ -7,6 +7,9 @@ from collections import defaultdict
 from common.wire import Keys, Stats, WireError, decode
 
 
+CUMULATIVE = ("dropped", "rejected", "rejected_cause")   # counter kinds summed over a node's restarts
+
+
 class StatsBoard:
     """Subscribes to ``stats/**`` on ``session`` and keeps each node's latest :class:`Stats`."""
 
@@ -15,6 +18,8 @@ class StatsBoard:
         self._lock = threading.Lock()
         self.latest: dict[tuple[str, str], Stats] = {}
         self.rejected = 0
+        self.carried: dict[tuple[str, str], dict[str, float]] = {}   # counts of earlier incarnations per node
+        self._incarnations: dict[tuple[str, str], set[str]] = {}
         self._sub = session.declare_subscriber(self.keys.stats_all(), self._on_sample)
 
     def _on_sample(self, sample) -> None:
@@ -25,9 +30,23 @@ class StatsBoard:
                 self.rejected += 1
             return
         with self._lock:
-            old = self.latest.get((msg.service, msg.node_id))
+            node, incarnation = (msg.service, msg.node_id), msg.text.get("incarnation", "")
+            old = self.latest.get(node)
+            seen = self._incarnations.setdefault(node, set())
+            if old is not None and old.text.get("incarnation", "") != incarnation:
+                if incarnation in seen:
+                    return           # a late message of an earlier incarnation
+                self._carry(node, old)   # a restarted process counts from 0: keep what its predecessor counted
+                old = None
+            seen.add(incarnation)
             if old is None or not old.final or msg.final:
-                self.latest[(msg.service, msg.node_id)] = msg
+                self.latest[node] = msg
+
+    def _carry(self, node: tuple[str, str], old: Stats) -> None:
+        carried = self.carried.setdefault(node, defaultdict(float))
+        for name, n in old.counters.items():
+            if name.partition("/")[0] in CUMULATIVE:
+                carried[name] += n
 
     def nodes(self, service: str) -> list[Stats]:
         with self._lock:
@@ -42,16 +61,19 @@ class StatsBoard:
         return max((s.counters.get(counter, 0.0) for s in self.nodes(service)), default=0.0)
 
     def summary(self, wall_seconds: float, reason: str = "") -> dict:
-        dropped, rejected = defaultdict(int), defaultdict(int)
+        dropped, rejected, causes = defaultdict(int), defaultdict(int), defaultdict(int)
         with self._lock:
             stats = list(self.latest.values())
-        for s in stats:
-            for name, n in s.counters.items():
+            carried = [dict(c) for c in self.carried.values()]
+        for counters in [s.counters for s in stats] + carried:
+            for name, n in counters.items():
                 kind, _, key = name.partition("/")
                 if kind == "dropped":
                     dropped[key] += int(n)
                 elif kind == "rejected":
                     rejected[key] += int(n)
+                elif kind == "rejected_cause":
+                    causes[key] += int(n)
         return {
             "reason": reason,
             "env_steps": int(self.value("learner", "env_steps")),
@@ -69,7 +91,8 @@ class StatsBoard:
             "wall_seconds": round(wall_seconds, 2),
             "dropped": dict(dropped),                 # lost on the way (per key)
             "chunks_stale_dropped": int(self.value("learner", "chunks_stale_dropped")),  # older than max_policy_lag
-            "rejected": dict(rejected),
+            "rejected": dict(rejected),               # per key, summed over every restart of every node
+            "rejected_by_cause": dict(causes),        # <key kind>/<cause>
             "stats_rejected": self.rejected,
             "nodes": {f"{s.service}/{s.node_id}": s.counters for s in stats},
         }

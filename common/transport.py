@@ -10,6 +10,7 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+import os
 import queue
 import signal
 import socket
@@ -188,6 +189,7 @@ class Node:
         self.cfg, self.service, self.node_id = cfg, service, node_id
         self.keys = Keys(cfg.run.name)
         self.counters = Counters()
+        self.incarnation = os.urandom(6).hex()   # tells a restarted process's stats from its predecessor's
         self.stop = threading.Event()
         self._warned: set[tuple[str, str]] = set()
         self._closers: list[Callable[[], None]] = []
@@ -297,7 +299,8 @@ class Node:
         counters = self.counters.snapshot()
         if self.extra_stats is not None:
             counters.update({k: float(v) for k, v in self.extra_stats().items()})
-        return Stats(service=self.service, node_id=self.node_id, counters=counters, final=final)
+        return Stats(service=self.service, node_id=self.node_id, counters=counters, final=final,
+                     text={"incarnation": self.incarnation})
 
     def publish_stats(self, final: bool = False) -> None:
         try:

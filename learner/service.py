@@ -12,7 +12,8 @@ one PPG iteration per ``learner.batch_chunks`` chunks and publishes each new pol
 Seed mode (``learner.wait_for_labels=K``): before every auxiliary phase the learner blocks until K new
 labels were stored (counted from the ``prefs`` key), the thesis' blocking loop, kept for comparison.
 
-Checkpoints every ``learner.checkpoint_every`` iterations and on SIGTERM/Ctrl-C. ``--resume`` loads the
+Checkpoints every ``learner.checkpoint_every`` iterations, at the first iteration ``learner.checkpoint_every_s``
+seconds after the last checkpoint (a kill -9 loses minutes at most), and on SIGTERM/Ctrl-C. ``--resume`` loads the
 newest checkpoint and publishes the next version number (above anything published before the stop).
 Metrics: ``<run_dir>/metrics/learner.jsonl`` and TensorBoard under ``<run_dir>/tensorboard/learner``.
 """
@@ -37,7 +38,8 @@ from common.transport import Node, WeightsPublisher
 from common.weights_blob import pack_state
 from common.wire import PREFERENCE_TYPES, TrajChunk
 from learner import checkpoint
-from learner.intake import ChunkIntake, ChunkRejected, policy_signature
+from learner.chunk_order import ChunkOrder
+from learner.intake import ChunkIntake, ChunkRejected, policy_signature, stream_id
 from common.metrics import MetricsLog
 from learner.ppg import IterationInterrupted, PPGLearner
 from learner.rewards import ChunkRewards, RewardSource
@@ -93,6 +95,7 @@ class ChunkPool:
         self.lock = self._lock        # hold it to read the learner's drop counters/histograms consistently
         self._pending: list = []
         self._episode_returns: list[float] = []
+        self.order = ChunkOrder()
         self._thread = threading.Thread(target=self._drain_loop, name="traj-drain", daemon=True)
         self._thread.start()
 
@@ -103,6 +106,12 @@ class ChunkPool:
                 continue
             accepted, returns = [], []
             for key, msg in [got] + self.inbox.drain():
+                order = self.order.check(stream_id(msg), msg.chunk_index)
+                if order == "repeat":
+                    self.node.reject(key, "chunk_repeat", f"chunk {msg.chunk_index} of {stream_id(msg)} again")
+                    continue
+                if order in ("gap", "rewound"):
+                    self.node.counters.inc(f"chunks_{order}/{key}")
                 try:
                     accepted.append(self.intake.convert(msg))
                 except ChunkRejected as exc:
@@ -211,7 +220,10 @@ def main(argv: list[str]) -> int:
             with pool.lock:
                 state = {"learner": learner.state_dict()}
             path = checkpoint.save_checkpoint(run_dir, state, learner.counters.policy_version, lc.keep_checkpoints)
+            last_save[0] = time.monotonic()
             log.info("checkpoint %s", path)
+
+        last_save = [time.monotonic()]
 
         publish()
         rewards.refresh(force=True)
@@ -259,7 +271,8 @@ def main(argv: list[str]) -> int:
             last_iteration_end = now
             if learner.counters.iterations % lc.log_every == 0:
                 metrics.write(learner.counters.env_steps, record)
-            if learner.counters.iterations % lc.checkpoint_every == 0:
+            if learner.counters.iterations % lc.checkpoint_every == 0 or \
+                    (lc.checkpoint_every_s and now - last_save[0] >= lc.checkpoint_every_s):
                 save()
             if lc.max_env_steps and learner.counters.env_steps >= lc.max_env_steps:
                 log.info("trained on %d env steps (max %d): stopping", learner.counters.env_steps, lc.max_env_steps)

@@ -227,3 +227,43 @@ def test_learner_starts_from_bc_output_and_keeps_it_as_the_prior(bus, tmp_path):
     state = checkpoint.load_latest(run_dir)[0]["learner"]
     assert all(torch.equal(state["prior"][k], expected[k]) for k in expected)          # π_prior: the BC policy
     assert any(not torch.equal(state["policy"][k], expected[k]) for k in expected)     # π has moved from it
+
+
+def test_chunk_order_drops_repeats_and_counts_rewinds():
+    from learner.chunk_order import ChunkOrder
+    order = ChunkOrder()
+    assert [order.check("a.0", i) for i in (0, 1, 1, 3, 0, 1)] == ["next", "next", "repeat", "gap", "rewound", "next"]
+    assert order.check("a.1", 5) == "next"                       # streams are independent
+
+
+def test_learner_checkpoints_by_time_and_rejects_repeated_chunks(bus):
+    """A learner killed before its first iteration-count checkpoint lost every env step (issue 15); now it
+    also checkpoints by time. A chunk index repeated on a stream is rejected, an older one counted."""
+    run_dir = Path(bus.cfg.run.run_dir)
+    bus.cfg.actor.chunk_len = 8
+    pc = bus.cfg.policy
+    pc.impala_chans, pc.cnn_outsize, pc.hidsize, pc.n_blocks, pc.heads, pc.memory_len = [8, 8, 8], 32, 32, 1, 2, 16
+    lc = bus.cfg.learner
+    lc.reward, lc.batch_chunks, lc.minibatch_chunks, lc.aux_every, lc.aux_epochs = "env", 2, 1, 2, 1
+    lc.checkpoint_every, lc.checkpoint_every_s, lc.max_policy_lag = 100000, 0.5, 100
+    actor = InProcessActor(bus)
+    stats = actor.node.subscribe(actor.node.keys.stats("learner", "learner"), Stats, when_full="drop_oldest")
+    learner = bus.spawn("learner", log_name="learner-t")
+    assert _wait(lambda: actor.versions, 90, lambda: actor.follow(force=True)), bus.log("learner-t")
+    chunks, _ = actor.core.collect_chunk()
+    for _ in range(2):
+        actor.pub.put(chunks[0])                                    # the same chunk twice: the second is rejected
+    assert _wait(lambda: checkpoint.list_checkpoints(run_dir), 120, actor.send_chunk), bus.log("learner-t")
+    actor.pub.put(chunks[0])                                        # an old index: counted, kept (a restart)
+    counters = {}
+
+    def seen() -> bool:
+        for _key, msg in stats.drain():
+            counters.update(msg.counters)
+        return counters.get("chunks_rewound/traj/actor-t", 0) >= 1
+    assert _wait(seen, 20, lambda: time.sleep(0.3)), (counters, bus.log("learner-t"))
+    assert counters["rejected_cause/traj/chunk_repeat"] == 1 and counters["rejected/traj/actor-t"] == 1
+    learner.kill()                                                  # kill -9 long before iteration 100000
+    learner.wait(timeout=10)
+    state, _ = checkpoint.load_latest(run_dir)
+    assert state["learner"]["counters"]["env_steps"] >= 2 * 8

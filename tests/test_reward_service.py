@@ -9,6 +9,7 @@ import json
 import os
 import signal
 import threading
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -149,3 +150,21 @@ def test_pretrain_mode_on_first_labels_and_demonstrations(bus, tmp_path):
     assert state["counters"]["pretrained"] == 1
     assert "+30 demonstration pairs" in bus.log("reward-pre")
     assert os.path.getsize(bus.cfg.run.run_dir + "/reward/fig4_2.png") > 1000
+
+
+def test_corrupt_checkpoint_is_moved_aside_and_versions_keep_growing(bus):
+    """A damaged checkpoint used to raise (UnpicklingError, not ValueError) at every start: a crash loop."""
+    configure(bus)
+    reward_dir = Path(bus.cfg.run.run_dir) / "reward"
+    reward_dir.mkdir(parents=True)
+    (reward_dir / "checkpoint.pt").write_bytes(b"PK\x03\x04 torn in half")
+    (reward_dir / "published_version").write_text("7")
+    side = PreferenceSide(bus.node("preference", "stand-in"))
+    side.store([to_wire(s) for s in known_reward_preferences(12, segment_len=4, side=16, seed=5)], publish=False)
+    proc = bus.spawn("reward", log_name="reward-corrupt")
+    assert side.wait(lambda c: c.get("last_seq") == 12 and c.get("reward_version", 0) >= 8, 90), \
+        (side.counters(), bus.log("reward-corrupt"))                # replayed from the store, versions above 7
+    assert proc.poll() is None
+    assert not (reward_dir / "checkpoint.pt").exists() or torch.load(reward_dir / "checkpoint.pt", weights_only=True)
+    assert list(reward_dir.glob("checkpoint.corrupt-*.pt"))
+    assert "unreadable" in bus.log("reward-corrupt")
