@@ -114,8 +114,7 @@ def _apply(blob, policy, core: RolloutCore, node: Node) -> bool:
     try:
         load_policy_blob(policy, blob.blob)
     except WeightsBlobError as exc:
-        node.counters.inc("rejected/weights/policy/latest")
-        log.warning("ignoring policy weights v%d: %s", blob.version, exc)
+        node.reject("weights/policy/latest", "weights_unusable", f"ignoring policy weights v{blob.version}: {exc}")
         return False
     core.set_policy_version(blob.version)
     return True

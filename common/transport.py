@@ -25,6 +25,7 @@ from common.config import TransportConfig
 from common.wire import Keys, Message, Stats, WeightsAnnounce, WeightsBlob, WireError, decode, encode
 
 log = logging.getLogger("hppg.transport")
+MAX_REJECTED_KEYS = 64   # distinct keys with their own rejected/<key> counter (the Stats map holds 4096 entries)
 
 
 def free_port() -> int:
@@ -192,6 +193,7 @@ class Node:
         self.incarnation = os.urandom(6).hex()   # tells a restarted process's stats from its predecessor's
         self.stop = threading.Event()
         self._warned: set[tuple[str, str]] = set()
+        self._rejected_keys: set[str] = set()
         self._closers: list[Callable[[], None]] = []
         self.extra_stats = extra_stats
         if handle_signals and threading.current_thread() is threading.main_thread():
@@ -216,6 +218,10 @@ class Node:
         """Count one rejected message under ``rejected/<key>`` and ``rejected_cause/<key kind>/<cause>``; the
         first of each cause on each key kind is logged with its reason (later ones are counted only)."""
         kind = short_key.split("/")[0]
+        if short_key not in self._rejected_keys:   # forged keys (traj/<any name>, prefs/since/<junk>) are
+            if len(self._rejected_keys) >= MAX_REJECTED_KEYS:   # endless: past the cap, one counter per kind
+                short_key = f"{kind}/_other"
+            self._rejected_keys.add(short_key)
         self.counters.inc(f"rejected/{short_key}")
         self.counters.inc(f"rejected_cause/{kind}/{cause}")
         if (kind, cause) not in self._warned:

@@ -95,8 +95,8 @@ class RewardSource(ChunkRewards):
         try:
             scorer = RewardScorer.from_weights(blob.blob, device=self.device)
         except RewardWeightsError as exc:
-            self.node.counters.inc("rejected/weights/reward/latest")
-            log.warning("ignoring reward weights v%d: %s", blob.version, exc)
+            self.node.reject("weights/reward/latest", "weights_unusable",
+                             f"ignoring reward weights v{blob.version}: {exc}")
             return
         scorer.version = blob.version
         self.set_scorer(scorer)

@@ -115,8 +115,7 @@ class ChunkPool:
                 try:
                     accepted.append(self.intake.convert(msg))
                 except ChunkRejected as exc:
-                    self.node.counters.inc(f"rejected/{key}")
-                    log.warning("rejected chunk from %s: %s", key, exc)
+                    self.node.reject(key, "chunk_unfit", f"rejected chunk from {key}: {exc}")
                     continue
                 returns += list(msg.episode_returns)
             self.rewards.score_on_arrival(accepted)

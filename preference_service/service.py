@@ -93,15 +93,14 @@ class PreferenceShell:
             done += 1
             short, seg = item
             if seg.obs_thwc.nbytes + seg.view_thwc.nbytes > self.max_segment_bytes:
-                self.node.counters.inc(f"rejected/{short}")
-                log.warning("segment %s of %.1f MiB exceeds preference.max_segment_mb; dropped", seg.segment_id,
-                            (seg.obs_thwc.nbytes + seg.view_thwc.nbytes) / 2**20)
+                self.node.reject(short, "segment_too_big", f"segment {seg.segment_id} of "
+                                 f"{(seg.obs_thwc.nbytes + seg.view_thwc.nbytes) / 2**20:.1f} MiB exceeds "
+                                 "preference.max_segment_mb; dropped")
             else:
                 try:
                     self.core.add_segment(seg)
                 except Exception as exc:   # a bad segment is counted and dropped, the service keeps going
-                    self.node.counters.inc(f"rejected/{short}")
-                    log.warning("segment %s dropped: %s", seg.segment_id, exc)
+                    self.node.reject(short, "segment_unusable", f"segment {seg.segment_id} dropped: {exc}")
             item = self.segments.get(timeout=0) if done < max_segments else None
 
     def poll_reward_weights(self, force: bool = False) -> None:
@@ -115,8 +114,8 @@ class PreferenceShell:
             from reward_service.selection import rank_pairs_by_disagreement
             scorer = RewardScorer.from_weights(blob.blob)
         except Exception as exc:
-            self.node.counters.inc("rejected/weights/reward/latest")
-            log.warning("reward weights v%d unusable for pair selection: %s", blob.version, exc)
+            self.node.reject("weights/reward/latest", "weights_unusable",
+                             f"reward weights v{blob.version} unusable for pair selection: {exc}")
             return
         self.core.ranker = lambda candidates: rank_pairs_by_disagreement(scorer, list(candidates))
         self.node.counters.set("reward_version", blob.version)
