@@ -187,9 +187,10 @@ def run_supervised(faults: list[str], root: Path, timeout: float, after: float) 
     sup = subprocess.Popen([sys.executable, LAUNCH, "all", "--config", str(base), "--port", str(port),
                             "--labeller", "synthetic"], stdout=log, stderr=subprocess.STDOUT, cwd=REPO)
     results = []
-    time.sleep(1.0)
-    probe = Probe(cfg, f"tcp/127.0.0.1:{port}")
+    probe = None
     try:
+        wait_for(lambda: _port_open(port) or sup.poll() is not None, 120, interval=0.3)
+        probe = Probe(cfg, f"tcp/127.0.0.1:{port}")
         if not warm(probe, 300):
             return [{"fault": f, "recovered": "no", "error": "the system did not warm up in 300 s"} for f in faults]
         for name in faults:
@@ -200,7 +201,8 @@ def run_supervised(faults: list[str], root: Path, timeout: float, after: float) 
             results.append(one_fault(name, probe, lambda: os.kill(pid, signal.SIGKILL), [name], timeout, after))
             print(json.dumps(results[-1]), flush=True)
     finally:
-        probe.close()
+        if probe is not None:
+            probe.close()
         sup.send_signal(signal.SIGTERM)
         try:
             sup.wait(timeout=30)
@@ -231,12 +233,13 @@ def run_router_fault(root: Path, timeout: float, after: float) -> dict:
         return proc
 
     procs = [router()]
-    procs += [start(name, *argv, "--config", str(config)) for name, argv in (
-        ("preference", ["preference"]), ("reward", ["reward"]), ("learner", ["learner"]),
-        ("actor-0", ["actor", "--id", "actor-0"]), ("actor-1", ["actor", "--id", "actor-1"]),
-        ("labeller", ["label", "--synthetic", "oracle", "--id", "synthetic-0"]))]
-    probe = Probe(cfg, endpoint)
+    probe = None
     try:
+        procs += [start(name, *argv, "--config", str(config)) for name, argv in (
+            ("preference", ["preference"]), ("reward", ["reward"]), ("learner", ["learner"]),
+            ("actor-0", ["actor", "--id", "actor-0"]), ("actor-1", ["actor", "--id", "actor-1"]),
+            ("labeller", ["label", "--synthetic", "oracle", "--id", "synthetic-0"]))]
+        probe = Probe(cfg, endpoint)
         if not warm(probe, 300):
             return {"fault": "router", "recovered": "no", "error": "the system did not warm up in 300 s"}
 
@@ -250,7 +253,8 @@ def run_router_fault(root: Path, timeout: float, after: float) -> dict:
         result["services_exited"] = dead
         return result
     finally:
-        probe.close()
+        if probe is not None:
+            probe.close()
         for proc in procs[1:] + procs[:1]:
             if proc.poll() is None:
                 proc.send_signal(signal.SIGTERM)
