@@ -343,7 +343,8 @@ def decode(expected: type[Message] | tuple[type[Message], ...], raw: bytes) -> M
     if cls is None or cls not in types:
         raise WireError(f"expected {'/'.join(t.TYPE for t in types)}, got type {body.get('_t')!r}", cause="wrong_type")
     if body.get("_v") != cls.VERSION:
-        raise WireError(f"{cls.TYPE}: schema version {body.get('_v')!r}, this build speaks {cls.VERSION}", cause="version")
+        raise WireError(f"{cls.TYPE}: schema version {body.get('_v')!r}, this build speaks {cls.VERSION}",
+                        cause="version")
     fields = {f.name: f for f in dataclasses.fields(cls)}
     extra = set(body) - set(fields) - {"_t", "_v"}
     if extra:
@@ -405,7 +406,8 @@ def _check_scalar(path: str, value, hint) -> None:
     else:
         raise WireError(f"{path}: unsupported field type {hint}", cause="invalid")
     if not ok:
-        raise WireError(f"{path}: expected {getattr(hint, '__name__', hint)}, got {type(value).__name__}", cause="scalar")
+        raise WireError(f"{path}: expected {getattr(hint, '__name__', hint)}, got {type(value).__name__}",
+                        cause="scalar")
 
 
 def validate(msg: Message) -> None:
@@ -452,7 +454,8 @@ def _check_array(path, a, dtypes, shape, finite, dims) -> None:
                 raise WireError(f"{path}: shape {a.shape} does not match {shape}", cause="shape")
             if isinstance(want, str):
                 if got > _DIM_CAPS.get(want, MAX_STEPS):
-                    raise WireError(f"{path}: dim {want}={got} exceeds cap {_DIM_CAPS.get(want, MAX_STEPS)}", cause="shape")
+                    raise WireError(f"{path}: dim {want}={got} exceeds cap {_DIM_CAPS.get(want, MAX_STEPS)}",
+                                    cause="shape")
                 if dims.setdefault(want, got) != got:
                     raise WireError(f"{path}: dim {want}={got} disagrees with {dims[want]} elsewhere", cause="shape")
     if finite and a.dtype.kind == "f" and not np.isfinite(a).all():

@@ -1,7 +1,7 @@
 """Learner checkpoints: policy, critic, prior, the three optimisers, counters and version (DESIGN §4).
 
-Files are ``<run_dir>/checkpoints/learner-<version>.pt`` written with ``common.fsutil.atomic_write`` (temp file, fsync, rename, fsync dir), so
-a kill -9 at any moment leaves either the old or the new checkpoint, never a torn one. They hold only
+Files are ``<run_dir>/checkpoints/learner-<version>.pt`` written with ``common.fsutil.atomic_write`` (temp file,
+fsync, rename, fsync dir), so a kill -9 or a power loss leaves either the old or the new checkpoint, never a torn one. They hold only
 tensors and plain numbers and are read with ``torch.load(weights_only=True)`` (no arbitrary unpickling).
 ``--resume`` loads the newest readable one; the learner then publishes version + 1.
 """

@@ -4,9 +4,9 @@ Viewing clips are VP8 in a WebM container, written with opencv-python-headless' 
 (``fourcc VP80``). VP8/WebM plays in every Chromium build (Debian's included, which lacks the
 proprietary H.264 decoder), and needs no extra dependency (FFmpeg prints one harmless line per clip,
 "tag 0x30385056/'VP80' is not supported with codec id 139", then writes VP8); ``tests/test_browser_label.py`` proves it
-in a real headless Chromium. Files are written with :func:`common.fsutil.atomic_write` (temporary name, fsync, rename, fsync of
-the folder), so neither a crash nor a power loss leaves a half-written clip under a name the database
-points to.
+in a real headless Chromium. Files are written with :func:`common.fsutil.atomic_write` (temporary name,
+fsync, rename, fsync of the folder), so neither a crash nor a power loss leaves a half-written clip under a
+name the database points to.
 """
 from __future__ import annotations
 

@@ -30,9 +30,9 @@ import numpy as np
 import torch
 
 from common.config import build_arg_parser, parse_config, save_resolved
+from common.fsutil import atomic_write
 from common.metrics import MetricsLog
 from common.transport import Node, WeightsPublisher
-from common.fsutil import atomic_write
 from common.wire import PREFERENCE_TYPES, PREFS_PAGE, Preference, PreferenceSkip
 from reward_service.buffer import PreferenceSample, PreferenceSequencer, SkippedSeq
 from reward_service.trainer import CheckpointMismatch, RewardTrainer, net_kwargs
@@ -57,8 +57,9 @@ def read_published(run_dir: Path) -> int:
 def to_sample(pref: Preference | PreferenceSkip) -> PreferenceSample | SkippedSeq:
     if isinstance(pref, PreferenceSkip):
         return SkippedSeq(seq=pref.seq, label_id=pref.label_id, reason=pref.reason)
-    return PreferenceSample(seq=pref.seq, label_id=pref.label_id, obs_a_thwc=pref.obs_a_thwc, obs_b_thwc=pref.obs_b_thwc, mu=float(pref.mu),
-                            segment_a=pref.segment_a_id, segment_b=pref.segment_b_id, pair_id=pref.pair_id,
+    return PreferenceSample(seq=pref.seq, label_id=pref.label_id, obs_a_thwc=pref.obs_a_thwc,
+                            obs_b_thwc=pref.obs_b_thwc, mu=float(pref.mu), segment_a=pref.segment_a_id,
+                            segment_b=pref.segment_b_id, pair_id=pref.pair_id,
                             labeller=pref.labeller, true_return_a=float(pref.true_return_a),
                             true_return_b=float(pref.true_return_b))
 
