@@ -120,8 +120,7 @@ def _apply(blob, policy, core: RolloutCore, node: Node) -> bool:
         load_policy_blob(policy, blob.blob)
         node.counters.inc("seconds/load_weights", time.perf_counter() - started)
     except WeightsBlobError as exc:
-        node.counters.inc("rejected/weights/policy/latest")
-        log.warning("ignoring policy weights v%d: %s", blob.version, exc)
+        node.reject("weights/policy/latest", "weights_unusable", f"ignoring policy weights v{blob.version}: {exc}")
         return False
     core.set_policy_version(blob.version)
     return True

@@ -10,6 +10,7 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+import os
 import queue
 import signal
 import socket
@@ -25,6 +26,7 @@ from common.wire import (WEIGHTS_PART_BYTES, Keys, Message, Stats, WeightsAnnoun
                          WeightsPartRequest, WireError, decode, encode)
 
 log = logging.getLogger("hppg.transport")
+MAX_REJECTED_KEYS = 64   # distinct keys with their own rejected/<key> counter (the Stats map holds 4096 entries)
 
 
 def free_port() -> int:
@@ -193,8 +195,10 @@ class Node:
         self.cfg, self.service, self.node_id = cfg, service, node_id
         self.keys = Keys(cfg.run.name)
         self.counters = Counters()
+        self.incarnation = os.urandom(6).hex()   # tells a restarted process's stats from its predecessor's
         self.stop = threading.Event()
         self._warned: set[tuple[str, str]] = set()
+        self._rejected_keys: set[str] = set()
         self._closers: list[Callable[[], None]] = []
         self.extra_stats = extra_stats
         if handle_signals and threading.current_thread() is threading.main_thread():
@@ -219,6 +223,10 @@ class Node:
         """Count one rejected message under ``rejected/<key>`` and ``rejected_cause/<key kind>/<cause>``; the
         first of each cause on each key kind is logged with its reason (later ones are counted only)."""
         kind = short_key.split("/")[0]
+        if short_key not in self._rejected_keys:   # forged keys (traj/<any name>, prefs/since/<junk>) are
+            if len(self._rejected_keys) >= MAX_REJECTED_KEYS:   # endless: past the cap, one counter per kind
+                short_key = f"{kind}/_other"
+            self._rejected_keys.add(short_key)
         self.counters.inc(f"rejected/{short_key}")
         self.counters.inc(f"rejected_cause/{kind}/{cause}")
         if (kind, cause) not in self._warned:
@@ -303,7 +311,8 @@ class Node:
         counters["seconds/process_cpu"] = time.process_time()   # all threads: what this service costs the host
         if self.extra_stats is not None:
             counters.update({k: float(v) for k, v in self.extra_stats().items()})
-        return Stats(service=self.service, node_id=self.node_id, counters=counters, final=final)
+        return Stats(service=self.service, node_id=self.node_id, counters=counters, final=final,
+                     text={"incarnation": self.incarnation})
 
     def publish_stats(self, final: bool = False) -> None:
         try:

@@ -15,7 +15,8 @@ auxiliary phase the learner blocks until the reward model in use was trained on 
 use at the previous aux phase (stats ``waiting_for_labels=1``), algorithm 3.1's blocking loop, kept for
 comparison.
 
-Checkpoints every ``learner.checkpoint_every`` iterations and on SIGTERM/Ctrl-C. ``--resume`` loads the
+Checkpoints every ``learner.checkpoint_every`` iterations, at the first iteration ``learner.checkpoint_every_s``
+seconds after the last checkpoint (a kill -9 loses minutes at most), and on SIGTERM/Ctrl-C. ``--resume`` loads the
 newest checkpoint and publishes the next version number (above anything published before the stop).
 Metrics: ``<run_dir>/metrics/learner.jsonl`` and TensorBoard under ``<run_dir>/tensorboard/learner``.
 """
@@ -41,7 +42,8 @@ from common.transport import Node, WeightsPublisher
 from common.weights_blob import pack_state
 from common.wire import TrajChunk
 from learner import checkpoint
-from learner.intake import BatchSelector, ChunkIntake, ChunkRejected, policy_signature
+from learner.chunk_order import ChunkOrder
+from learner.intake import BatchSelector, ChunkIntake, ChunkRejected, policy_signature, stream_id
 from common.metrics import MetricsLog
 from learner.ppg import IterationInterrupted, PPGLearner
 from learner.rewards import ChunkRewards, RewardSource, SeedGate
@@ -67,6 +69,7 @@ class ChunkPool:
         self.lock = self._lock        # hold it to read the selector's counters/histograms consistently
         self._pending: list = []
         self._episode_returns: list[float] = []
+        self.order = ChunkOrder()
         self._thread = threading.Thread(target=self._drain_loop, name="traj-drain", daemon=True)
         self._thread.start()
 
@@ -77,11 +80,16 @@ class ChunkPool:
                 continue
             accepted, returns = [], []
             for key, msg in [got] + self.inbox.drain():
+                order = self.order.check(stream_id(msg), msg.chunk_index)
+                if order == "repeat":
+                    self.node.reject(key, "chunk_repeat", f"chunk {msg.chunk_index} of {stream_id(msg)} again")
+                    continue
+                if order in ("gap", "rewound"):
+                    self.node.counters.inc(f"chunks_{order}/{key}")
                 try:
                     accepted.append(self.intake.convert(msg))
                 except ChunkRejected as exc:
-                    self.node.counters.inc(f"rejected/{key}")
-                    log.warning("rejected chunk from %s: %s", key, exc)
+                    self.node.reject(key, "chunk_unfit", f"rejected chunk from {key}: {exc}")
                     continue
                 returns += list(msg.episode_returns)
             started = time.perf_counter()
@@ -186,7 +194,7 @@ class LearnerShell:
         self.rewards.refresh(force=True)
         self.pool = ChunkPool(node, inbox, intake, selector, lambda: learner.counters.policy_version,
                               lc.max_pending_chunks or 4 * lc.batch_chunks, self.rewards)
-        self._last_iteration_end = time.monotonic()
+        self._last_iteration_end = self._last_save = time.monotonic()
         self._label_wait: list[float] = []
 
     def stats(self) -> dict:
@@ -206,6 +214,7 @@ class LearnerShell:
             state = {"learner": self.learner.state_dict(), "intake": self.selector.state_dict()}
         path = checkpoint.save_checkpoint(self.run_dir, state, self.learner.counters.policy_version,
                                           self.lc.keep_checkpoints)
+        self._last_save = time.monotonic()
         log.info("checkpoint %s", path)
 
     def wait_for_reward_model(self) -> None:
@@ -252,8 +261,9 @@ class LearnerShell:
             self.node.counters.inc(f"seconds/{part}", result[f"seconds/{part}"])
         self.record(result, chunks, episode_returns, lags, t0, cpu0)
         c = self.learner.counters
-        if c.iterations % self.lc.checkpoint_every == 0:
-            self.save()
+        if c.iterations % self.lc.checkpoint_every == 0 or \
+                (self.lc.checkpoint_every_s and time.monotonic() - self._last_save >= self.lc.checkpoint_every_s):
+            self.save()                        # by iterations, or by time: a kill -9 loses minutes at most
         if self.lc.max_env_steps and c.env_steps >= self.lc.max_env_steps:
             log.info("trained on %d env steps (max %d): stopping", c.env_steps, self.lc.max_env_steps)
             return False
