@@ -11,7 +11,12 @@ Run `python launch.py <command> --help` for each command's options.
 from __future__ import annotations
 
 import importlib
+import os
 import sys
+
+# opencv's bundled FFmpeg warns once per clip that the VP80 tag "is not supported", then writes VP8 as asked
+# (preference_service/clips.py): read only at import, so set before any module imports cv2
+os.environ.setdefault("OPENCV_LOG_LEVEL", "ERROR")
 
 COMMANDS = {
     "all": ("common.supervisor", "router + actors + learner + reward + preference (+ labeller) on this machine"),
@@ -44,7 +49,11 @@ def main(argv: list[str]) -> int:
         print(f"launch.py: unknown command {command!r}\n\n{usage()}", file=sys.stderr)
         return 2
     module = importlib.import_module(COMMANDS[command][0])
-    return int(module.main(rest) or 0)
+    try:
+        return int(module.main(rest) or 0)
+    except ConnectionError as exc:   # e.g. no router at --connect: the message says where, a traceback adds nothing
+        print(f"launch.py {command}: {exc}", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

@@ -1,11 +1,11 @@
 """``launch.py router``: a Zenoh router in this Python process (no zenohd binary needed)."""
 from __future__ import annotations
 
-import signal
 import sys
 import threading
 
 from common.config import build_arg_parser, parse_config
+from common.stop_signals import stop_on_signals
 from common.transport import open_router
 
 
@@ -20,8 +20,7 @@ def main(argv: list[str]) -> int:
     args, cfg = parse_config(parser, argv)
     listen = args.listen or cfg.transport.listen or ["tcp/127.0.0.1:7447"]
     stop = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    stop_on_signals(stop, "router")
     session = open_router(cfg.transport, listen, args.users_file)
     print(f"router listening on {', '.join(listen)}", flush=True)
     try:

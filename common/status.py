@@ -7,7 +7,7 @@ import time
 
 from common.config import build_arg_parser, parse_config
 from common.summary import StatsBoard
-from common.transport import alive_nodes, open_session
+from common.transport import alive_nodes, describe_runs, open_session
 from common.wire import Keys
 
 
@@ -27,12 +27,18 @@ def main(argv: list[str]) -> int:
         nodes = alive_nodes(session, Keys(cfg.run.name))
         summary = board.summary(wall_seconds=0.0)
         board.close()
+        others = "" if nodes else describe_runs(session, cfg.run.name)
     finally:
         session.close()
     if args.json:
         print(json.dumps({"alive": nodes, **summary}, indent=2))
         return 0
-    print("alive:", ", ".join(nodes) or "(nobody)")
+    where = ", ".join(cfg.transport.connect)
+    if not nodes:
+        print(f"status: nobody is on run {cfg.run.name!r} at {where} ({others}; pick one with --run-name)",
+              file=sys.stderr)
+        return 1
+    print(f"run {cfg.run.name!r} at {where}; alive:", ", ".join(nodes))
     for name, counters in summary["nodes"].items():
         shown = ", ".join(f"{k}={v:g}" for k, v in sorted(counters.items()) if not k.startswith("sent/"))
         print(f"  {name}: {shown}")

@@ -1,10 +1,13 @@
 """``launch.py all``: a router plus every service as its own process on this machine, supervised.
 
 The router runs inside this process; each service is a fresh interpreter (never a fork of a process with
-Zenoh open). A child that dies is restarted with exponential backoff (logged); a restarted learner resumes
-from its newest checkpoint, and ``--resume`` continues a stopped run the same way. The run ends when the
-learner has trained on ``--max-env-steps`` env steps (or on Ctrl-C/SIGTERM): children get SIGTERM, then
-SIGKILL after a grace period, and ``<run-dir>/summary.json`` is written from the services' final stats.
+Zenoh open) in its own process group, so a Ctrl-C on the terminal reaches only this supervisor, which
+stops the services in order. A child that dies is restarted with exponential backoff (logged); a restarted
+learner resumes from its newest checkpoint, and ``--resume`` continues a stopped run the same way; a run
+directory that holds a run needs ``--resume`` or ``--fresh`` (``common/run_dir.py``). The run ends when the
+learner has trained on ``--max-env-steps`` env steps (or on Ctrl-C/SIGTERM): children get SIGTERM and a
+grace period to save their state, then SIGKILL; a second Ctrl-C makes them exit at once, a third kills
+them. ``<run-dir>/summary.json`` is written from the services' final stats in every case.
 """
 from __future__ import annotations
 
@@ -21,12 +24,14 @@ from pathlib import Path
 
 from common.config import build_arg_parser, parse_config, save_resolved
 from common.progress import RunProgress
+from common.run_dir import RunDirInUse, check_run_dir
+from common.stop_signals import SUPERVISOR_PID_ENV, StopSignals
 from common.summary import StatsBoard
 from common.transport import free_port, open_router
 
 log = logging.getLogger("hppg.all")
 LAUNCH = str(Path(__file__).resolve().parent.parent / "launch.py")
-STOP_GRACE_S = 7.0
+STOP_GRACE_S = 15.0   # SIGTERM → SIGKILL: room for a training step and a checkpoint on a loaded 2-core machine
 
 
 @dataclass
@@ -45,10 +50,11 @@ class Child:
         if self.log_file:
             self.log_file.close()
         self.log_file = open(self.log_path, "ab")
-        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        env = dict(os.environ, PYTHONUNBUFFERED="1", **{SUPERVISOR_PID_ENV: str(os.getpid())})
         argv = self.argv + [a for a in self.restart_argv if restart and a not in self.argv]
+        # its own process group: a terminal's Ctrl-C goes to the supervisor alone, which stops children in order
         self.proc = subprocess.Popen([sys.executable, LAUNCH, *argv], stdout=self.log_file,
-                                     stderr=subprocess.STDOUT, env=env)
+                                     stderr=subprocess.STDOUT, env=env, process_group=0)
 
     def alive(self) -> bool:
         return self.proc is not None and self.proc.poll() is None
@@ -80,9 +86,18 @@ def main(argv: list[str]) -> int:
     parser.add_argument("--resume", action="store_true",
                         help="continue the run in --run-dir: the learner from its newest checkpoint (env steps count "
                              "on from there), the reward model and the labels as always")
+    parser.add_argument("--fresh", action="store_true",
+                        help="start a new run in a --run-dir that holds one; its files move to <run-dir>/previous/")
     args, cfg = parse_config(parser, argv, {"max_env_steps": "learner.max_env_steps",
                                             "num_actors": "actor.num_actors"})
     logging.basicConfig(level=logging.INFO, format="%(asctime)s all %(levelname)s %(message)s")
+    try:
+        moved = check_run_dir(cfg.run.run_dir, args.resume, args.fresh)
+    except RunDirInUse as exc:
+        print(f"launch.py all: {exc}", file=sys.stderr)
+        return 2
+    if moved is not None:
+        print(f"--fresh: the previous run in {cfg.run.run_dir} moved to {moved}", flush=True)
     return Supervisor(cfg, args.host, args.port or free_port(), args.labeller, args.resume).run()
 
 
@@ -92,17 +107,18 @@ class Supervisor:
         self.run_dir = Path(cfg.run.run_dir)
         self.stop = threading.Event()
         self.reason = ""
+        self.stop_stage = 0        # 1: stop cleanly, 2: children exit now, 3: kill them (one per Ctrl-C)
+        self._stage_lock = threading.Lock()
 
     def run(self) -> int:
         started = time.time()
+        StopSignals(self._on_signal)   # the handler only records; _on_signal runs on a watcher thread
         logs = self.run_dir / "logs"
         logs.mkdir(parents=True, exist_ok=True)
         listen = f"tcp/{self.host}:{self.port}"
         connect_host = "127.0.0.1" if self.host in ("0.0.0.0", "[::]") else self.host
         self.cfg.transport.connect = [f"tcp/{connect_host}:{self.port}"]
         config_path = save_resolved(self.cfg, self.run_dir)
-        signal.signal(signal.SIGTERM, lambda *_: self._request_stop("SIGTERM"))
-        signal.signal(signal.SIGINT, lambda *_: self._request_stop("interrupted"))
         router = open_router(self.cfg.transport, [listen])
         board = StatsBoard(router, self.cfg.run.name)
         print(f"router on {listen}; labellers connect with:  python launch.py label --connect {listen}"
@@ -121,13 +137,27 @@ class Supervisor:
         print(f"{self.reason}; summary in {self.run_dir / 'summary.json'}", flush=True)
         return 0 if self.reason.startswith("trained") else (0 if self.reason == "interrupted" else 1)
 
-    def _request_stop(self, reason: str) -> None:
-        self.reason = self.reason or reason
-        self.stop.set()
+    def _request_stop(self, reason: str, escalate: bool = False) -> int:
+        """Record the first reason; ``escalate`` (each signal) moves one stage on, else at least stage 1."""
+        with self._stage_lock:
+            self.reason = self.reason or reason
+            self.stop_stage = min(3, self.stop_stage + 1) if escalate else max(1, self.stop_stage)
+            self.stop.set()
+            return self.stop_stage
+
+    def _on_signal(self, _count: int, signum: signal.Signals) -> None:
+        stage = self._request_stop("interrupted" if signum == signal.SIGINT else signum.name, escalate=True)
+        what = {1: f"stopping: the services get {STOP_GRACE_S:.0f} s to save their state "
+                   "(Ctrl-C again: they exit now; a third time: they are killed)",
+                2: "stopping now: the services exit without saving (Ctrl-C again kills them)",
+                3: "killing the services"}[stage]
+        print(f"{signum.name}: {what}", file=sys.stderr, flush=True)
 
     def _supervise(self, children: list[Child], board: "StatsBoard") -> None:
         target = self.cfg.learner.max_env_steps
         for child in children:
+            if self.stop.is_set():
+                return
             child.start()
             log.info("started %s (pid %d)", child.name, child.proc.pid)
         progress = RunProgress(board, target)
@@ -172,18 +202,36 @@ class Supervisor:
         return False
 
     def _stop_children(self, children: list[Child]) -> None:
+        """SIGTERM (stage 1: save and stop), a second SIGTERM (stage 2: exit now), SIGKILL (stage 3 or after
+        the grace period); every child is reaped, so none is left behind, not even as a zombie."""
+        self._request_stop("stopped")
+        began = time.monotonic()
+        deadline = began + STOP_GRACE_S
+        terms_sent = 0
+        stopped_after: dict[str, float] = {}
+        while True:
+            alive = [c for c in children if c.alive()]
+            for child in children:
+                if child.proc is not None and child not in alive and child.name not in stopped_after:
+                    stopped_after[child.name] = time.monotonic() - began
+            if not alive:
+                break
+            stage = self.stop_stage
+            if stage >= 3 or time.monotonic() >= deadline:
+                for child in alive:
+                    if stage < 3:
+                        log.warning("%s did not stop in %.0f s; killing it", child.name, STOP_GRACE_S)
+                    child.proc.kill()
+                break
+            if terms_sent < min(stage, 2):
+                for child in alive:
+                    child.proc.send_signal(signal.SIGTERM)
+                terms_sent += 1
+            time.sleep(0.05)
         for child in children:
-            if child.alive():
-                child.proc.send_signal(signal.SIGTERM)
-        deadline = time.time() + STOP_GRACE_S
-        for child in children:
-            if child.proc is None:
-                continue
-            try:
-                child.proc.wait(timeout=max(0.1, deadline - time.time()))
-            except subprocess.TimeoutExpired:
-                log.warning("%s did not stop in %.0f s; killing it", child.name, STOP_GRACE_S)
-                child.proc.kill()
+            if child.proc is not None:
                 child.proc.wait()
             if child.log_file:
                 child.log_file.close()
+        if stopped_after:
+            log.info("services stopped: %s", ", ".join(f"{name} {after:.1f} s" for name, after in stopped_after.items()))

@@ -11,7 +11,6 @@ import hashlib
 import json
 import logging
 import queue
-import signal
 import socket
 import threading
 import time
@@ -21,6 +20,7 @@ from typing import Callable
 import zenoh
 
 from common.config import TransportConfig
+from common.stop_signals import stop_on_signals, supervisor_gone
 from common.wire import Keys, Message, Stats, WeightsAnnounce, WeightsBlob, WireError, decode, encode
 
 log = logging.getLogger("hppg.transport")
@@ -60,7 +60,8 @@ def open_session(tc: TransportConfig, **kw) -> zenoh.Session:
         return zenoh.open(zenoh_config(tc, **kw))
     except zenoh.ZError as exc:
         where = ", ".join(kw.get("connect") or tc.connect) or "(no --connect given)"
-        raise ConnectionError(f"cannot reach the Zenoh router at {where}: {exc}") from None
+        reason = str(exc).split("  at /")[0]   # zenoh appends the Rust source path of the error
+        raise ConnectionError(f"cannot reach the Zenoh router at {where}: {reason}") from None
 
 
 def open_router(tc: TransportConfig, listen: list[str], users_file: str = "") -> zenoh.Session:
@@ -180,7 +181,8 @@ class Publisher:
 class Node:
     """One service process on the bus: session, keys, counters, liveliness, stats, clean close.
 
-    ``node.stop`` is set by SIGTERM/SIGINT (when ``handle_signals``) so service loops end cleanly.
+    ``node.stop`` is set by the first SIGTERM/SIGINT (when ``handle_signals``) so service loops end cleanly;
+    a second one exits at once (``common/stop_signals.py``).
     """
 
     def __init__(self, cfg, service: str, node_id: str, handle_signals: bool = True,
@@ -193,8 +195,7 @@ class Node:
         self._closers: list[Callable[[], None]] = []
         self.extra_stats = extra_stats
         if handle_signals and threading.current_thread() is threading.main_thread():
-            signal.signal(signal.SIGTERM, lambda *_: self.stop.set())
-            signal.signal(signal.SIGINT, lambda *_: self.stop.set())
+            stop_on_signals(self.stop, f"{service}/{node_id}")
         self.session = open_session(cfg.transport)
         self._token = self.session.liveliness().declare_token(self.keys.alive(service, node_id))
         self._stats_pub = self.publisher(self.keys.stats(service, node_id), reliable=False)
@@ -292,6 +293,9 @@ class Node:
 
     def _stats_loop(self) -> None:
         while not self.stop.wait(self.cfg.transport.stats_every_s):
+            if supervisor_gone():   # launch.py all was killed: do not run on unsupervised
+                log.warning("%s/%s: the supervisor is gone; stopping", self.service, self.node_id)
+                self.stop.set()
             self.publish_stats()
 
     def close(self) -> None:
@@ -376,3 +380,16 @@ def alive_nodes(session: zenoh.Session, keys: Keys, timeout: float = 1.0) -> lis
     return sorted({keys.short(str(r.ok.key_expr)) for r in session.liveliness().get(keys.alive_all(), timeout=timeout)
                   if r.ok is not None})
 
+
+
+def runs_on_router(session: zenoh.Session, timeout: float = 1.0) -> list[str]:
+    """Names of the runs with at least one node present now (for messages about a wrong --run-name)."""
+    return sorted({Keys.run_of(str(r.ok.key_expr)) for r in session.liveliness().get(Keys.alive_every_run(),
+                                                                                     timeout=timeout)
+                   if r.ok is not None})
+
+
+def describe_runs(session: zenoh.Session, run: str) -> str:
+    """``runs on this router: a, b`` (or that there are none), to follow a "nobody on run X" message."""
+    others = [name for name in runs_on_router(session) if name != run]
+    return f"runs on this router: {', '.join(others)}" if others else "no other run is on this router"

@@ -65,6 +65,16 @@ class Keys:
         return key[len(self.root) + 1:] if key.startswith(self.root + "/") else key
 
     @staticmethod
+    def alive_every_run() -> str:
+        """Presence tokens of every run on the router (to name the runs there when one is not found)."""
+        return "hppg/*/alive/**"
+
+    @staticmethod
+    def run_of(key: str) -> str:
+        """The run name in a key ``hppg/<run>/...``."""
+        return key.split("/")[1]
+
+    @staticmethod
     def seq_from_prefs_since(key: str) -> int:
         tail = key.rsplit("/", 1)[-1]
         if not tail.isdigit():

@@ -28,7 +28,7 @@ import uuid
 import numpy as np
 
 from common.config import build_arg_parser, parse_config
-from common.transport import Node
+from common.transport import Node, describe_runs
 from common.wire import LabelAck, LabelSubmit, PairOffer, PairRequest
 from preference_service.teachers import PRESETS, Teacher, make_params
 
@@ -50,7 +50,10 @@ class LabelLink:
                                                                            want_clips=want_clips),
                                   PairOffer, timeout=self.timeout)
         if not replies:
-            raise ServiceUnreachable(f"no preference service answered on {self.node.keys.pairs_next()}")
+            run = self.node.cfg.run.name
+            raise ServiceUnreachable(f"no preference service answers on run {run!r} at "
+                                     f"{', '.join(self.node.cfg.transport.connect)} "
+                                     f"({describe_runs(self.node.session, run)}; pick one with --run-name)")
         return replies[0]
 
     def submit(self, label: LabelSubmit, retry_for_s: float = 600.0, retry_every_s: float = 0.5) -> LabelAck:
@@ -86,13 +89,20 @@ def run_synthetic(link: LabelLink, teacher: Teacher, delay_s: float, poll_s: flo
     """Answer pairs until stopped (or ``max_labels`` acks); returns counts by ack status and choice."""
     counts: dict[str, int] = {}
     acked = 0
+    outage = False
     while not stop.is_set() and (max_labels <= 0 or acked < max_labels):
         try:
             offer = link.next_pair(want_clips=False)
-        except ServiceUnreachable:
+        except ServiceUnreachable as exc:
+            if not outage:   # once per outage, on the terminal; then quietly retried
+                log.warning("%s; retrying every %.0f s", exc, poll_s)
+                outage = True
             counts["unreachable"] = counts.get("unreachable", 0) + 1
             stop.wait(poll_s)
             continue
+        if outage:
+            log.info("the preference service answers again")
+            outage = False
         if offer.status != "ok":
             stop.wait(poll_s)
             continue

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import re
 import signal
 import sys
@@ -19,6 +20,7 @@ from http import HTTPStatus
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
 
+from common.stop_signals import StopSignals
 from common.transport import Node
 from common.wire import LabelSubmit, WireError, encode
 from preference_service.label_client import LabelLink, ServiceUnreachable
@@ -47,6 +49,18 @@ class LabelApp:
         self.stop = threading.Event()
         self._clips: dict[str, tuple[bytes, bytes, str]] = {}
         self._lock = threading.Lock()
+        self._problem = ""   # the last problem told on the terminal ("" = none)
+
+    def tell(self, problem: str) -> None:
+        """Say a problem on the terminal too (the page is not where everyone looks), once until it changes."""
+        with self._lock:
+            if problem == self._problem:
+                return
+            before, self._problem = self._problem, problem
+        if problem:
+            log.warning("%s", problem)
+        elif before:
+            log.info("the preference service answers again")
 
     def connect_forever(self) -> None:
         while not self.stop.is_set() and self.link is None:
@@ -55,7 +69,8 @@ class LabelApp:
                 self.link = LabelLink(self.node, self.labeller, self.cfg.label.query_timeout_s)
                 log.info("connected to %s", self.endpoints)
             except ConnectionError as exc:
-                self.connect_error = f"cannot reach the preference service's router at {self.endpoints}: {exc}"
+                self.connect_error = f"{exc} (retrying every 2 s)"
+                self.tell(self.connect_error)
                 self.stop.wait(2.0)
 
     def close(self) -> None:
@@ -71,9 +86,11 @@ class LabelApp:
             return self._unreachable(self.connect_error)
         try:
             offer = self.link.next_pair(want_clips=True)
-        except ServiceUnreachable:
-            return self._unreachable(f"connected to {self.endpoints}, but no preference service answers; is the "
-                                     f"training run (launch.py all / launch.py preference) up?")
+        except ServiceUnreachable as exc:
+            problem = f"connected, but {exc}; is the training run (launch.py all / launch.py preference) up?"
+            self.tell(problem)
+            return self._unreachable(problem)
+        self.tell("")
         base = {"labeller": self.labeller, "labelled": offer.labelled, "waiting": offer.waiting,
                 "task_text": offer.task_text}
         if offer.status != "ok":
@@ -208,11 +225,13 @@ def serve_labelling_page(cfg, labeller: str) -> int:
     connector = threading.Thread(target=app.connect_forever, daemon=True, name="zenoh-connect")
     connector.start()
 
-    def on_signal(*_):
-        threading.Thread(target=server.shutdown, daemon=True).start()
+    def on_signal(count: int, signum: signal.Signals) -> None:   # on the watcher thread, not in the handler
+        if count == 1:
+            threading.Thread(target=server.shutdown, daemon=True).start()
+        else:
+            os._exit(128 + signum.value)
 
-    signal.signal(signal.SIGTERM, on_signal)
-    signal.signal(signal.SIGINT, on_signal)
+    StopSignals(on_signal)
     print(f"labelling page for {labeller}: open http://{host}:{port}/ in your browser "
           f"(preference service via {app.endpoints})", flush=True)
     try:

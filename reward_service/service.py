@@ -41,7 +41,7 @@ log = logging.getLogger("hppg.reward")
 FILL_EVERY_S = 2.0        # query prefs/since/<last> this often even without a visible gap (a lost tail)
 GAP_RETRY_S = 0.3         # retry a gap fill no faster than this
 GAP_WARN_S = 30.0         # warn when a gap in the sequence numbers stays open this long
-STEPS_PER_TICK = 2        # training steps between checks of the bus (stops within seconds on SIGTERM)
+STEPS_PER_TICK = 1        # training steps between checks of the bus and of stop (a step can take seconds)
 
 
 def to_sample(pref: Preference) -> PreferenceSample:

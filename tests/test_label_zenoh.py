@@ -210,7 +210,8 @@ def test_malformed_and_oversized_segments_are_counted_and_dropped(bus):
     node.publisher(node.keys.segments("actor-big"), reliable=True).put(Segment(
         segment_id="big", actor_id="actor-big", obs_thwc=big, view_thwc=big, env_reward_t=np.zeros(40, np.float32)))
     bus.publish_segments(node, 2)                                    # the service keeps working
+    # wait for the stats that say so, not for a time: the database is written before the next stats go out
     assert wait_for(lambda: board.value("preference", "rejected/segments/actor-bad") == 1
-                    and board.value("preference", "rejected/segments/actor-big") == 1, 20.0)
+                    and board.value("preference", "rejected/segments/actor-big") == 1
+                    and board.value("preference", "segments_received") == 2, 30.0), board.summary(0)["nodes"]
     assert bus.count("segments") == 2 and bus.count("segments", "WHERE segment_id='big'") == 0
-    assert board.value("preference", "segments_received") == 2

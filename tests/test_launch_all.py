@@ -10,6 +10,8 @@ import sys
 import time
 from pathlib import Path
 
+from common.supervisor import STOP_GRACE_S
+
 ROOT = Path(__file__).resolve().parent.parent
 SMALL = ["--set", "actor.chunk_len=32", "--set", "actor.segment_every=30", "--set", "actor.segment_len=10",
          "--set", "transport.stats_every_s=0.5"]
@@ -21,6 +23,18 @@ def _all(run_dir: Path, *extra: str) -> subprocess.Popen:
                             stderr=subprocess.STDOUT, text=True, env=dict(os.environ, PYTHONUNBUFFERED="1"))
 
 
+def _stop(proc: subprocess.Popen) -> None:
+    """However a test ends (a pytest timeout included), leave no supervisor behind; its children then stop by
+    themselves (their supervisor is gone)."""
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(timeout=STOP_GRACE_S + 5)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+
+
 def _logs(run_dir: Path) -> str:
     return "\n".join(f"--- {p.name}\n{p.read_text(errors='replace')[-3000:]}" for p in sorted(run_dir.glob("logs/*.log")))
 
@@ -30,13 +44,16 @@ def test_all_trains_to_the_step_budget_and_writes_summary(tmp_path):
     proc = _all(run_dir, "--max-env-steps", "2500", "--num-actors", "2")
     try:
         out, _ = proc.communicate(timeout=600)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        raise AssertionError(_logs(run_dir))
+    finally:
+        _stop(proc)
     assert proc.returncode == 0, out + _logs(run_dir)
     assert "labellers connect with" in out
     progress = [line for line in out.splitlines() if "progress:" in line]   # not a tty: log lines, no bar
-    assert progress and "/2500 env steps trained, policy_v" in progress[0], out
+    assert progress and re.search(r"/2500 env steps trained \([\d.]+ steps/s over .*, ~.* left\); policy_v",
+                                  progress[0]), out
+    assert "killing it" not in out, out + _logs(run_dir)    # a clean run: every service stopped in its grace period
+    assert "services stopped: " in out, out
+    assert "OpenCV" not in (run_dir / "logs" / "preference.log").read_text()   # no FFmpeg line per clip
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["env_steps"] >= 2500, summary
     assert summary["learner_updates"] >= 1 and summary["policy_version"] >= 1
@@ -49,7 +66,7 @@ def test_all_trains_to_the_step_budget_and_writes_summary(tmp_path):
     assert (run_dir / "config.toml").is_file()
 
 
-def test_all_restarts_a_dead_child_and_stops_on_sigterm_within_10s(tmp_path):
+def test_all_restarts_a_dead_child_and_stops_cleanly_on_sigterm(tmp_path):
     run_dir = tmp_path / "run"
     proc = _all(run_dir, "--num-actors", "1")
     try:
@@ -60,13 +77,35 @@ def test_all_restarts_a_dead_child_and_stops_on_sigterm_within_10s(tmp_path):
         assert "restarted actor-0" in seen, seen + _logs(run_dir)
         started = time.time()
         proc.send_signal(signal.SIGTERM)
-        proc.wait(timeout=10)
-        assert time.time() - started < 10
+        rest, _ = proc.communicate(timeout=STOP_GRACE_S + 5)
+        assert time.time() - started < STOP_GRACE_S + 5
+        assert "killing it" not in rest, rest + _logs(run_dir)        # every service stopped in its grace period
         summary = json.loads((run_dir / "summary.json").read_text())
         assert summary["restarts"]["actor-0"] == 1
     finally:
-        if proc.poll() is None:
-            proc.kill()
+        _stop(proc)
+    leftovers = subprocess.run(["pgrep", "-f", str(run_dir)], capture_output=True, text=True).stdout.split()
+    assert leftovers == [], "children outlived the supervisor"
+
+
+def test_three_quick_ctrl_c_stop_everything_at_once_and_write_summary(tmp_path):
+    """A handler that takes a lock deadlocks when a second signal lands inside the first (seen: zombies, no
+    summary, SIGTERM ignored). Three SIGINTs in 0.3 s: stop, exit now, kill -- and the summary is written."""
+    run_dir = tmp_path / "run"
+    proc = _all(run_dir, "--num-actors", "2")
+    try:
+        _wait_for_pid(proc, "labeller", timeout=120)
+        _read_until(proc, "progress:", timeout=60)        # services up and training
+        for _ in range(3):
+            proc.send_signal(signal.SIGINT)
+            time.sleep(0.1)
+        out, _ = proc.communicate(timeout=STOP_GRACE_S)
+    finally:
+        _stop(proc)
+    assert proc.returncode == 0, out
+    assert "SIGINT: killing the services" in out, out
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["reason"] == "interrupted", summary
     leftovers = subprocess.run(["pgrep", "-f", str(run_dir)], capture_output=True, text=True).stdout.split()
     assert leftovers == [], "children outlived the supervisor"
 
@@ -104,8 +143,7 @@ def test_killed_learner_resumes_from_its_checkpoint_and_all_resume_continues_a_r
         os.kill(learner_pid, signal.SIGKILL)
         out, _ = proc.communicate(timeout=600)
     finally:
-        if proc.poll() is None:
-            proc.kill()
+        _stop(proc)
     assert proc.returncode == 0 and "restarted learner" in out, out + _logs(run_dir)
     learner_log = (run_dir / "logs" / "learner.log").read_text()
     assert re.search(r"resumed from \S+learner-\d{8}\.pt: \d+ env steps", learner_log), learner_log
@@ -114,9 +152,22 @@ def test_killed_learner_resumes_from_its_checkpoint_and_all_resume_continues_a_r
     first_version = summary["policy_version"]
 
     proc = _all(run_dir, "--resume", "--max-env-steps", "1536", *fast)   # the same run, 512 steps further
-    out, _ = proc.communicate(timeout=600)
+    try:
+        out, _ = proc.communicate(timeout=600)
+    finally:
+        _stop(proc)
     assert proc.returncode == 0, out + _logs(run_dir)
     summary = json.loads((run_dir / "summary.json").read_text())
     assert 1536 <= summary["env_steps"] < 1024 + 1536, summary          # counted on from the checkpoint
     assert summary["policy_version"] > first_version, summary           # versions only grow in a run dir
     assert all(a["policy_version"] > first_version for a in summary["actors"]), summary
+
+    # the README's command again in the same run dir, without --resume or --fresh: refused, nothing touched
+    checkpoints = sorted((run_dir / "checkpoints").glob("learner-*.pt"))
+    proc = _all(run_dir, "--max-env-steps", "1536", *fast)
+    try:
+        out, _ = proc.communicate(timeout=120)
+    finally:
+        _stop(proc)
+    assert proc.returncode == 2 and "--resume" in out and "--fresh" in out, out
+    assert sorted((run_dir / "checkpoints").glob("learner-*.pt")) == checkpoints

@@ -1,0 +1,76 @@
+"""SIGINT/SIGTERM handling that is safe however fast the signals come.
+
+Python runs a signal handler in the main thread between two bytecodes, also in the middle of another
+handler or while that thread holds a lock. A handler that sets a ``threading.Event`` takes the event's lock,
+so a second Ctrl-C arriving inside the first handler deadlocks the process for good (seen: three quick
+Ctrl-C left ``launch.py all`` stuck in ``Condition.__enter__`` with zombie children). Here the handler only
+writes the signal's number to a pipe; a watcher thread reads it and calls ``on_signal(count, name)``, where
+taking locks, logging and printing are fine. ``count`` is 1 for the first signal, 2 for the second ...
+
+Every process stops the same way: the first signal asks for a clean stop (checkpoints written, sessions
+closed), the second exits at once (what must survive is durable against kill -9 anyway).
+"""
+from __future__ import annotations
+
+import logging
+import os
+import signal
+import threading
+from typing import Callable
+
+log = logging.getLogger("hppg.signals")
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+
+class StopSignals:
+    """Install on the main thread; ``on_signal(count, signal)`` runs on the watcher thread, once per signal."""
+
+    def __init__(self, on_signal: Callable[[int, signal.Signals], None], signals=STOP_SIGNALS):
+        self.on_signal = on_signal
+        self.count = 0
+        self._read_fd, self._write_fd = os.pipe()
+        os.set_blocking(self._write_fd, False)
+        self._watcher = threading.Thread(target=self._watch, daemon=True, name="stop-signals")
+        self._watcher.start()
+        for signum in signals:
+            signal.signal(signum, self._handler)
+
+    def _handler(self, signum, _frame) -> None:
+        try:
+            os.write(self._write_fd, bytes([signum]))   # no lock, no allocation that could block: re-entrant
+        except OSError:
+            pass   # the pipe is full: hundreds of signals are already waiting to be seen
+
+    def _watch(self) -> None:
+        while True:
+            try:
+                data = os.read(self._read_fd, 64)
+            except OSError:
+                return
+            if not data:
+                return
+            for signum in data:
+                self.count += 1
+                self.on_signal(self.count, signal.Signals(signum))
+
+
+def stop_on_signals(stop: threading.Event, who: str) -> StopSignals:
+    """First SIGINT/SIGTERM: set ``stop``, so the loops end cleanly. Second: exit now, with 128 + its number."""
+    def on_signal(count: int, signum: signal.Signals) -> None:
+        if count == 1:
+            stop.set()
+            return
+        log.warning("%s: %s again while stopping: exiting now", who, signum.name)
+        logging.shutdown()
+        os._exit(128 + signum.value)
+    return StopSignals(on_signal)
+
+
+# set by ``launch.py all`` in each child's environment: a child whose supervisor is gone stops by itself
+SUPERVISOR_PID_ENV = "HPPG_SUPERVISOR_PID"
+
+
+def supervisor_gone() -> bool:
+    """True when this process was started by a supervisor that is no longer its parent (it died)."""
+    pid = os.environ.get(SUPERVISOR_PID_ENV, "")
+    return pid.isdigit() and os.getppid() != int(pid)
