@@ -23,15 +23,23 @@ STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
 
 class StopSignals:
-    """Install on the main thread; ``on_signal(count, signal)`` runs on the watcher thread, once per signal."""
+    """Install on the main thread; ``on_signal(count, signal)`` runs on the watcher thread, once per signal.
+
+    One pipe and watcher per process: a later instance (a second Node in one process, say) takes them over.
+    """
+    _shared: tuple[int, int] | None = None   # (read fd, write fd) of this process' pipe
+    _current: "StopSignals | None" = None
 
     def __init__(self, on_signal: Callable[[int, signal.Signals], None], signals=STOP_SIGNALS):
         self.on_signal = on_signal
         self.count = 0
-        self._read_fd, self._write_fd = os.pipe()
-        os.set_blocking(self._write_fd, False)
-        self._watcher = threading.Thread(target=self._watch, daemon=True, name="stop-signals")
-        self._watcher.start()
+        if StopSignals._shared is None:
+            read_fd, write_fd = os.pipe()
+            os.set_blocking(write_fd, False)
+            StopSignals._shared = (read_fd, write_fd)
+            threading.Thread(target=StopSignals._watch, args=(read_fd,), daemon=True, name="stop-signals").start()
+        self._write_fd = StopSignals._shared[1]
+        StopSignals._current = self
         for signum in signals:
             signal.signal(signum, self._handler)
 
@@ -41,17 +49,19 @@ class StopSignals:
         except OSError:
             pass   # the pipe is full: hundreds of signals are already waiting to be seen
 
-    def _watch(self) -> None:
+    @staticmethod
+    def _watch(read_fd: int) -> None:
         while True:
             try:
-                data = os.read(self._read_fd, 64)
+                data = os.read(read_fd, 64)
             except OSError:
                 return
             if not data:
                 return
             for signum in data:
-                self.count += 1
-                self.on_signal(self.count, signal.Signals(signum))
+                current = StopSignals._current
+                current.count += 1
+                current.on_signal(current.count, signal.Signals(signum))
 
 
 def stop_on_signals(stop: threading.Event, who: str) -> StopSignals:
