@@ -3,9 +3,11 @@
 Python runs a signal handler in the main thread between two bytecodes, also in the middle of another
 handler or while that thread holds a lock. A handler that sets a ``threading.Event`` takes the event's lock,
 so a second Ctrl-C arriving inside the first handler deadlocks the process for good (seen: three quick
-Ctrl-C left ``launch.py all`` stuck in ``Condition.__enter__`` with zombie children). Here the handler only
-writes the signal's number to a pipe; a watcher thread reads it and calls ``on_signal(count, name)``, where
-taking locks, logging and printing are fine. ``count`` is 1 for the first signal, 2 for the second ...
+Ctrl-C left ``launch.py all`` stuck in ``Condition.__enter__`` with zombie children). Here Python's C-level
+handler writes the signal's number to a pipe (``signal.set_wakeup_fd``: at once, even while the main thread
+is blocked in C code such as a zenoh BLOCK put) and the Python handler does nothing; a watcher thread reads
+the pipe and calls ``on_signal(count, signal)``, where taking locks, logging and printing are fine. ``count``
+is 1 for the first signal, 2 for the second ...
 
 Every process stops the same way: the first signal asks for a clean stop (checkpoints written, sessions
 closed), the second exits at once (what must survive is durable against kill -9 anyway).
@@ -22,6 +24,10 @@ log = logging.getLogger("hppg.signals")
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
 
+def _recorded_by_the_wakeup_fd(_signum, _frame) -> None:
+    """The Python-level handler: nothing to do (and nothing that could take a lock)."""
+
+
 class StopSignals:
     """Install on the main thread; ``on_signal(count, signal)`` runs on the watcher thread, once per signal.
 
@@ -30,7 +36,7 @@ class StopSignals:
     _shared: tuple[int, int] | None = None   # (read fd, write fd) of this process' pipe
     _current: "StopSignals | None" = None
 
-    def __init__(self, on_signal: Callable[[int, signal.Signals], None], signals=STOP_SIGNALS):
+    def __init__(self, on_signal: Callable[[int, signal.Signals], None]):
         self.on_signal = on_signal
         self.count = 0
         if StopSignals._shared is None:
@@ -38,16 +44,10 @@ class StopSignals:
             os.set_blocking(write_fd, False)
             StopSignals._shared = (read_fd, write_fd)
             threading.Thread(target=StopSignals._watch, args=(read_fd,), daemon=True, name="stop-signals").start()
-        self._write_fd = StopSignals._shared[1]
         StopSignals._current = self
-        for signum in signals:
-            signal.signal(signum, self._handler)
-
-    def _handler(self, signum, _frame) -> None:
-        try:
-            os.write(self._write_fd, bytes([signum]))   # no lock, no allocation that could block: re-entrant
-        except OSError:
-            pass   # the pipe is full: hundreds of signals are already waiting to be seen
+        signal.set_wakeup_fd(StopSignals._shared[1], warn_on_full_buffer=False)
+        for signum in STOP_SIGNALS:
+            signal.signal(signum, _recorded_by_the_wakeup_fd)
 
     @staticmethod
     def _watch(read_fd: int) -> None:
@@ -59,6 +59,8 @@ class StopSignals:
             if not data:
                 return
             for signum in data:
+                if signum not in STOP_SIGNALS:
+                    continue   # the wakeup fd hears every signal with a Python handler; only these stop
                 current = StopSignals._current
                 current.count += 1
                 current.on_signal(current.count, signal.Signals(signum))
