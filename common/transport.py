@@ -381,7 +381,6 @@ def alive_nodes(session: zenoh.Session, keys: Keys, timeout: float = 1.0) -> lis
                   if r.ok is not None})
 
 
-
 def runs_on_router(session: zenoh.Session, timeout: float = 1.0) -> list[str]:
     """Names of the runs with at least one node present now (for messages about a wrong --run-name)."""
     return sorted({Keys.run_of(str(r.ok.key_expr)) for r in session.liveliness().get(Keys.alive_every_run(),
