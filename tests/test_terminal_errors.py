@@ -12,7 +12,6 @@ import time
 import urllib.request
 from pathlib import Path
 
-
 from common.transport import free_port
 
 ROOT = Path(__file__).resolve().parent.parent
