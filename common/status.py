@@ -7,7 +7,7 @@ import time
 
 from common.config import build_arg_parser, parse_config
 from common.summary import StatsBoard, format_table_4_1
-from common.transport import alive_nodes, open_session
+from common.transport import alive_nodes, describe_runs, open_session
 from common.wire import Keys
 
 
@@ -27,12 +27,18 @@ def main(argv: list[str]) -> int:
         nodes = alive_nodes(session, Keys(cfg.run.name))
         summary = board.summary(wall_seconds=0.0)
         board.close()
+        others = "" if nodes else describe_runs(session, cfg.run.name)
     finally:
         session.close()
     if args.json:
         print(json.dumps({"alive": nodes, **summary}, indent=2))
         return 0
-    print("alive:", ", ".join(nodes) or "(nobody)")
+    where = ", ".join(cfg.transport.connect)
+    if not nodes:
+        print(f"status: nobody is on run {cfg.run.name!r} at {where} ({others}; pick one with --run-name)",
+              file=sys.stderr)
+        return 1
+    print(f"run {cfg.run.name!r} at {where}; alive:", ", ".join(nodes))
     if board.nodes("preference"):
         print("labels (thesis table 4.1):")
         print("\n".join(format_table_4_1(summary["table_4_1"])))

@@ -43,7 +43,7 @@ FILL_EVERY_S = 2.0        # query prefs/since/<last> this often even without a v
 GAP_RETRY_S = 0.3         # retry a gap fill no faster than this
 GAP_WARN_S = 30.0         # warn when a gap in the sequence numbers stays open this long
 PUBLISHED_FILE = "reward/published_version"   # survives a lost checkpoint, so versions only grow
-STEPS_PER_TICK = 2        # training steps between checks of the bus (stops within seconds on SIGTERM)
+STEPS_PER_TICK = 1        # training steps between checks of the bus and of stop (a step can take seconds)
 
 
 def read_published(run_dir: Path) -> int:
