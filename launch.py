@@ -24,6 +24,7 @@ COMMANDS = {
     "status": ("common.status", "who is on the bus and their counters"),
     "bc": ("learner.bc", "behavioural cloning of a VPT policy on demonstrations"),
     "record": ("actors.record", "record Crafter demonstrations (scripted policy or checkpoint)"),
+    "compare": ("preference_service.compare_service", "people (or a simulated teacher) compare checkpoints: win rates, TrueSkill"),
     "eval": ("learner.evaluate", "judge a checkpoint (or --random): returns, achievements, Crafter score, videos, r̂ vs r"),
 }
 

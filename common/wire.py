@@ -197,6 +197,7 @@ class PairOffer(Message):
     left_env_reward_t: np.ndarray = array("float32", (None,), empty_default=True)   # oracle only
     right_env_reward_t: np.ndarray = array("float32", (None,), empty_default=True)
     message: str = ""
+    evaluation: bool = False              # a `launch.py compare` pair: judges agents, never trains a reward model
 
 
 LABEL_CHOICES = ("left", "right", "equal", "incomparable")

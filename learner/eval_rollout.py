@@ -132,7 +132,7 @@ class EpisodeRecord:
     seed: int
     rewards_t: np.ndarray          # float32 [T], the true reward of each step
     obs_thwc: np.ndarray           # uint8 model-input frame o_t each step acted on
-    view_thwc: np.ndarray | None   # uint8 viewing frames (kept only when asked)
+    views: dict[int, np.ndarray]   # uint8 viewing frame [H,W,3] of each step asked for (keep_view)
     unlocked: list[str]            # Crafter achievements unlocked this episode ([] elsewhere)
     blocks_placed: int | None      # MineRL: eval_metrics.blocks_placed; None elsewhere
 
@@ -145,21 +145,25 @@ class EpisodeRecord:
         return len(self.rewards_t)
 
 
-def rollout(env, agent: Agent, seed: int, max_steps: int, keep_views: bool = False,
+def rollout(env, agent: Agent, seed: int, max_steps: int, keep_view: Callable[[int], bool] | None = None,
             on_view: Callable[[np.ndarray], None] | None = None) -> EpisodeRecord:
-    """One episode from ``env.reset(seed=seed)``; ``on_view`` gets each viewing frame (for a streamed video)."""
+    """One episode from ``env.reset(seed=seed)``. ``keep_view(t)`` says which steps' viewing frames to keep (for
+    clips; a whole long episode at viewing size would not fit in memory); ``on_view`` gets every viewing frame
+    (for a streamed video)."""
     obs, _ = env.reset(seed=seed)
     agent.reset()
-    obs_list, views, rewards = [], [], []
+    obs_list, rewards = [], []
+    views: dict[int, np.ndarray] = {}
     info: dict = {}
     uses: list[bool] = []
     minerl = hasattr(env, "minerl_action")
     first = True
-    for _ in range(max_steps):
-        if keep_views or on_view is not None:
+    for t in range(max_steps):
+        keep = keep_view is not None and keep_view(t)
+        if keep or on_view is not None:
             view = env.view()
-            if keep_views:
-                views.append(view)
+            if keep:
+                views[t] = view
             if on_view is not None:
                 on_view(view)
         action = agent.act(obs, first)
@@ -173,5 +177,5 @@ def rollout(env, agent: Agent, seed: int, max_steps: int, keep_views: bool = Fal
             break
     counts = info.get("achievements") if isinstance(info, dict) else None
     return EpisodeRecord(seed, np.asarray(rewards, np.float32), np.stack(obs_list).astype(np.uint8),
-                         np.stack(views).astype(np.uint8) if keep_views else None,
+                         views,
                          unlocked(counts) if isinstance(counts, dict) else [], blocks_placed(uses) if minerl else None)

@@ -28,6 +28,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import torch
 from tqdm import tqdm
 
 from common.config import ConfigError, build_arg_parser, load_config, parse_config
@@ -60,6 +61,7 @@ def main(argv: list[str]) -> int:
             cfg = load_config(args)
         except ConfigError as exc:
             parser.error(f"{saved}: {exc}")
+    torch.set_num_threads(1)   # one frame at a time, as the actors step: more threads only contend (3x slower here)
     env = make_env(cfg.env, seed=args.seed)
     spec = "random" if args.random else (args.checkpoint or cfg.run.run_dir)
     try:

@@ -14,6 +14,9 @@ Rules (issue 7):
 - A fraction ``double_label_fraction`` of new pairs wants labels from two distinct labellers, for
   agreement statistics (the thesis' "inconsistency between labellers").
 - ``incomparable`` labels are stored but never become a preference (thesis §3.3.2).
+- An evaluation core (``evaluation=True``, ``launch.py compare``) serves only the pairs its caller added with
+  :meth:`add_pair`, marks every offer as evaluation, never evicts, and no label of it ever becomes a
+  preference: what people say about agents never trains the reward model.
 """
 from __future__ import annotations
 
@@ -56,8 +59,10 @@ def new_id() -> str:
 
 class PreferenceCore:
     def __init__(self, run_dir: str | Path, cfg: PreferenceConfig, task_text: str = "",
-                 clock: Callable[[], float] = time.time, rng: np.random.Generator | None = None):
+                 clock: Callable[[], float] = time.time, rng: np.random.Generator | None = None,
+                 evaluation: bool = False):
         self.cfg = cfg
+        self.evaluation = evaluation
         self.task_text = task_text
         self.clock = clock
         self.rng = rng or np.random.default_rng()
@@ -100,7 +105,8 @@ class PreferenceCore:
                 self.clips.delete(obs_name, clip_name)
                 raise
             self.counters["segments_received"] += 1
-            self._evict()
+            if not self.evaluation:   # evaluation clips wait unpaired until add_pair; nothing is spare
+                self._evict()
             return "stored"
 
     def _evict(self) -> None:
@@ -140,7 +146,7 @@ class PreferenceCore:
             ranker = self.ranker if self.cfg.selection == "disagreement" else None
             with self.store.transaction():
                 pair, lease = self._lease_in_txn(labeller, now)
-                if pair is None and ranker is None:
+                if pair is None and ranker is None and not self.evaluation:
                     self._insert_pairs(self._draw_candidates(8)[:1], "random", now)
                     pair, lease = self._lease_in_txn(labeller, now)
             if pair is not None or ranker is None:
@@ -174,14 +180,17 @@ class PreferenceCore:
     def _offer(self, req: PairRequest, pair: PairRow | None, lease: LeaseRow | None, now: float) -> PairOffer:
         labelled, waiting = self._progress(req.labeller, now)
         if pair is None:
+            message = ("every evaluation pair is labelled or leased" if self.evaluation else
+                       "no pair is waiting: the actors have not sent enough segments yet")
             return PairOffer(status="none", labelled=labelled, waiting=waiting, task_text=self.task_text,
-                             message="no pair is waiting: the actors have not sent enough segments yet")
+                             message=message, evaluation=self.evaluation)
         self.counters["pairs_served"] += 1
         left, right = self.store.segment(pair.left_id), self.store.segment(pair.right_id)
         offer = PairOffer(status="ok", pair_id=pair.pair_id, lease_id=lease.lease_id,
                           lease_expires_s=max(lease.expires_at - now, 0.0),
                           left_segment_id=left.segment_id, right_segment_id=right.segment_id,
-                          task_text=self.task_text, labelled=labelled, waiting=waiting)
+                          task_text=self.task_text, labelled=labelled, waiting=waiting,
+                          evaluation=self.evaluation)
         if req.want_clips:
             offer.left_clip = self.clips.read_clip(left.clip_file)
             offer.right_clip = self.clips.read_clip(right.clip_file)
@@ -239,6 +248,28 @@ class PreferenceCore:
         self.counters[f"pairs_made_{method}"] += made
         return made
 
+    def add_pair(self, left_id: str, right_id: str, method: str = "evaluation") -> str:
+        """Insert the pair (left, right) as given (``launch.py compare`` chooses its pairs); returns its id."""
+        with self._lock, self.store.transaction():
+            for segment_id in (left_id, right_id):
+                if self.store.segment(segment_id) is None:
+                    raise ValueError(f"add_pair: no segment {segment_id}")
+            pair_id = new_id()
+            self.store.insert_pair(PairRow(pair_id, left_id, right_id, self.clock(), method, 1, 0, 0))
+            self.store.mark_paired(left_id)
+            self.store.mark_paired(right_id)
+            return pair_id
+
+    def open_pairs(self) -> int:
+        """Pairs still wanting a label."""
+        with self._lock:
+            return self.store.count_open_pairs()
+
+    def games(self) -> list[tuple[str, str, str]]:
+        """(left actor, right actor, choice) of every label: who played whom and who won."""
+        with self._lock:
+            return [tuple(row) for row in self.store.labelled_pairs_by_actor()]
+
     def _obs(self, segment_id: str) -> np.ndarray:
         return self.clips.read_obs(self.store.segment(segment_id).obs_file)
 
@@ -263,7 +294,7 @@ class PreferenceCore:
                 self.store.insert_label(LabelRow(msg.label_id, msg.pair_id, msg.lease_id, msg.labeller,
                                                  msg.choice, mu, float(msg.time_taken_s), now))
                 self.store.use_lease_and_count(msg.lease_id, msg.pair_id)
-                seq = None if mu is None else self.store.insert_pref(msg.label_id, msg.pair_id, pair.left_id,
+                seq = None if mu is None or self.evaluation else self.store.insert_pref(msg.label_id, msg.pair_id, pair.left_id,
                                                                      pair.right_id, mu)
             # committed: from here on the label survives kill -9
             self.counters["labels_stored"] += 1

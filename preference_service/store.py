@@ -304,6 +304,17 @@ class Store:
         rows = self.db.execute("SELECT choice, COUNT(*) FROM labels GROUP BY choice").fetchall()
         return {choice: int(n) for choice, n in rows}
 
+    def labelled_pairs_by_actor(self) -> list[tuple[str, str, str]]:
+        """(left segment's actor, right segment's actor, choice) of every label, oldest first."""
+        return self.db.execute(
+            "SELECT sl.actor_id, sr.actor_id, l.choice FROM labels l JOIN pairs p ON p.pair_id=l.pair_id "
+            "JOIN segments sl ON sl.segment_id=p.left_id JOIN segments sr ON sr.segment_id=p.right_id "
+            "ORDER BY l.rowid").fetchall()
+
+    def count_open_pairs(self) -> int:
+        (n,) = self.db.execute("SELECT COUNT(*) FROM pairs WHERE closed=0").fetchone()
+        return int(n)
+
     def double_labelled(self) -> list[tuple[str, str]]:
         """(choice, choice) of the first two labels of every pair labelled by two labellers."""
         rows = self.db.execute("SELECT pair_id, choice FROM labels WHERE pair_id IN "

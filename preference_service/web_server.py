@@ -75,7 +75,7 @@ class LabelApp:
             return self._unreachable(f"connected to {self.endpoints}, but no preference service answers; is the "
                                      f"training run (launch.py all / launch.py preference) up?")
         base = {"labeller": self.labeller, "labelled": offer.labelled, "waiting": offer.waiting,
-                "task_text": offer.task_text}
+                "task_text": offer.task_text, "evaluation": offer.evaluation}
         if offer.status != "ok":
             return {**base, "status": "none", "message": offer.message or "no pair is waiting yet"}
         with self._lock:

@@ -43,7 +43,9 @@ function showPair(d) {
     v.src = d[side + "_url"];
     v.play().catch(() => {});
   }
-  banner("", ""); setButtons(true);
+  if (d.evaluation) banner("Evaluation round: you are comparing two agents; this answer does not train the reward model.", "info");
+  else banner("", "");
+  setButtons(true);
 }
 
 async function loadPair() {
