@@ -15,6 +15,10 @@ Writes to --out: ``bc.weights`` (VPT format: torch.save(state_dict)), ``bc.safet
 (describes the policy, so ``load_vpt(bc.model, bc.weights)`` loads it), ``initial.weights`` (the start, when
 it was not a file), ``metrics/bc.jsonl``, ``tensorboard/bc/``, ``checkpoint/`` (``--resume`` continues from it),
 ``split.json`` and the resolved config. Bad demonstration files are reported by name and line and skipped.
+
+``--search N`` runs a random search of N trials instead (``learner/bc_search.py``: learning rate, weight decay,
+λ, batch size, frozen layers; each trial at most ``--trial-batches``, scored on the validation split) and writes
+``search/results.tsv`` and ``search/best.json``; ``--resume`` continues it.
 """
 from __future__ import annotations
 
@@ -40,6 +44,10 @@ def build_parser():
     parser.add_argument("--resume", action="store_true", help="continue from <out>/checkpoint")
     parser.add_argument("--device", default="auto", help="torch device: auto (cuda if available) | cpu | cuda")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument("--search", type=int, metavar="N", help="random search: N trials (learner/bc_search.py)")
+    parser.add_argument("--trial-batches", type=int, default=2000, help="--search: batches per trial (thesis: 2000)")
+    parser.add_argument("--search-seed", type=int, default=0, help="--search: seed of the trials' values")
+    parser.add_argument("--search-space", default="", help="--search: e.g. 'lr=1e-6:1e-4,batch_size=8|16'")
     return parser
 
 
@@ -87,6 +95,11 @@ def main(argv: list[str]) -> int:
             raise ConfigError("bc: no demonstrations: give --data DIR (or bc.data)")
         if args.out:
             cfg.run.run_dir = args.out
+        if args.search is not None:
+            from learner.bc_search import parse_space
+            if args.search < 1 or args.trial_batches < 1:
+                raise ConfigError(f"--search and --trial-batches must be ≥ 1, got {args.search}, {args.trial_batches}")
+            space = parse_space(args.search_space)
     except ConfigError as exc:
         print(f"launch.py bc: {exc}", file=sys.stderr)
         return 2
@@ -118,6 +131,16 @@ def main(argv: list[str]) -> int:
     if not from_file and not args.resume:
         save_weights(policy, out / "initial.weights")
     device = args.device if args.device != "auto" else ("cuda" if torch.cuda.is_available() else "cpu")
+    if args.search is not None:
+        from learner.bc_search import run_search
+        try:
+            result = run_search(policy, reference, cfg, out, train, val, spec, args.search, args.trial_batches,
+                                args.search_seed, space, args.resume, device, not args.no_progress)
+        except ConfigError as exc:
+            print(f"launch.py bc: {exc}", file=sys.stderr)
+            return 2
+        print(json.dumps(result))
+        return 0
     trainer = BCTrainer(policy, reference, cfg.bc, out, device=device, progress_bar=not args.no_progress)
     if args.resume and trainer.load_checkpoint():
         print(f"bc: resumed from {out / 'checkpoint'} at batch {trainer.progress.batches}", file=sys.stderr)

@@ -107,7 +107,9 @@ def roll_out_and_pair(core: PreferenceCore, specs: dict[str, str], cfg, plan: Cl
     """Every agent plays every episode; matching clips go into the core, then the pairs. Returns pairs made."""
     torch.set_num_threads(1)   # one frame at a time, as the actors step: more threads only contend
     env = make_env(cfg.env, seed=seed)
-    agents = {name: load_agent(spec, env, cfg, seed, name=name) for name, spec in specs.items()}
+    # each agent samples its actions from a generator of its own (same worlds, independent choices)
+    agents = {name: load_agent(spec, env, cfg, seed + 1000 * (i + 1), name=name)
+              for i, (name, spec) in enumerate(specs.items())}
     starts_by_episode = {}
     for k in range(episodes):
         records = {name: rollout(env, agent, seed + k, plan.max_steps, keep_view=plan.in_clip)

@@ -8,6 +8,7 @@ skipped, unless ``HPPG_REQUIRE_BROWSER=1`` (CI sets it) turns their absence into
 """
 from __future__ import annotations
 
+import json
 import os
 import re
 import shutil
@@ -120,3 +121,37 @@ def test_chromium_plays_both_clips_and_key_1_stores_one_label(bus, driver):
     ack = driver.execute_script("return window.hppgState.lastAck")
     assert ack["status"] == "stored"
     _wait(lambda: driver.find_element("id", "labelled").text == "1", 30, "progress to show 1 labelled")
+
+
+def test_chromium_plays_a_comparison_pair_marked_as_evaluation(bus, driver):
+    """``launch.py compare`` (two random agents, one matching clip each) serves its pair to the same labelling
+    client; Chromium plays both clips under the evaluation banner, key 2 stores the label, compare reports it."""
+    compare = bus.start("preference_service.compare_service",
+                        ["--a", "random", "--b", "random", "--episodes", "1", "--clip-len", "20",
+                         "--clips-per-episode", "1", "--name", "web", "--max-wait-s", "150",
+                         "--set", "env.max_episode_steps=20", "--set", "env.view_size=128"], log_name="compare")
+    client = bus.start("preference_service.label_client",
+                       ["--labeller", "browser-eve", "--port", "0", "--run-name", f"{bus.run_name}-compare"],
+                       log_name="label")
+    driver.get(_page_url(client))
+    _wait(lambda: driver.execute_script("return window.hppgState.pair !== null"), 90, "the comparison pair on the page")
+    assert "Evaluation round" in driver.find_element("id", "banner").text
+
+    def playing():
+        states = driver.execute_script(
+            "return ['left','right'].map(id => { const v = document.getElementById(id);"
+            " return [v.readyState, v.currentTime, v.videoWidth, v.paused, v.error && v.error.code]; })")
+        return states if all(s[0] >= 2 and s[1] > 0.3 and not s[3] for s in states) else None
+
+    states = _wait(playing, 30, "both comparison clips playing")
+    assert all(s[2] == 128 and s[4] is None for s in states)
+    driver.find_element("tag name", "body").send_keys("2")
+    assert compare.wait(timeout=60) == 0                       # its only pair labelled: compare reports and exits
+    report = json.loads((bus.run_dir / "compare" / "web" / "compare.json").read_text())
+    assert report["games"] == 1 and report["open_pairs"] == 0
+    db = bus.run_dir / "compare" / "web" / "preference" / "preferences.sqlite"
+    con = sqlite3.connect(str(db))
+    rows = con.execute("SELECT choice, labeller FROM labels").fetchall()
+    prefs = con.execute("SELECT COUNT(*) FROM prefs").fetchone()[0]
+    con.close()
+    assert rows == [("right", "browser-eve")] and prefs == 0  # stored, and never a preference for a reward model
