@@ -75,3 +75,24 @@ def test_unknown_task_is_refused():
     with pytest.raises(ValueError, match="BASALT"):
         make_minerl_env("MineRLTreechop-v0", EnvConfig())
     assert len(BASALT_TASKS) == 4
+
+
+def test_eval_rollout_counts_blocks_placed_as_the_thesis_measures():
+    from learner.eval_report import episode_entry, summarise
+    from learner.eval_rollout import Agent, rollout
+    use = next(b for b in range(8641) if agent_to_env(b, 60).get("use") == 1)
+    idle = next(b for b in range(8641) if agent_to_env(b, 60).get("use") == 0)
+    pattern = [use, idle, use, use, idle, idle, use]                  # 4 presses of `use` in 7 steps
+    step = {"t": 0}
+
+    def act(obs, first):
+        button = pattern[step["t"] % len(pattern)]
+        step["t"] += 1
+        return {"buttons": button, "camera": 60}
+
+    env = MineRLAgentEnv(OldGymMineRL(), "MineRLBasaltBuildVillageHouse-v0", max_episode_steps=7, view_size=32)
+    record = rollout(env, Agent("scripted", "scripted", act, lambda: step.update(t=0)), seed=0, max_steps=50)
+    assert record.length == 7 and record.blocks_placed == 4 and record.unlocked == []
+    entry = episode_entry(0, record, None, None)
+    assert entry["blocks_placed"] == 4
+    assert summarise([record], [entry], crafter=False, predicted=None, reward_version=None)["mean_blocks_placed"] == 4
