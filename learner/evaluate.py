@@ -68,7 +68,10 @@ def main(argv: list[str]) -> int:
         agent = load_agent(spec, env, cfg, args.seed)
     except AgentError as exc:
         parser.error(str(exc))
-    scorer = newest_reward_scorer(cfg.run.run_dir, cfg)
+    try:
+        scorer = newest_reward_scorer(cfg.run.run_dir, cfg)
+    except Exception as exc:   # a reward checkpoint of another architecture, or a damaged file
+        parser.error(f"{Path(cfg.run.run_dir) / 'reward' / 'checkpoint.pt'}: cannot load the reward model: {exc}")
     out = Path(args.out) if args.out else Path(cfg.run.run_dir) / "eval" / f"{agent.name}-{time.strftime('%Y%m%d-%H%M%S')}"
     out.mkdir(parents=True, exist_ok=True)
     crafter = cfg.env.spec == "crafter"

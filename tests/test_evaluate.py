@@ -129,3 +129,13 @@ def test_eval_without_reward_model_reports_no_correlation(tmp_path):
     assert line["reward_version"] is None and "reward_correlation" not in line
     assert report["per_episode"][0]["video"] is None and "predicted_reward_t" not in report["per_episode"][0]
     assert Path(line["out"]).parent == tmp_path / "eval"
+
+
+def test_eval_with_a_damaged_reward_checkpoint_fails_naming_it(tmp_path):
+    _tiny_run(tmp_path)
+    (tmp_path / "reward").mkdir()
+    (tmp_path / "reward" / "checkpoint.pt").write_bytes(b"not a checkpoint")
+    done = subprocess.run([sys.executable, str(ROOT / "launch.py"), "eval", "--run-dir", str(tmp_path),
+                           "--episodes", "1"], capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert done.returncode == 2 and "cannot load the reward model" in done.stderr
+    assert str(tmp_path / "reward" / "checkpoint.pt") in done.stderr
