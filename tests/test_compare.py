@@ -24,7 +24,7 @@ from preference_service.core import PreferenceCore
 from tests.bus import ROOT
 from tests.test_preference_core import label_for, make_segment
 
-pytestmark = pytest.mark.timeout(240)
+pytestmark = pytest.mark.timeout(480)   # ~20 s on an idle 2-core machine; generous for a loaded one
 
 
 def test_clip_plan_positions_and_kept_steps():
@@ -92,7 +92,7 @@ def test_compare_with_a_simulated_teacher_ranks_the_better_checkpoint_first(tmp_
          "--c", str(tmp_path / "idler" / "policy.safetensors"), "--episodes", "2", "--clip-len", "20",
          "--clips-per-episode", "2", "--name", "t", "--labeller", "synthetic", "--max-wait-s", "150",
          "--run-dir", str(run), "--set", "env.max_episode_steps=40", "--set", "env.view_size=64"],
-        capture_output=True, text=True, timeout=220, cwd=ROOT)
+        capture_output=True, text=True, timeout=420, cwd=ROOT)
     assert done.returncode == 0, done.stderr[-3000:]
     line = json.loads(done.stdout.strip().splitlines()[-1])
     report = json.loads((run / "compare" / "t" / "compare.json").read_text())
