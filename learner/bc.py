@@ -18,7 +18,7 @@ it was not a file), ``metrics/bc.jsonl``, ``tensorboard/bc/``, ``checkpoint/`` (
 
 ``--search N`` runs a random search of N trials instead (``learner/bc_search.py``: learning rate, weight decay,
 λ, batch size, frozen layers; each trial at most ``--trial-batches``, scored on the validation split) and writes
-``search/results.tsv`` and ``search/best.json``; ``--resume`` continues it.
+``search/results.tsv``, ``search/best.json`` and ``search/best.toml``; ``--resume`` continues it.
 """
 from __future__ import annotations
 

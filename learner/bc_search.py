@@ -11,7 +11,9 @@ only the π head and last layer train) from lists. ``--search-space 'lr=1e-6:1e-
 ranges or choices. Trial k's values depend only on ``--search-seed`` and k, so a resumed search draws the same
 trials: ``<out>/search/results.jsonl`` has one line per finished trial and is read back with ``--resume``; an
 interrupted trial continues from its own checkpoint (``<out>/search/trial-KKK/checkpoint``). After each trial
-``results.tsv`` (the table, best first) and ``best.json`` (the best trial's bc settings) are rewritten.
+``results.tsv`` (the table, best first) and ``best.json`` (the best trial's bc settings) are rewritten; at the end
+``best.toml`` is the whole config with the best trial's ``[bc]`` (and the run's own ``bc.max_batches``), for
+``launch.py bc --config <out>/search/best.toml``.
 """
 from __future__ import annotations
 
@@ -23,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from common.config import BCConfig, ConfigError
+from common.config import BCConfig, ConfigError, dump_toml
 
 
 @dataclass(frozen=True)
@@ -160,6 +162,10 @@ def run_search(policy, reference, cfg, out: Path, train, val, spec, trials: int,
         if torch.cuda.is_available():
             torch.cuda.empty_cache()
     best = write_table(folder, rows, space)
+    if best is not None:   # a config file to train with: the best trial's settings, the run's own length
+        best_cfg = copy.deepcopy(cfg)
+        best_cfg.bc = replace(BCConfig(**best["bc"]), max_batches=cfg.bc.max_batches)
+        (folder / "best.toml").write_text(dump_toml(best_cfg))
     return {"bc_search": str(folder), "trials": len(rows), "trial_batches": trial_batches,
             "best_trial": best["trial"] if best else None, "best_val_nll": best["val_nll"] if best else None,
             "best": best["values"] if best else None}

@@ -48,6 +48,9 @@ def test_two_trial_search_writes_table_and_best_config_and_resumes(tmp_path, cap
     best = min(rows, key=lambda r: r["val_nll"])
     best_json = json.loads((folder / "best.json").read_text())
     assert best_json["trial"] == summary["best_trial"] == best["trial"] and best_json["bc"] == best["bc"]
+    import tomllib
+    best_toml = tomllib.loads((folder / "best.toml").read_text())["bc"]
+    assert best_toml["lr"] == best["values"]["lr"] and best_toml["batch_size"] == best["values"]["batch_size"]
     table = (folder / "results.tsv").read_text().splitlines()
     assert table[0].split("\t")[:6] == ["trial", "lr", "weight_decay", "kl_weight", "batch_size", "freeze"]
     assert len(table) == 3 and table[1].split("\t")[0] == str(best["trial"])    # best first
