@@ -77,15 +77,19 @@ def main(argv: list[str]) -> int:
         plan = ClipPlan(args.clip_len or cfg.actor.segment_len, args.clips_per_episode, cfg.env.max_episode_steps)
     except ValueError as exc:
         parser.error(str(exc))
+    torch.set_num_threads(1)   # one frame at a time, as the actors step: more threads only contend
+    env = make_env(cfg.env, seed=args.seed)
+    try:   # each agent samples from a generator of its own: same worlds, independent choices
+        agents = {name: load_agent(spec, env, cfg, args.seed + 1000 * (i + 1), name=name)
+                  for i, (name, spec) in enumerate(specs.items())}
+    except AgentError as exc:
+        parser.error(str(exc))
     out = Path(cfg.run.run_dir) / "compare" / (args.name or time.strftime("%Y%m%d-%H%M%S"))
     core = PreferenceCore(out, cfg.preference, task_text(cfg.env.spec, cfg.preference.task_text),
                           rng=np.random.default_rng(args.seed), evaluation=True)
     try:
         if core.open_pairs() == 0 and not core.games():
-            try:
-                made = roll_out_and_pair(core, specs, cfg, plan, args.episodes, args.seed)
-            except AgentError as exc:
-                parser.error(str(exc))
+            made = roll_out_and_pair(core, env, agents, plan, args.episodes, args.seed)
             log.info("%d evaluation pairs of %d agents in %s", made, len(specs), out)
         else:
             log.info("continuing %s: %d pairs still open", out, core.open_pairs())
@@ -97,19 +101,14 @@ def main(argv: list[str]) -> int:
                   "table_4_1": table_4_1({c: n for c, n in core.store.count_labels_by_choice().items()})}
     finally:
         core.close()
+        env.close()
     (out / "compare.json").write_text(json.dumps(report, indent=1))
     print(json.dumps({k: v for k, v in report.items() if k != "table_4_1"}))
     return 0
 
 
-def roll_out_and_pair(core: PreferenceCore, specs: dict[str, str], cfg, plan: ClipPlan, episodes: int,
-                      seed: int) -> int:
+def roll_out_and_pair(core: PreferenceCore, env, agents: dict, plan: ClipPlan, episodes: int, seed: int) -> int:
     """Every agent plays every episode; matching clips go into the core, then the pairs. Returns pairs made."""
-    torch.set_num_threads(1)   # one frame at a time, as the actors step: more threads only contend
-    env = make_env(cfg.env, seed=seed)
-    # each agent samples its actions from a generator of its own (same worlds, independent choices)
-    agents = {name: load_agent(spec, env, cfg, seed + 1000 * (i + 1), name=name)
-              for i, (name, spec) in enumerate(specs.items())}
     starts_by_episode = {}
     for k in range(episodes):
         records = {name: rollout(env, agent, seed + k, plan.max_steps, keep_view=plan.in_clip)
@@ -122,8 +121,7 @@ def roll_out_and_pair(core: PreferenceCore, specs: dict[str, str], cfg, plan: Cl
         log.info("episode %d: %s; %d clip positions", k, ", ".join(f"{n} return {r.total:.1f}"
                                                                 for n, r in records.items()),
                  len(starts_by_episode[k]))
-    env.close()
-    pairs = plan_pairs(list(specs), episodes, starts_by_episode, core.rng)
+    pairs = plan_pairs(list(agents), episodes, starts_by_episode, core.rng)
     for left, right in pairs:
         core.add_pair(left, right)
     return len(pairs)
