@@ -14,8 +14,8 @@ import importlib
 import os
 import sys
 
-# opencv's bundled FFmpeg warns once per clip that the VP80 tag "is not supported", then writes VP8 as asked
-# (preference_service/clips.py): read only at import, so set before any module imports cv2
+# opencv's own warnings (read only at import, so set before any module imports cv2); its FFmpeg wrapper's
+# per-clip "VP80 tag is not supported" line bypasses this and is silenced in preference_service/clips.py
 os.environ.setdefault("OPENCV_LOG_LEVEL", "ERROR")
 
 COMMANDS = {

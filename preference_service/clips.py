@@ -2,17 +2,21 @@
 
 Viewing clips are VP8 in a WebM container, written with opencv-python-headless' bundled FFmpeg
 (``fourcc VP80``). VP8/WebM plays in every Chromium build (Debian's included, which lacks the
-proprietary H.264 decoder), and needs no extra dependency (opencv warns once per clip, "tag
-0x30385056/'VP80' is not supported with codec id 139", then writes VP8; ``launch.py`` sets
-``OPENCV_LOG_LEVEL=ERROR`` before cv2 is imported, the only way to quiet it); ``tests/test_browser_label.py``
+proprietary H.264 decoder), and needs no extra dependency (opening a writer, opencv's FFmpeg wrapper prints "tag
+0x30385056/'VP80' is not supported with codec id 139" with a bare ``fprintf(stderr)`` that no log level silences
+in opencv 5, then writes VP8; :func:`_quiet_stderr` points file descriptor 2 at /dev/null for that call only);
+``tests/test_browser_label.py``
 proves it in a real headless Chromium. Files are written with :func:`common.fsutil.atomic_write` (temporary
 name, fsync, rename, fsync of the folder), so neither a crash nor a power loss leaves a half-written clip under
 a name the database points to.
 """
 from __future__ import annotations
 
+import contextlib
 import os
+import sys
 import tempfile
+import threading
 from pathlib import Path
 
 import cv2
@@ -22,6 +26,23 @@ from common.fsutil import atomic_write
 
 CLIP_MIME = 'video/webm; codecs="vp8"'
 _FOURCC = cv2.VideoWriter_fourcc(*"VP80")
+_STDERR_LOCK = threading.Lock()
+
+
+@contextlib.contextmanager
+def _quiet_stderr():
+    """File descriptor 2 to /dev/null while opencv opens a writer (its one line per clip is noise)."""
+    with _STDERR_LOCK:
+        sys.stderr.flush()
+        saved, null = os.dup(2), os.open(os.devnull, os.O_WRONLY)
+        try:
+            os.dup2(null, 2)
+            yield
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+            os.close(null)
+
 
 class ClipError(RuntimeError):
     """A clip could not be encoded or read."""
@@ -35,7 +56,9 @@ class WebmWriter:
         self.path = Path(path)
         self.pad_h, self.pad_w = height % 2, width % 2   # the encoder's 4:2:0 chroma wants even sides
         self.frames = 0
-        self._writer = cv2.VideoWriter(str(self.path), _FOURCC, float(fps), (width + self.pad_w, height + self.pad_h))
+        with _quiet_stderr():
+            self._writer = cv2.VideoWriter(str(self.path), _FOURCC, float(fps),
+                                           (width + self.pad_w, height + self.pad_h))
         if not self._writer.isOpened():
             raise ClipError("opencv's FFmpeg cannot open a VP8/WebM writer")
 
