@@ -196,7 +196,7 @@ class PreferenceBuffer:
 
     def add(self, sample: PreferenceSample, extra: bool = False) -> None:
         """Buffer one preference; beyond ``capacity`` labels the oldest label goes. ``extra`` pairs (not labels:
-        demonstration pairs) are kept outside the capacity until :meth:`discard`\ ed."""
+        demonstration pairs) are kept outside the capacity until :meth:`discard` is called."""
         sample.validate()
         if self.frame_shape is None:
             self.frame_shape = sample.obs_a_thwc.shape[1:]

@@ -69,9 +69,10 @@ def test_ten_thousand_malformed_messages_are_counted_and_harmless(bus):
     board = StatsBoard(bus.router, bus.cfg.run.name)
     session, keys = bus.router, wire.Keys(bus.cfg.run.name)
     try:
-        def up() -> bool:   # ... and past their first real work (the first clip encode loads FFmpeg's libraries)
+        def up() -> bool:   # ... and past their first real work (the first clip encode loads FFmpeg's libraries);
+            # with no labeller the learner holds no reward model, so it is up once it waits for one
             return all(board.nodes(s) for s in SERVICES) and board.value("preference", "segments_received") > 0 \
-                and board.value("learner", "learner_updates") > 0
+                and board.value("learner", "waiting_for_reward") > 0
         assert wait_for(up, 240, interval=0.5), {s: bus.log(s)[-1500:] for s in SERVICES}
         factory = PayloadFactory(seed=15)
         targets = plan(keys)
