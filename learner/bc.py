@@ -17,7 +17,8 @@ pass over the whole batch); by default the micro-batch is the most lanes whose a
 ``bc.memory_budget_gb`` (0 = min(4 GB, half the memory available)), measured with one probe forward at start.
 When even one lane cannot fit, bc stops at start with a message naming the setting to change.
 
-``--set bc.freeze=true`` trains only the π head and the last layer. The episodes are split 80/20 by episode (``bc.val_fraction``, ``bc.split_seed``); validation NLL is logged before, during and after.
+``--set bc.freeze=true`` trains only the π head and the last layer. The episodes are split 80/20 by episode
+(``bc.val_fraction``, ``bc.split_seed``); validation NLL is logged before, during and after.
 
 Writes to --out: ``bc.weights`` (VPT format: torch.save(state_dict)), ``bc.safetensors``, ``bc.model``
 (describes the policy, so ``load_vpt(bc.model, bc.weights)`` loads it), ``initial.weights`` (the start, when

@@ -8,8 +8,9 @@ policies on the same history.
 
 Loss per batch = Σ_{b,t valid} [−log π_θ(a_t|o_≤t) + λ·KL(π_θ(·|o_≤t) ‖ π_orig(·|o_≤t))] / #valid, i.e. the
 thesis' per-sample loss averaged like its ``/batch_size``. The batch goes through the network ``micro_batch``
-lanes at a time with gradients summed (``learner/bc_memory.py``), so the defaults fit in memory. Adam(lr, weight_decay), grad-norm clip,
-ReduceLROnPlateau on the mean training loss every ``scheduler_every`` batches; validation NLL on held-out
+lanes at a time with gradients summed (``learner/bc_memory.py``), so the defaults fit in memory.
+Adam(lr, weight_decay), grad-norm clip, ReduceLROnPlateau on the mean training loss every ``scheduler_every``
+batches; validation NLL on held-out
 episodes; resumable checkpoints (policy + optimiser + scheduler + counters + finished episodes).
 """
 from __future__ import annotations

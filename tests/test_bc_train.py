@@ -221,7 +221,8 @@ def test_micro_batches_of_lanes_give_the_same_step_as_the_whole_batch(tmp_path):
         policy = tiny_policy(seed=0)
         cfg = BCConfig(num_workers=0, micro_batch=micro, lr=1e-2, kl_weight=0.3)
         trainer = BCTrainer(policy, tiny_policy(seed=1), cfg, tmp_path / f"m{micro}", progress_bar=False)
-        metrics, state, _ = trainer.train_step(batch, policy.initial_state(lanes), trainer.reference.initial_state(lanes))
+        metrics, state, _ = trainer.train_step(batch, policy.initial_state(lanes),
+                                               trainer.reference.initial_state(lanes))
         trainer.close()
         results[micro] = (metrics, {k: v.detach().clone() for k, v in policy.state_dict().items()}, state)
     whole_metrics, whole_params, whole_state = results[lanes]
