@@ -3,7 +3,8 @@
 Publishes trajectory chunks on ``traj/<actor>`` (BLOCK: never silently lost) and segments on
 ``segments/<actor>`` (may drop), and picks up new policy weights between chunks (``weights/policy``;
 a late joiner fetches the latest by query and waits for the first version before acting, so every
-chunk it sends was produced by weights the learner knows).
+chunk it sends was produced by weights the learner knows). Flow control (``actors/flow.py``) waits for a new
+version between batches, except while the learner's stats say it waits for its first reward model.
 """
 from __future__ import annotations
 
@@ -20,6 +21,7 @@ from common.models.factory import make_policy
 from actors.flow import ChunkCredit
 from common.transport import Node, WeightsFollower, alive_nodes
 from common.weights_blob import WeightsBlobError, unpack_state
+from common.wire import Stats
 
 log = logging.getLogger("hppg.actor")
 
@@ -61,6 +63,7 @@ def main(argv: list[str]) -> int:
             return chunks_per_version(cfg, lambda: _count_actors(node))
 
         credit = ChunkCredit(share(), cfg.actor.chunks_ahead)
+        learner = LearnerWatch(node)
         while not node.stop.is_set():
             chunks, segments = core.collect_chunk()
             for chunk in chunks:
@@ -70,8 +73,8 @@ def main(argv: list[str]) -> int:
             credit.spend()
             version = core.policy_version
             _apply(follower.poll(), policy, core, node)
-            if core.policy_version == version and credit.exhausted():
-                _wait_for_newer_weights(node, follower, policy, core, cfg.actor.max_wait_for_weights_s)
+            if core.policy_version == version and credit.exhausted() and not learner.waiting_for_reward():
+                _wait_for_newer_weights(node, follower, policy, core, cfg.actor.max_wait_for_weights_s, learner)
             if core.policy_version != version or credit.exhausted():   # a new version, or waited long enough
                 credit.on_new_version(core.policy_version - version, share())
             if cfg.actor.max_env_steps and core.env_steps >= cfg.actor.max_env_steps:
@@ -97,12 +100,30 @@ def _count_actors(node: Node) -> int:
     return sum(1 for key in alive_nodes(node.session, node.keys, timeout=0.5) if key.startswith("alive/actor/"))
 
 
-def _wait_for_newer_weights(node: Node, follower: WeightsFollower, policy, core, max_wait_s: float) -> None:
-    """Flow control: block until the learner publishes a newer version (or ``max_wait_s`` passes)."""
+class LearnerWatch:
+    """The learner's stats: whether it is waiting for its first reward model (then it trains nothing and
+    publishes no version, and actors keep collecting so that segments, labels and that model can come)."""
+
+    def __init__(self, node: Node):
+        self._inbox = node.subscribe(node.keys.stats_of("learner"), Stats, capacity=4, when_full="drop_oldest")
+        self._waiting = False
+
+    def waiting_for_reward(self) -> bool:
+        for _key, stats in self._inbox.drain():
+            self._waiting = stats.counters.get("waiting_for_reward", 0.0) > 0
+        return self._waiting
+
+
+def _wait_for_newer_weights(node: Node, follower: WeightsFollower, policy, core, max_wait_s: float,
+                            learner: LearnerWatch | None = None) -> None:
+    """Flow control: block until the learner publishes a newer version (or ``max_wait_s`` passes, or the learner
+    says it waits for a reward model)."""
     started = time.monotonic()
     version = core.policy_version
     while not node.stop.is_set() and time.monotonic() - started < max_wait_s:
         if _apply(follower.poll(), policy, core, node) and core.policy_version != version:
+            break
+        if learner is not None and learner.waiting_for_reward():
             break
         time.sleep(0.05)
     node.counters.inc("waited_for_weights_s", time.monotonic() - started)

@@ -60,6 +60,7 @@ class Keys:
     def alive_all(self) -> str: return f"{self.root}/alive/**"
     def stats(self, service: str, node: str) -> str: return f"{self.root}/stats/{check_id(service)}/{check_id(node)}"
     def stats_all(self) -> str: return f"{self.root}/stats/**"
+    def stats_of(self, service: str) -> str: return f"{self.root}/stats/{check_id(service)}/*"
 
     def short(self, key: str) -> str:
         """The key without the run prefix, for counters and logs (``traj/actor-0``)."""
