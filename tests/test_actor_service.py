@@ -89,3 +89,20 @@ def test_actor_runs_one_batch_ahead_with_chunks_ahead_1(bus):
     publish(2)
     assert _versions(chunks, 2, bus) == [2, 2]
     assert chunks.get(timeout=4) is None, "version 2 grants one share: two chunks, then wait again"
+
+
+def test_actor_keeps_collecting_while_the_learner_waits_for_its_first_reward_model(bus):
+    """No reward model yet: the learner trains nothing and publishes no version; its stats say so, and actors go
+    on past their share (segments are what the labels and that first reward model are made from)."""
+    chunks, _publish = _actor_on_a_stand_in_learner(bus, share=2, ahead=0)
+    learner = bus.nodes[0]
+    assert _versions(chunks, 2, bus) == [1, 1]
+    assert chunks.get(timeout=4) is None, "with a learner that trains, the actor waits after its share"
+    learner.counters.set("waiting_for_reward", 1)            # the stand-in learner's stats now say it waits
+    assert _versions(chunks, 4, bus) == [1, 1, 1, 1]
+    learner.counters.set("waiting_for_reward", 0)
+    for _ in range(6):                                        # drain what was under way when it stopped waiting
+        if chunks.get(timeout=6) is None:
+            break
+    else:
+        raise AssertionError("the actor kept going after the learner stopped waiting")
