@@ -213,4 +213,4 @@ def test_malformed_and_oversized_segments_are_counted_and_dropped(bus):
     assert wait_for(lambda: board.value("preference", "rejected/segments/actor-bad") == 1
                     and board.value("preference", "rejected/segments/actor-big") == 1, 20.0)
     assert bus.count("segments") == 2 and bus.count("segments", "WHERE segment_id='big'") == 0
-    assert board.value("preference", "segments_received") == 2
+    assert wait_for(lambda: board.value("preference", "segments_received") == 2, 20.0)   # stats lag the database
