@@ -49,3 +49,13 @@ def test_a_burst_of_signals_never_deadlocks_and_the_second_exits_now():
         out, _ = proc.communicate(timeout=20)
         assert time.monotonic() - started < 10, "a second signal must not wait for the clean stop"
         assert proc.returncode == 128 + signal.SIGINT and "exited normally" not in out, out
+
+
+def test_a_child_sees_when_its_supervisor_is_gone():
+    """A child whose supervisor died is re-parented: its parent is no longer the pid it was given."""
+    code = "from common.stop_signals import supervisor_gone; print(supervisor_gone())"
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    for given, expected in ((str(os.getpid()), "False"), (str(os.getpid() + 100000), "True"), ("", "False")):
+        out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=60,
+                             env={**env, "HPPG_SUPERVISOR_PID": given}).stdout.strip()
+        assert out == expected, (given, out)
