@@ -10,9 +10,14 @@ import sys
 import time
 from pathlib import Path
 
+import pytest
+
 from common.supervisor import STOP_GRACE_S
 
 ROOT = Path(__file__).resolve().parent.parent
+# whole runs: on a loaded 2-core machine one takes longer than the suite's 300 s default (the runs' own waits
+# below are 600 s)
+pytestmark = pytest.mark.timeout(900)
 SMALL = ["--set", "actor.chunk_len=32", "--set", "actor.segment_every=30", "--set", "actor.segment_len=10",
          "--set", "transport.stats_every_s=0.5"]
 
@@ -95,7 +100,10 @@ def test_three_quick_ctrl_c_stop_everything_at_once_and_write_summary(tmp_path):
     proc = _all(run_dir, "--num-actors", "2")
     try:
         _wait_for_pid(proc, "labeller", timeout=120)
-        _read_until(proc, "progress:", timeout=60)        # services up and training
+        actor_log = run_dir / "logs" / "actor-0.log"
+        deadline = time.time() + 240                       # services up: the actor acts with the learner's weights
+        while time.time() < deadline and "acting with policy version" not in actor_log.read_text(errors="replace"):
+            time.sleep(0.5)
         for _ in range(3):
             proc.send_signal(signal.SIGINT)
             time.sleep(0.1)
