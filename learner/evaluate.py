@@ -60,6 +60,10 @@ def main(argv: list[str]) -> int:
             cfg = load_config(args)
         except ConfigError as exc:
             parser.error(f"{saved}: {exc}")
+    try:
+        scorer = newest_reward_scorer(cfg.run.run_dir, cfg)
+    except Exception as exc:   # a reward checkpoint of another architecture, or a damaged file
+        parser.error(f"{Path(cfg.run.run_dir) / 'reward' / 'checkpoint.pt'}: cannot load the reward model: {exc}")
     torch.set_num_threads(1)   # one frame at a time, as the actors step: more threads only contend (3x slower here)
     env = make_env(cfg.env, seed=args.seed)
     spec = "random" if args.random else (args.checkpoint or cfg.run.run_dir)
@@ -67,10 +71,6 @@ def main(argv: list[str]) -> int:
         agent = load_agent(spec, env, cfg, args.seed)
     except AgentError as exc:
         parser.error(str(exc))
-    try:
-        scorer = newest_reward_scorer(cfg.run.run_dir, cfg)
-    except Exception as exc:   # a reward checkpoint of another architecture, or a damaged file
-        parser.error(f"{Path(cfg.run.run_dir) / 'reward' / 'checkpoint.pt'}: cannot load the reward model: {exc}")
     out = Path(args.out) if args.out else Path(cfg.run.run_dir) / "eval" / f"{agent.name}-{time.strftime('%Y%m%d-%H%M%S')}"
     out.mkdir(parents=True, exist_ok=True)
     crafter = cfg.env.spec == "crafter"

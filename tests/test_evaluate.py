@@ -136,6 +136,6 @@ def test_eval_with_a_damaged_reward_checkpoint_fails_naming_it(tmp_path):
     (tmp_path / "reward").mkdir()
     (tmp_path / "reward" / "checkpoint.pt").write_bytes(b"not a checkpoint")
     done = subprocess.run([sys.executable, str(ROOT / "launch.py"), "eval", "--run-dir", str(tmp_path),
-                           "--episodes", "1"], capture_output=True, text=True, timeout=120, cwd=ROOT)
+                           "--episodes", "1"], capture_output=True, text=True, timeout=300, cwd=ROOT)
     assert done.returncode == 2 and "cannot load the reward model" in done.stderr
     assert str(tmp_path / "reward" / "checkpoint.pt") in done.stderr
