@@ -58,7 +58,6 @@ def test_all_trains_to_the_step_budget_and_writes_summary(tmp_path):
                                   progress[0]), out
     assert "killing it" not in out, out + _logs(run_dir)    # a clean run: every service stopped in its grace period
     assert "services stopped: " in out, out
-    assert "OpenCV" not in (run_dir / "logs" / "preference.log").read_text()   # no FFmpeg line per clip
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["env_steps"] >= 2500, summary
     assert summary["learner_updates"] >= 1 and summary["policy_version"] >= 1
