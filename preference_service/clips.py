@@ -4,7 +4,7 @@ Viewing clips are VP8 in a WebM container, written with opencv-python-headless' 
 (``fourcc VP80``). VP8/WebM plays in every Chromium build (Debian's included, which lacks the
 proprietary H.264 decoder), and needs no extra dependency (opencv warns once per clip, "tag
 0x30385056/'VP80' is not supported with codec id 139", then writes VP8; ``launch.py`` sets
-``OPENCV_LOG_LEVEL=ERROR`` before cv2 is imported, which quiets it in-process tests here but not in
+``OPENCV_LOG_LEVEL=ERROR`` before cv2 is imported, which quiets it in a standalone script but not in
 every ``launch.py all`` run yet); ``tests/test_browser_label.py``
 proves it in a real headless Chromium. Files are written to a temporary name and renamed, so a crash never
 leaves a half-written clip under a name the database points to.
