@@ -143,14 +143,15 @@ def start_all(run_dir: Path, sets: list[str], labeller: str) -> subprocess.Popen
     return subprocess.Popen(argv, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
 
 
-def stop_all(*procs: subprocess.Popen) -> None:
-    """SIGTERM to all (each supervisor shuts its system down cleanly), SIGKILL to any still up after a minute."""
+def stop_all(*procs: subprocess.Popen, timeout: float = 60.0) -> None:
+    """SIGTERM to all in order (each supervisor shuts its system down cleanly), SIGKILL to any still up after
+    ``timeout`` seconds."""
     for proc in procs:
         if proc.poll() is None:
             proc.send_signal(signal.SIGTERM)
     for proc in procs:
         try:
-            proc.wait(timeout=60)
+            proc.wait(timeout=timeout)
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.wait()

@@ -39,6 +39,7 @@ from common.config import Config, dump_toml  # noqa: E402
 from common.summary import StatsBoard  # noqa: E402
 from common.transport import alive_nodes, free_port, open_session, wait_for  # noqa: E402
 from common.wire import Keys  # noqa: E402
+from _systems import stop_all  # noqa: E402
 
 LAUNCH = str(REPO / "launch.py")
 SERVICE_FAULTS = ("learner", "reward", "preference", "actor-0", "labeller")
@@ -203,12 +204,7 @@ def run_supervised(faults: list[str], root: Path, timeout: float, after: float) 
     finally:
         if probe is not None:
             probe.close()
-        sup.send_signal(signal.SIGTERM)
-        try:
-            sup.wait(timeout=30)
-        except subprocess.TimeoutExpired:
-            sup.kill()
-            sup.wait()
+        stop_all(sup, timeout=30)
         log.close()
     return results
 
@@ -255,15 +251,7 @@ def run_router_fault(root: Path, timeout: float, after: float) -> dict:
     finally:
         if probe is not None:
             probe.close()
-        for proc in procs[1:] + procs[:1]:
-            if proc.poll() is None:
-                proc.send_signal(signal.SIGTERM)
-        for proc in procs:
-            try:
-                proc.wait(timeout=20)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
+        stop_all(*procs[1:], procs[0], timeout=20)
 
 
 def _port_open(port: int) -> bool:
