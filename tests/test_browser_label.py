@@ -97,13 +97,7 @@ def test_chromium_plays_both_clips_and_key_1_stores_one_label(bus, driver):
     bus.publish_segments(node, 2, length=20, view=128)
     _wait(lambda: driver.execute_script("return window.hppgState.pair !== null"), 30, "a pair on the page")
 
-    def playing():
-        states = driver.execute_script(
-            "return ['left','right'].map(id => { const v = document.getElementById(id);"
-            " return [v.readyState, v.currentTime, v.videoWidth, v.videoHeight, v.paused, v.error && v.error.code]; })")
-        return states if all(s[0] >= 2 and s[1] > 0.3 and not s[4] for s in states) else None
-
-    states = _wait(playing, 30, "both videos playing")
+    states = _wait(lambda: _both_playing(driver), 30, "both videos playing")
     assert all(s[2] == 128 and s[3] == 128 and s[5] is None for s in states)   # decoded at viewing size
     before = [s[1] for s in states]
     time.sleep(0.6)
@@ -137,14 +131,8 @@ def test_chromium_plays_a_comparison_pair_marked_as_evaluation(bus, driver):
     _wait(lambda: driver.execute_script("return window.hppgState.pair !== null"), 90, "the comparison pair on the page")
     assert "Evaluation round" in driver.find_element("id", "banner").text
 
-    def playing():
-        states = driver.execute_script(
-            "return ['left','right'].map(id => { const v = document.getElementById(id);"
-            " return [v.readyState, v.currentTime, v.videoWidth, v.paused, v.error && v.error.code]; })")
-        return states if all(s[0] >= 2 and s[1] > 0.3 and not s[3] for s in states) else None
-
-    states = _wait(playing, 30, "both comparison clips playing")
-    assert all(s[2] == 128 and s[4] is None for s in states)
+    states = _wait(lambda: _both_playing(driver), 30, "both comparison clips playing")
+    assert all(s[2] == 128 and s[5] is None for s in states)
     driver.find_element("tag name", "body").send_keys("2")
     assert compare.wait(timeout=60) == 0                       # its only pair labelled: compare reports and exits
     report = json.loads((bus.run_dir / "compare" / "web" / "compare.json").read_text())
@@ -155,3 +143,11 @@ def test_chromium_plays_a_comparison_pair_marked_as_evaluation(bus, driver):
     prefs = con.execute("SELECT COUNT(*) FROM prefs").fetchone()[0]
     con.close()
     assert rows == [("right", "browser-eve")] and prefs == 0  # stored, and never a preference for a reward model
+
+
+def _both_playing(driver):
+    """[readyState, currentTime, videoWidth, videoHeight, paused, error code] of both clips once both play, else None."""
+    states = driver.execute_script(
+        "return ['left','right'].map(id => { const v = document.getElementById(id);"
+        " return [v.readyState, v.currentTime, v.videoWidth, v.videoHeight, v.paused, v.error && v.error.code]; })")
+    return states if all(s[0] >= 2 and s[1] > 0.3 and not s[4] for s in states) else None
