@@ -131,8 +131,8 @@ def main() -> None:
                              "threads only spin; torch's own default when alone)")
     args = parser.parse_args()
     sb3_threads = args.sb3_threads or (1 if args.placement == "shared" else (os.cpu_count() or 1))
-    steps = args.steps or (15000 if args.quick else 200000)
-    episodes = args.episodes or (5 if args.quick else 20)
+    steps = args.steps if args.steps is not None else (15000 if args.quick else 200000)
+    episodes = args.episodes if args.episodes is not None else (5 if args.quick else 20)
     if steps < 2048 or episodes < 1:
         parser.error("--steps must be >= 2048 and --episodes >= 1")
     tmp = None if args.keep else tempfile.TemporaryDirectory()

@@ -138,3 +138,12 @@ def test_time_breakdown_reports_each_part_per_1k_steps_and_share_of_wall():
     assert got["actors"]["env_step"] == {"s_per_1k_steps": 20.0, "share": 0.2}        # 40 s over 2 actors × 100 s
     assert got["actors"]["waited_for_weights"]["s_per_1k_steps"] == 10.0
     assert got["process_cpu_s_per_1k_steps"] == {"actor/actor-0": 17.5, "actor/actor-1": 7.5, "learner/learner": 30.0}
+
+
+@pytest.mark.parametrize("argv", [["--steps", "10"], ["--episodes", "0", "--quick"]])
+def test_bad_vs_sb3_settings_fail_at_start_naming_the_setting(argv, capsys, monkeypatch):
+    import vs_sb3
+    monkeypatch.setattr(sys, "argv", ["vs_sb3.py", *argv])
+    with pytest.raises(SystemExit) as exit_info:
+        vs_sb3.main()
+    assert exit_info.value.code == 2 and "--steps must be >= 2048 and --episodes >= 1" in capsys.readouterr().err
