@@ -167,14 +167,20 @@ def one_fault(name: str, probe: Probe, kill, expect_alive: list[str], timeout: f
     time.sleep(after)
     reward_steps_after = probe.value("reward", "train_steps") - reward_steps
     reward_prefs_after = probe.value("reward", "prefs_trained") - reward_prefs
-    # settle: the reward service takes every stored preference, then count what is missing
-    wait_for(lambda: probe.value("reward", "last_seq") >= probe.db()[1], 30, interval=0.5)
+    # Count what is missing. Labels keep coming while we count, so each side is read in the order that can only
+    # under-state a loss that is not there: acks first, then the database (a label is acked after its commit);
+    # the highest stored seq first, then wait for the reward service to take up to it.
+    acked = probe.acked()
     labels, seq = probe.db()
-    lost = max(0, probe.acked() - labels) + max(0, seq - int(probe.value("reward", "last_seq")))
+    wait_for(lambda: probe.value("reward", "last_seq") >= seq, 30, interval=0.5)
+    labels_unstored = max(0, acked - labels)
+    prefs_untaken = max(0, seq - int(probe.value("reward", "last_seq")))
+    lost = labels_unstored + prefs_untaken
     first_after = probe.first_learner_steps_of(learner_inc) if name in ("learner",) else None
     steps_lost = max(0.0, steps_before - first_after) if first_after is not None else 0.0
     return {"fault": name, "recovered": "yes" if ok else "no", "seconds_to_recover": round(seconds, 1),
-            "labels_lost": lost, "env_steps_lost": int(steps_lost), "reward_steps_after": int(reward_steps_after),
+            "labels_lost": lost, "labels_unstored": labels_unstored, "prefs_untaken": prefs_untaken,
+            "env_steps_lost": int(steps_lost), "reward_steps_after": int(reward_steps_after),
             "reward_prefs_after": int(reward_prefs_after), "labels_in_db": labels, "env_steps": int(
                 probe.value("learner", "env_steps"))}
 
