@@ -65,6 +65,7 @@ class PolicyConfig:
     model_file: str = ""        # OpenAI .model file (arch=vpt)
     weights_file: str = ""      # OpenAI .weights file to start from (BC or foundation); also the KL prior
     img_size: int = 64          # vpt_small: model-input frame side (match env.size)
+    space_to_depth: int = 1     # vpt_small: f×f pixel blocks become channels before the ImpalaCNN (lossless; VPT: 1)
     impala_width: int = 1       # vpt_small: multiplier on impala_chans (VPT 1x uses 4)
     impala_chans: list[int] = field(default_factory=lambda: [8, 16, 16])  # vpt_small: ImpalaCNN stack widths (2.5× cheaper to train than 16,32,32 on a CPU)
     impala_blocks: int = 1      # vpt_small: residual blocks per ImpalaCNN stack (VPT: 2; each costs 2 convs)
@@ -80,9 +81,12 @@ class PolicyConfig:
             raise ConfigError(f"policy.arch: expected vpt_small|vpt, got {self.arch!r}")
         if self.arch == "vpt" and not self.model_file:
             raise ConfigError("policy.model_file is required with policy.arch=vpt")
-        for name in ("img_size", "impala_width", "impala_blocks", "cnn_outsize", "hidsize", "n_blocks", "heads", "memory_len"):
+        for name in ("img_size", "space_to_depth", "impala_width", "impala_blocks", "cnn_outsize", "hidsize", "n_blocks", "heads", "memory_len"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"policy.{name} must be >= 1, got {getattr(self, name)}")
+        if self.img_size % self.space_to_depth:
+            raise ConfigError(f"policy.space_to_depth ({self.space_to_depth}) must divide policy.img_size "
+                              f"({self.img_size})")
         if self.hidsize % self.heads:
             raise ConfigError(f"policy.hidsize ({self.hidsize}) must be divisible by policy.heads ({self.heads})")
         if self.temperature < 0:

@@ -47,6 +47,8 @@ def test_resolved_config_saved_and_reloadable(tmp_path):
     (["--set", "actor.chunks_ahead=-1"], "actor.chunks_ahead"),
     (["--set", "reward.pretrain=perhaps"], "reward.pretrain"),
     (["--set", "policy.impala_blocks=0"], "policy.impala_blocks"),
+    (["--set", "policy.space_to_depth=3"], "policy.space_to_depth"),
+    (["--set", "policy.space_to_depth=0"], "policy.space_to_depth"),
     (["--set", "actor.chunk_len"], "SECTION.KEY=VALUE"),
 ])
 def test_bad_settings_name_the_setting(argv, needle):

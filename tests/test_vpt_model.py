@@ -282,3 +282,30 @@ def test_factory_trains_with_gradients():
         grads = {n: p.grad for n, p in policy.named_parameters() if p.requires_grad}
         assert all(g is not None for g in grads.values())
         assert policy.value_head.normalizer.running_mean.grad is None
+
+
+def test_space_to_depth_feeds_each_pixel_block_to_the_first_conv_as_channels():
+    """policy.space_to_depth=2: a 64×64×3 frame enters the ImpalaCNN as 32×32×12, channel (c, dy, dx) of block
+    (y, x) being pixel (2y+dy, 2x+dx, c) — so moving one pixel inside a block changes only that block's input."""
+    policy = make_policy(PolicyConfig(space_to_depth=2), gym.spaces.Discrete(17)).eval()
+    cnn = policy.net.img_process.cnn
+    assert policy.img_shape == (64, 64, 3)
+    assert cnn.stacks[0].firstconv.layer.in_channels == 12
+    seen = {}
+    hook = cnn.stacks[0].firstconv.register_forward_pre_hook(lambda mod, args: seen.update(x=args[0]))
+    frames = torch.randint(0, 256, (1, 1, 64, 64, 3), dtype=torch.uint8)
+    policy(frames, torch.zeros(1, 1, dtype=torch.bool), policy.initial_state(1))
+    hook.remove()
+    x_nchw = seen["x"]
+    assert x_nchw.shape == (1, 12, 32, 32)
+    pixels = frames[0, 0].float() / 255.0
+    for c, dy, dx, y, x in [(0, 0, 0, 0, 0), (2, 1, 0, 5, 7), (1, 1, 1, 31, 31), (2, 0, 1, 16, 3)]:
+        assert x_nchw[0, c * 4 + dy * 2 + dx, y, x] == pixels[2 * y + dy, 2 * x + dx, c]
+    # the full forward still equals step-by-step replay (the property the learner's ratio = 1 rests on)
+    frames = torch.randint(0, 256, (2, 6, 64, 64, 3), dtype=torch.uint8)
+    first = torch.zeros(2, 6, dtype=torch.bool)
+    out, _ = policy(frames, first, policy.initial_state(2))
+    logp_s, _, _ = run_steps(policy, frames, first, policy.initial_state(2))
+    assert max_diff(out.logp, logp_s) < 1e-5
+    with pytest.raises(ValueError, match="space_to_depth=3"):
+        make_policy(PolicyConfig(space_to_depth=3), gym.spaces.Discrete(17))

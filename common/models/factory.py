@@ -1,7 +1,8 @@
 """``make_policy(policy_cfg, action_space)``: the one place actors, learner and BC get a policy from.
 
 * ``arch = "vpt_small"`` (default): a small member of the VPT family for Crafter — same modules, sized by
-  ``policy.{img_size, impala_width, impala_chans, cnn_outsize, hidsize, n_blocks, heads, memory_len}``,
+  ``policy.{img_size, space_to_depth, impala_width, impala_chans, impala_blocks, cnn_outsize, hidsize, n_blocks,
+  heads, memory_len}``,
   fresh init (heads scaled down so the initial policy is near uniform).
 * ``arch = "vpt"``: sized by an OpenAI ``.model`` file (``policy.model_file``), optionally starting from
   ``policy.weights_file``.
@@ -40,6 +41,7 @@ def small_policy_kwargs(cfg) -> dict:
         impala_width=int(getattr(cfg, "impala_width", 1)),
         impala_chans=list(getattr(cfg, "impala_chans", [8, 16, 16])),
         impala_kwargs={"post_pool_groups": 1}, impala_nblock=int(getattr(cfg, "impala_blocks", 2)),
+        space_to_depth=int(getattr(cfg, "space_to_depth", 1)),
         init_norm_kwargs={"batch_norm": False, "group_norm_groups": 1},
         cnn_outsize=int(getattr(cfg, "cnn_outsize", 256)),
         hidsize=int(getattr(cfg, "hidsize", 256)),

@@ -38,6 +38,7 @@ DEFAULT_POLICY_KWARGS = dict(
     recurrence_is_residual=True, timesteps=None, use_pre_lstm_ln=True, scale_input_img=True,
     img_statistics=None, diff_mlp_embedding=False, cnn_outsize=256,
     impala_nblock=2,  # residual blocks per ImpalaCNN stack (OpenAI: always 2; small Crafter policies may use 1)
+    space_to_depth=1,  # f×f pixel blocks to channels before the ImpalaCNN (OpenAI: 1; the Crafter default: 2)
 )
 
 # The three released foundation sizes (vpt-notes §1.1); the 2x kwargs are agent.py's POLICY_KWARGS.
@@ -90,7 +91,8 @@ class VPTNet(nn.Module):
         self.img_process = ImgObsProcess(
             cnn_outsize=int(kw["cnn_outsize"]), output_size=hid, dense_init_norm_kwargs=dense_norm,
             img_shape=self.img_shape, chans=chans, nblock=int(kw["impala_nblock"]), init_norm_kwargs=init_norm,
-            first_conv_norm=bool(kw["first_conv_norm"]), **dict(kw["impala_kwargs"]))
+            first_conv_norm=bool(kw["first_conv_norm"]), space_to_depth=int(kw["space_to_depth"]),
+            **dict(kw["impala_kwargs"]))
         self.pre_lstm_ln = nn.LayerNorm(hid) if kw["use_pre_lstm_ln"] else None
         self.recurrent_layer = ResidualRecurrentBlocks(
             n_block=int(kw["n_recurrence_layers"]), hidsize=hid, heads=int(kw["attention_heads"]),

@@ -99,9 +99,15 @@ class ImpalaCNN(nn.Module):
 
     def __init__(self, img_shape: tuple[int, int, int], chans: tuple[int, ...], outsize: int, nblock: int,
                  init_norm_kwargs: dict, dense_init_norm_kwargs: dict, first_conv_norm: bool = False,
-                 post_pool_groups: int | None = None):
+                 post_pool_groups: int | None = None, space_to_depth: int = 1):
         super().__init__()
         h, w, c = img_shape
+        # space_to_depth f > 1: each f×f pixel block becomes f²·C channels before the first conv (lossless, like
+        # F.pixel_unshuffle), so the first stack runs at 1/f² of the pixels; OpenAI's VPT uses f = 1.
+        self.space_to_depth = f = int(space_to_depth)
+        if f < 1 or h % f or w % f:
+            raise ValueError(f"space_to_depth={f} must be >= 1 and divide the frame size {h}x{w}")
+        h, w, c = h // f, w // f, c * f * f
         self.stacks = nn.ModuleList()
         for i, outchan in enumerate(chans):
             self.stacks.append(CnnDownStack(c, outchan, nblock, math.sqrt(len(chans)), init_norm_kwargs,
@@ -114,6 +120,8 @@ class ImpalaCNN(nn.Module):
     def forward(self, x_bthwc: torch.Tensor) -> torch.Tensor:
         b, t = x_bthwc.shape[:2]
         x = x_bthwc.reshape(b * t, *x_bthwc.shape[2:]).permute(0, 3, 1, 2)
+        if self.space_to_depth > 1:
+            x = F.pixel_unshuffle(x, self.space_to_depth)
         for stack in self.stacks:
             x = stack(x)
         return self.dense(x.reshape(b, t, -1))
