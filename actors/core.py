@@ -55,6 +55,11 @@ class RolloutCore:
         self._ep_len = np.zeros(n, int)
         self._ep_step = np.zeros(n, int)        # step within the current episode
         self._recorders: list[_SegmentRecorder | None] = [None] * n
+        # Steps until each env's next segment starts. Gaps are drawn at random (mean start-to-start distance
+        # segment_every) so clips come from every part of an episode, not only from steps that are multiples
+        # of segment_every after a reset (which put every clip of short episodes at their start).
+        self._segment_rng = np.random.default_rng(seed + 7919)
+        self._steps_to_segment = self._segment_rng.integers(0, max(1, segment_every), size=n)
         self._segments_made = 0
         self._id_salt = os.urandom(8).hex()     # per process: a restarted actor's segment ids never repeat
         self._state = policy.initial_state(n)
@@ -109,12 +114,17 @@ class RolloutCore:
                     if len(recorder.obs) == self.segment_len:
                         segments.append(self._finish_segment(i, recorder))
                         self._recorders[i] = None
+                        self._draw_segment_gap(i)
+                else:
+                    self._steps_to_segment[i] -= 1
                 self._first[i] = False
                 if terminated or truncated:
                     finished[i].append((float(self._ep_return[i]), int(self._ep_len[i])))
                     self._record_episode(i, info)
                     self._ep_return[i], self._ep_len[i], self._ep_step[i] = 0.0, 0, 0
-                    self._recorders[i] = None          # segments never straddle an episode boundary
+                    if self._recorders[i] is not None:   # segments never straddle an episode boundary
+                        self._recorders[i] = None
+                        self._draw_segment_gap(i)
                     obs, _ = env.reset()
                     self._first[i] = True
                 self._obs[i] = obs
@@ -135,8 +145,14 @@ class RolloutCore:
         return chunks, segments
 
     def _maybe_start_segment(self, i: int) -> None:
-        if self.record_segments and self._recorders[i] is None and self._ep_step[i] % self.segment_every == 0:
+        if self.record_segments and self._recorders[i] is None and self._steps_to_segment[i] <= 0:
             self._recorders[i] = _SegmentRecorder(start_step=int(self._ep_step[i]))
+
+    def _draw_segment_gap(self, i: int) -> None:
+        """Steps from the end of a segment to the next start: uniform in [0, 2·(segment_every − segment_len)],
+        so starts are segment_every apart on average."""
+        spare = max(0, self.segment_every - self.segment_len)
+        self._steps_to_segment[i] = self._segment_rng.integers(0, 2 * spare + 1)
 
     def _finish_segment(self, i: int, rec: _SegmentRecorder) -> Segment:
         self._segments_made += 1

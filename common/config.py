@@ -99,7 +99,8 @@ class ActorConfig:
     envs_per_actor: int = 4      # environments stepped in lockstep by one actor (one batched policy call a step)
     chunk_len: int = 64          # steps per trajectory chunk sent to the learner
     segment_len: int = 25        # steps per clip offered for labelling
-    segment_every: int = 100     # offer one segment every this many steps per env (rate limit)
+    segment_every: int = 400     # mean steps between segment starts per env, at random gaps: the label budget
+                                 # (2.5 clips per 1k env steps, ≤ 5 pairs with reuse: ~1000 labels per 200k steps)
     deterministic: bool = False  # argmax actions (evaluation)
     max_env_steps: int = 0       # stop after this many steps (0 = until told to stop)
     # flow control (actors/flow.py): an actor's share of each learner batch, in chunk rounds per policy version.

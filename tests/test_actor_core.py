@@ -1,0 +1,31 @@
+"""The actor's pure core on real Crafter: where labelling segments start."""
+from __future__ import annotations
+
+import numpy as np
+
+from actors.core import RolloutCore
+from common.config import Config
+from common.envs import make_env
+from common.models.factory import make_policy
+
+
+def test_segments_start_anywhere_in_an_episode_at_the_configured_mean_rate():
+    """Segment starts are drawn at random gaps: over 512 steps of 2 envs with segment_every=32 they are not
+    tied to multiples of 32 after a reset, and they come at about one per 32 steps per env."""
+    cfg = Config()
+    cfg.policy.hidsize, cfg.policy.cnn_outsize, cfg.policy.heads, cfg.policy.memory_len = 32, 32, 2, 8
+    cfg.policy.impala_chans, cfg.policy.space_to_depth = [4, 4, 4], 2
+    envs = [make_env(cfg.env, seed=i) for i in range(2)]
+    policy = make_policy(cfg.policy, envs[0].action_space).eval()
+    core = RolloutCore(envs, policy, "actor-0", chunk_len=64, segment_len=8, segment_every=32, seed=3)
+    starts = []
+    for _ in range(8):
+        _, segments = core.collect_chunk()
+        starts += [s.start_step for s in segments]
+        assert all(s.obs_thwc.shape[0] == 8 for s in segments)
+    steps_per_env = 8 * 64
+    # about steps/segment_every segments per env, less those cut by an episode end
+    assert 0.5 * 2 * steps_per_env / 32 <= len(starts) <= 1.2 * 2 * steps_per_env / 32, len(starts)
+    offsets = {s % 32 for s in starts}
+    assert len(offsets) > 10, sorted(offsets)            # old rule: every start a multiple of 32
+    assert np.mean([s > 0 for s in starts]) > 0.8         # not only at episode starts
