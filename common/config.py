@@ -65,7 +65,7 @@ class PolicyConfig:
     model_file: str = ""        # OpenAI .model file (arch=vpt)
     weights_file: str = ""      # OpenAI .weights file to start from (BC or foundation); also the KL prior
     img_size: int = 64          # vpt_small: model-input frame side (match env.size)
-    space_to_depth: int = 1     # vpt_small: f×f pixel blocks become channels before the ImpalaCNN (lossless; VPT: 1)
+    space_to_depth: int = 2     # vpt_small: f×f pixel blocks become channels before the ImpalaCNN (lossless; VPT: 1)
     impala_width: int = 1       # vpt_small: multiplier on impala_chans (VPT 1x uses 4)
     impala_chans: list[int] = field(default_factory=lambda: [8, 16, 16])  # vpt_small: ImpalaCNN stack widths (2.5× cheaper to train than 16,32,32 on a CPU)
     impala_blocks: int = 1      # vpt_small: residual blocks per ImpalaCNN stack (VPT: 2; each costs 2 convs)
@@ -96,7 +96,7 @@ class PolicyConfig:
 @dataclass
 class ActorConfig:
     num_actors: int = 2          # actor processes `launch.py all` starts
-    envs_per_actor: int = 4      # environments stepped in lockstep by one actor (one batched policy call a step)
+    envs_per_actor: int = 8      # environments stepped in lockstep by one actor (one batched policy call a step)
     chunk_len: int = 64          # steps per trajectory chunk sent to the learner
     segment_len: int = 25        # steps per clip offered for labelling
     segment_every: int = 400     # mean steps between segment starts per env, at random gaps: the label budget
@@ -127,11 +127,16 @@ class LearnerConfig:
     minibatch_chunks: int = 4    # whole chunks per minibatch (never flattened steps)
     lr: float = 3e-4             # policy Adam lr (from scratch; fine-tuning VPT: 2e-5, deploy/vpt-finetune.toml)
     critic_lr: float = 3e-4      # disjoint critic's Adam lr
+    # the disjoint critic's size: policy.* settings (JSON) that differ from the policy's; "{}" = the same model.
+    # Predicting the value needs less width than acting (vpt_small only; arch=vpt's critic is the .model's).
+    critic_policy: str = '{"hidsize": 128, "cnn_outsize": 128, "heads": 2}'
     aux_lr: float = 3e-4         # aux-phase Adam lr (its own optimiser, as official PPG)
     weight_decay: float = 0.0    # Adam weight decay (VPT RL used 0.04)
     gamma: float = 0.99          # discount γ (table 3.2)
     gae_lambda: float = 0.95     # GAE λ (table 3.2)
     clip_eps: float = 0.2        # PPO ratio clip ε (table 3.2)
+    clip_centre: str = "proximal"  # π_old of the ratio: proximal = the policy as the policy phase starts, with
+                                 # π_old/π_behaviour weights (decoupled PPO; actors run ahead) | behaviour (thesis)
     value_clip_eps: float = 0.2  # value clip ε around V_old (table 3.2); 0 = unclipped
     entropy_coef: float = 0.01   # β_s entropy bonus (table 3.2)
     kl_prior_coef: float = 0.0   # λ of λ·KL(π_prior ‖ π) (VPT fine-tuning: 0.2; 0 = no prior, from scratch)
@@ -156,6 +161,8 @@ class LearnerConfig:
     def validate(self) -> None:
         if self.reward not in ("model", "env"):
             raise ConfigError(f"learner.reward: expected model|env, got {self.reward!r}")
+        if self.clip_centre not in ("proximal", "behaviour"):
+            raise ConfigError(f"learner.clip_centre: expected proximal|behaviour, got {self.clip_centre!r}")
         for name in ("batch_chunks", "minibatch_chunks", "policy_epochs", "aux_every", "checkpoint_every",
                      "keep_checkpoints", "log_every"):
             if getattr(self, name) < 1:
@@ -344,6 +351,33 @@ class Config:
             section = getattr(self, f.name)
             if hasattr(section, "validate"):
                 section.validate()
+        critic_policy_config(self)
+
+
+def critic_policy_config(cfg: Config) -> PolicyConfig:
+    """The disjoint critic's PolicyConfig: ``cfg.policy`` with ``learner.critic_policy``'s settings applied
+    (none for arch=vpt, whose critic is a second copy of the .model file's network)."""
+    try:
+        overrides = json.loads(cfg.learner.critic_policy or "{}")
+    except json.JSONDecodeError as exc:
+        raise ConfigError(f"learner.critic_policy: not JSON: {exc}") from None
+    if not isinstance(overrides, dict):
+        raise ConfigError("learner.critic_policy: expected a JSON object of policy settings")
+    if cfg.policy.arch != "vpt_small":
+        return cfg.policy
+    sizes = {f.name for f in dataclasses.fields(PolicyConfig)} - {"arch", "model_file", "weights_file", "temperature"}
+    unknown = set(overrides) - sizes
+    if unknown:
+        raise ConfigError(f"learner.critic_policy: {sorted(unknown)} are not policy size settings "
+                          f"(choose from {sorted(sizes)})")
+    critic = dataclasses.replace(cfg.policy)
+    for name, value in overrides.items():
+        setattr(critic, name, _coerce(f"learner.critic_policy.{name}", value, PolicyConfig.__annotations__[name]))
+    try:
+        critic.validate()
+    except ConfigError as exc:
+        raise ConfigError(f"learner.critic_policy: {exc}") from None
+    return critic
 
 
 # ---------------------------------------------------------------- value coercion

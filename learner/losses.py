@@ -16,12 +16,23 @@ from common.models.policy_api import kl_divergence
 
 
 def clipped_surrogate_loss(logp_new_bt: torch.Tensor, logp_old_bt: torch.Tensor,
-                           advantage_bt: torch.Tensor, clip_eps: float) -> torch.Tensor:
-    """−E[min(r·Â, clip(r, 1−ε, 1+ε)·Â)] with r = exp(log π − log π_old)  (eq. 3.1–3.3, first term of 3.4)."""
+                           advantage_bt: torch.Tensor, clip_eps: float,
+                           logp_behaviour_bt: torch.Tensor | None = None) -> torch.Tensor:
+    """−E[w·min(r·Â, clip(r, 1−ε, 1+ε)·Â)] with r = exp(log π − log π_old)  (eq. 3.1–3.3, first term of 3.4).
+
+    ``logp_behaviour_bt`` None: w = 1 and π_old is the policy that acted (the thesis). Given: the decoupled
+    objective of Hilton et al. (2021, "Batch size-invariance for policy optimization", eq. 2): π_old is the
+    *proximal* policy (the learner's policy when the policy phase starts), which centres the clip, and
+    w = π_old/π_behaviour is the importance weight, a constant, that corrects for the actors having acted with
+    an older version (asynchronous actors run one batch ahead). On-policy both forms are the same.
+    """
     ratio_bt = torch.exp(logp_new_bt - logp_old_bt)                                  # eq. 3.1
     unclipped_bt = ratio_bt * advantage_bt                                           # eq. 3.2
     clipped_bt = torch.clamp(ratio_bt, 1.0 - clip_eps, 1.0 + clip_eps) * advantage_bt  # eq. 3.3
-    return -torch.min(unclipped_bt, clipped_bt).mean()
+    surrogate_bt = torch.min(unclipped_bt, clipped_bt)
+    if logp_behaviour_bt is not None:
+        surrogate_bt = torch.exp(logp_old_bt - logp_behaviour_bt).detach() * surrogate_bt
+    return -surrogate_bt.mean()
 
 
 def entropy_bonus_loss(entropy_bt: torch.Tensor, beta_s: float) -> torch.Tensor:

@@ -6,8 +6,8 @@ clipped value loss on the disjoint critic) → every N_π iterations ``aux_phase
 (L_joint on the policy, value loss on the critic, E_aux epochs) → a new policy version.
 
 Models: ``policy`` is the actor's network; its own value head is PPG's *auxiliary* value head and is
-trained only in the aux phase. ``critic`` is a second instance of the same architecture whose value
-head is the critic (V_θV); only its value output is used. ``prior`` is a frozen copy of the policy
+trained only in the aux phase. ``critic`` is a second network of the same family (by default narrower,
+``learner.critic_policy``) whose value head is the critic (V_θV); only its value output is used. ``prior`` is a frozen copy of the policy
 training started from (BC or foundation weights). See :mod:`learner.replay` for how recurrent states
 are replayed.
 """
@@ -219,17 +219,27 @@ class PPGLearner:
     # ------------------------------------------------------------ phases
 
     def policy_phase(self, batch: ChunkBatch) -> dict[str, float]:
-        """E_π epochs on the policy (eq. 3.4, signs corrected), then E_V epochs on the critic (eq. 3.8)."""
+        """E_π epochs on the policy (eq. 3.4, signs corrected), then E_V epochs on the critic (eq. 3.8).
+
+        With ``learner.clip_centre=proximal`` π_old is the policy as this phase starts (one forward over the
+        batch) and each step is weighted by π_old/π_behaviour (losses.clipped_surrogate_loss), so chunks acted
+        by an older version start at ratio 1 like on-policy ones."""
         cfg, stats = self.cfg, collections.defaultdict(list)
+        proximal = cfg.clip_centre == "proximal"
+        if proximal:   # π_old = the policy now, before this phase's first step (one forward over the batch)
+            logp_prox = action_logp(self._snapshot_logp(batch), batch.group("action"))
+            behaviour_dev = (logp_prox - batch.tensors["behaviour_logp"]).exp().sub(1).abs().max()
+            stats["behaviour_ratio_max_abs_dev"].append(float(behaviour_dev))
         self.policy.train()
         for epoch in range(cfg.policy_epochs):
             for idx in minibatch_indices(batch.n_chunks, cfg.minibatch_chunks, self.generator):
                 mb = batch.select(idx)
                 out = self._forward(self.policy, mb, "policy", mb.tensors["first"])
                 logp_new = action_logp(out.logp, self._dev_group(mb, "action"))
-                logp_old = mb.tensors["behaviour_logp"].to(self.device)
+                logp_behaviour = mb.tensors["behaviour_logp"].to(self.device)
+                logp_old = logp_prox[idx].to(self.device) if proximal else logp_behaviour
                 surrogate = losses.clipped_surrogate_loss(logp_new, logp_old, mb.tensors["advantage"].to(self.device),
-                                                          cfg.clip_eps)
+                                                          cfg.clip_eps, logp_behaviour if proximal else None)
                 ent = entropy(out.logp)
                 ent_loss = losses.entropy_bonus_loss(ent, cfg.entropy_coef)
                 loss = surrogate + ent_loss
@@ -246,7 +256,7 @@ class PPGLearner:
                         stats["ratio_max_abs_dev_first"].append(float((ratio - 1).abs().max()))
                     stats["policy_loss"].append(float(surrogate.detach()))
                     stats["entropy"].append(float(ent.mean()))
-                    stats["approx_kl_behaviour"].append(float(((ratio - 1) - log_ratio).mean()))
+                    stats["approx_kl_old"].append(float(((ratio - 1) - log_ratio).mean()))
                     stats["clip_fraction"].append(float(((ratio - 1).abs() > cfg.clip_eps).float().mean()))
                     stats["policy_grad_norm"].append(grad_norm)
         self.critic.train()

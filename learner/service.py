@@ -34,7 +34,7 @@ from typing import Callable
 import numpy as np
 import torch
 
-from common.config import build_arg_parser, parse_config, save_resolved
+from common.config import build_arg_parser, critic_policy_config, parse_config, save_resolved
 from common.envs import make_env
 from common.fsutil import atomic_write
 from common.models.factory import make_policy
@@ -136,7 +136,7 @@ def build_learner(cfg, seed: int) -> tuple[PPGLearner, tuple[int, ...]]:
     env.close()
     torch.manual_seed(seed)
     policy = make_policy(cfg.policy, action_space)
-    critic = make_policy(cfg.policy, action_space)     # the disjoint critic: a second instance of the model
+    critic = make_policy(critic_policy_config(cfg), action_space)   # the disjoint critic: its own network
     prior = copy.deepcopy(policy)                      # π_prior: the policy training starts from
     return PPGLearner(policy, critic, cfg.learner, prior=prior, device=cfg.learner.device, seed=seed), obs_shape
 

@@ -49,6 +49,10 @@ def test_resolved_config_saved_and_reloadable(tmp_path):
     (["--set", "policy.impala_blocks=0"], "policy.impala_blocks"),
     (["--set", "policy.space_to_depth=3"], "policy.space_to_depth"),
     (["--set", "policy.space_to_depth=0"], "policy.space_to_depth"),
+    (["--set", "learner.clip_centre=middle"], "learner.clip_centre"),
+    (["--set", "learner.critic_policy={\"hidsize\": 0}"], "learner.critic_policy"),
+    (["--set", "learner.critic_policy={\"lr\": 1}"], "learner.critic_policy"),
+    (["--set", "learner.critic_policy=[1]"], "learner.critic_policy"),
     (["--set", "actor.chunk_len"], "SECTION.KEY=VALUE"),
 ])
 def test_bad_settings_name_the_setting(argv, needle):
@@ -83,3 +87,13 @@ def test_launch_all_flag_with_a_bad_value_fails_at_start_naming_the_setting(tmp_
     done = subprocess.run([sys.executable, str(ROOT / "launch.py"), "all", "--num-actors", "0", "--run-dir",
                            str(tmp_path)], capture_output=True, text=True, timeout=60, cwd=ROOT)
     assert done.returncode == 2 and "actor.num_actors must be >= 1" in done.stderr
+
+
+def test_critic_policy_sizes_the_disjoint_critic_only():
+    from common.config import critic_policy_config
+    cfg = _load("--set", 'learner.critic_policy={"hidsize": 64, "heads": 2, "impala_chans": [4, 8, 8]}')
+    critic = critic_policy_config(cfg)
+    assert (critic.hidsize, critic.heads, critic.impala_chans) == (64, 2, [4, 8, 8])
+    assert critic.memory_len == cfg.policy.memory_len and cfg.policy.hidsize == 256   # the policy is untouched
+    assert critic_policy_config(_load("--set", "learner.critic_policy={}")) == cfg.policy.__class__(**{
+        **cfg.policy.__dict__})

@@ -56,6 +56,23 @@ def test_recomputed_logp_equals_behaviour_logp_before_any_update(kind):
     assert metrics["ratio_max_abs_dev_first"] < 1e-5
 
 
+@pytest.mark.parametrize("centre", ["proximal", "behaviour"])
+def test_lagged_chunks_start_at_ratio_one_only_with_the_proximal_centre(centre):
+    """Chunks acted by an older version (actors run a batch ahead): with clip_centre=proximal the ratio
+    π/π_old is 1 at the first step whatever the lag, and π_prox/π_behaviour is the importance weight; with the
+    thesis' behaviour centre the first ratio is already off 1."""
+    learner, _ = make_learner("gru", clip_centre=centre)
+    chunks, _ = rollout(learner, rounds=2)
+    learner.iteration(chunks, [c.env_reward_t for c in chunks])    # the policy moves on: chunks are now one behind
+    batch = learner.prepare(chunks, [c.env_reward_t for c in chunks])
+    metrics = learner.policy_phase(batch)
+    if centre == "proximal":
+        assert metrics["ratio_max_abs_dev_first"] < 1e-5
+        assert metrics["behaviour_ratio_max_abs_dev"] > 1e-3
+    else:
+        assert metrics["ratio_max_abs_dev_first"] > 1e-3 and "behaviour_ratio_max_abs_dev" not in metrics
+
+
 @pytest.mark.parametrize("kind", POLICIES)
 def test_batched_replay_equals_step_by_step(kind):
     learner, policy = make_learner(kind)

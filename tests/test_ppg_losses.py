@@ -20,6 +20,27 @@ def test_clipped_surrogate_hand_values():
     assert float(got) == pytest.approx(expected, abs=1e-6)
 
 
+def test_decoupled_surrogate_weights_each_step_by_proximal_over_behaviour():
+    # π_old (proximal) centres the clip; w = π_prox/π_behaviour multiplies each step's clipped term
+    ratio = torch.tensor([[1.5, 0.5, 1.1, 0.7]])
+    adv = torch.tensor([[1.0, 1.0, -2.0, -1.0]])
+    logp_prox = torch.tensor([[-1.0, -2.0, -0.5, -1.5]])
+    weight = torch.tensor([[2.0, 0.5, 1.0, 0.25]])
+    logp_behaviour = logp_prox - weight.log()
+    logp_new = (logp_prox + ratio.log()).requires_grad_(True)
+    # the same min terms as above (1.2, 0.5, -2.2, -0.8), each times its weight
+    expected = -(2.0 * 1.2 + 0.5 * 0.5 + 1.0 * -2.2 + 0.25 * -0.8) / 4
+    got = losses.clipped_surrogate_loss(logp_new, logp_prox, adv, 0.2, logp_behaviour)
+    assert float(got.detach()) == pytest.approx(expected, abs=1e-6)
+    got.backward()
+    # the weight is a constant: step 0 is clipped (no gradient), step 1 gets -w·r·A/N = -(0.5·0.5·1)/4
+    assert float(logp_new.grad[0, 0]) == 0.0
+    assert float(logp_new.grad[0, 1]) == pytest.approx(-0.5 * 0.5 / 4, abs=1e-6)
+    # on-policy (behaviour = proximal) it is the thesis' objective
+    same = losses.clipped_surrogate_loss(logp_new.detach(), logp_prox, adv, 0.2, logp_prox)
+    assert float(same) == pytest.approx(float(losses.clipped_surrogate_loss(logp_new.detach(), logp_prox, adv, 0.2)))
+
+
 def test_surrogate_gradient_raises_logp_of_positive_advantage():
     logp_old = torch.tensor([[-1.0, -1.0]])
     logp_new = logp_old.clone().requires_grad_(True)
