@@ -32,9 +32,9 @@ def rss_kib(pid: int) -> int:
 
 def configure(bus) -> None:
     cfg = bus.cfg
-    # one segment per episode: the preference service's own work (clip encoding, SQLite) stays small next to the
-    # fuzz, so its memory measures what the malformed messages do
-    cfg.actor.chunk_len, cfg.actor.segment_len, cfg.actor.segment_every = 8, 4, 10**6
+    # about one segment per random-policy episode (~200 steps): the preference service's own work (clip encoding,
+    # SQLite) stays small next to the fuzz, so its memory measures what the malformed messages do
+    cfg.actor.chunk_len, cfg.actor.segment_len, cfg.actor.segment_every = 8, 4, 200
     pc = cfg.policy
     pc.impala_chans, pc.cnn_outsize, pc.hidsize, pc.n_blocks, pc.heads, pc.memory_len = [8, 8, 8], 32, 32, 1, 2, 16
     cfg.learner.batch_chunks, cfg.learner.minibatch_chunks, cfg.learner.aux_every = 2, 1, 2
