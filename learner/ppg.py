@@ -223,7 +223,7 @@ class PPGLearner:
         cfg, stats = self.cfg, collections.defaultdict(list)
         self.policy.train()
         for epoch in range(cfg.policy_epochs):
-            for idx in minibatch_indices(batch.n_chunks, cfg.minibatch_chunks, self.generator):
+            for idx in self._minibatches(batch.n_chunks):
                 mb = batch.select(idx)
                 out = self._forward(self.policy, mb, "policy", mb.tensors["first"])
                 logp_new = action_logp(out.logp, self._dev_group(mb, "action"))
@@ -253,7 +253,7 @@ class PPGLearner:
         for model in (self.critic, self.policy):   # value normalisers see each batch's targets once
             _update_value_normalizer(model, batch.tensors["value_target"].to(self.device))
         for _ in range(cfg.value_epochs):
-            for idx in minibatch_indices(batch.n_chunks, cfg.minibatch_chunks, self.generator):
+            for idx in self._minibatches(batch.n_chunks):
                 mb = batch.select(idx)
                 out = self._forward(self.critic, mb, "critic", mb.tensors["critic_first"])
                 # eq. 3.6-3.8 in the head's space: V_old as the head output it (before this batch's normaliser
@@ -293,7 +293,7 @@ class PPGLearner:
         self.policy.train()
         self.critic.train()
         for _ in range(cfg.aux_epochs):
-            for idx in minibatch_indices(data.n_chunks, cfg.minibatch_chunks, self.generator):
+            for idx in self._minibatches(data.n_chunks):
                 mb = data.select(idx)
                 target = mb.tensors["value_target"].to(self.device)
                 out = self._forward(self.policy, mb, "policy", mb.tensors["first"])
@@ -353,10 +353,19 @@ class PPGLearner:
     def _dev_group(self, mb: ChunkBatch, prefix: str) -> dict[str, torch.Tensor]:
         return {k: v.to(self.device) for k, v in mb.group(prefix).items()}
 
+    def _minibatches(self, n_chunks: int) -> list[torch.Tensor]:
+        """The chunk indices this process trains on in each minibatch (all of them; a data-parallel rank's share
+        in :class:`learner.data_parallel.DataParallelPPG`)."""
+        return minibatch_indices(n_chunks, self.cfg.minibatch_chunks, self.generator)
+
+    def reduce_gradients(self, params: list[nn.Parameter]) -> None:
+        """Between backward and the gradient clip: nothing here; data-parallel ranks average gradients."""
+
     def _step(self, optim: torch.optim.Optimizer, model: nn.Module, loss: torch.Tensor) -> float:
         optim.zero_grad(set_to_none=True)
         loss.backward()
         params = [p for group in optim.param_groups for p in group["params"]]
+        self.reduce_gradients(params)
         grad_norm = torch.nn.utils.clip_grad_norm_(params, self.cfg.max_grad_norm)
         optim.step()
         self.counters.optimizer_steps += 1
