@@ -147,8 +147,14 @@ class LearnerConfig:
     threads: int = 0             # torch CPU threads (0 = half the cores, at least 1: services share the CPU)
     max_pending_chunks: int = 0  # chunks buffered for training, freshest kept (0 = 4 × batch_chunks)
     log_every: int = 1           # iterations between metric lines
+    world_size: int = 1          # data-parallel ranks on all hosts together (learner/data_parallel.py; also --world-size)
+    first_rank: int = 0          # lowest rank this host runs; rank 0 is the learner service (Zenoh), others train only
+    ranks_here: int = 0          # ranks this host starts (0 = world_size - first_rank)
+    dist_address: str = ""       # host:port of rank 0's rendezvous ("" = 127.0.0.1 and a free port: one host only)
+    dist_backend: str = "auto"   # auto (nccl on cuda, gloo on cpu) | gloo | nccl
 
     def validate(self) -> None:
+        self._validate_ranks()
         if self.reward not in ("model", "env"):
             raise ConfigError(f"learner.reward: expected model|env, got {self.reward!r}")
         for name in ("batch_chunks", "minibatch_chunks", "policy_epochs", "aux_every", "checkpoint_every",
@@ -161,6 +167,26 @@ class LearnerConfig:
                 raise ConfigError(f"learner.{name} must be >= 0, got {getattr(self, name)}")
         if not 0.0 <= self.gamma <= 1.0 or not 0.0 <= self.gae_lambda <= 1.0:
             raise ConfigError("learner.gamma and learner.gae_lambda must be in [0, 1]")
+
+    def _validate_ranks(self) -> None:
+        if self.world_size < 1:
+            raise ConfigError(f"learner.world_size must be >= 1, got {self.world_size}")
+        if self.dist_backend not in ("auto", "gloo", "nccl"):
+            raise ConfigError(f"learner.dist_backend: expected auto|gloo|nccl, got {self.dist_backend!r}")
+        if not 0 <= self.first_rank < self.world_size or self.ranks_here < 0 or \
+                self.first_rank + self.ranks_here > self.world_size:
+            raise ConfigError(f"learner.first_rank={self.first_rank} / learner.ranks_here={self.ranks_here} do not fit "
+                              f"learner.world_size={self.world_size}")
+        if self.world_size == 1:
+            return
+        if self.minibatch_chunks % self.world_size or self.batch_chunks % self.minibatch_chunks:
+            raise ConfigError(f"learner.world_size={self.world_size} needs equal shards: learner.minibatch_chunks "
+                              f"({self.minibatch_chunks}) divisible by it and learner.batch_chunks ({self.batch_chunks}) "
+                              f"divisible by learner.minibatch_chunks")
+        here = self.ranks_here or self.world_size - self.first_rank
+        if here < self.world_size and not self.dist_address:
+            raise ConfigError("learner.dist_address (host:port of rank 0) is needed when the ranks span hosts "
+                              f"(learner.ranks_here={here} < learner.world_size={self.world_size})")
 
 
 @dataclass

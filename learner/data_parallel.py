@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import datetime
 import json
+import logging
 import math
 
 import torch
@@ -34,6 +35,7 @@ from torch import nn
 from learner.ppg import PPGLearner
 from learner.replay import ChunkBatch
 
+log = logging.getLogger("hppg.learner.data_parallel")
 GRAD_BUCKET_NUMEL = 1 << 25          # 32 Mi elements (128 MiB fp32) per all_reduce
 COLLECTIVE_TIMEOUT = datetime.timedelta(days=7)   # rank 0 may wait for chunks or labels for hours
 _DTYPES = {str(d): d for d in (torch.uint8, torch.int8, torch.int16, torch.int32, torch.int64, torch.bool,
@@ -191,6 +193,7 @@ class DataParallelPPG(PPGLearner):
         self.ranks_in_step = self.check_in_step()
         if not self.ranks_in_step:
             self.iterations_out_of_step += 1
+            log.error("rank %d: the ranks' parameters differ after version %d", self.rank, version)
         return version
 
     @torch.no_grad()

@@ -41,7 +41,7 @@ from common.models.factory import make_policy
 from common.transport import Node, WeightsPublisher
 from common.weights_blob import pack_state
 from common.wire import TrajChunk
-from learner import checkpoint
+from learner import checkpoint, ranks
 from learner.chunk_order import ChunkOrder
 from learner.intake import BatchSelector, ChunkIntake, ChunkRejected, policy_signature, stream_id
 from common.metrics import MetricsLog
@@ -130,7 +130,9 @@ def _write_published(run_dir: Path, version: int) -> None:
     atomic_write(run_dir / PUBLISHED_FILE, str(version))
 
 
-def build_learner(cfg, seed: int) -> tuple[PPGLearner, tuple[int, ...]]:
+def build_learner(cfg, seed: int, make=PPGLearner, device: str | None = None,
+                  **learner_kwargs) -> tuple[PPGLearner, tuple[int, ...]]:
+    """The learner core (``make``: PPGLearner, or DataParallelPPG with its rank arguments) and the obs shape."""
     env = make_env(cfg.env, seed=seed)
     action_space, obs_shape = env.action_space, tuple(env.observation_space.shape)
     env.close()
@@ -138,7 +140,8 @@ def build_learner(cfg, seed: int) -> tuple[PPGLearner, tuple[int, ...]]:
     policy = make_policy(cfg.policy, action_space)
     critic = make_policy(cfg.policy, action_space)     # the disjoint critic: a second instance of the model
     prior = copy.deepcopy(policy)                      # π_prior: the policy training starts from
-    return PPGLearner(policy, critic, cfg.learner, prior=prior, device=cfg.learner.device, seed=seed), obs_shape
+    return make(policy, critic, cfg.learner, prior=prior, device=device or cfg.learner.device, seed=seed,
+                **learner_kwargs), obs_shape
 
 
 def restore(learner: PPGLearner, selector: BatchSelector, run_dir: Path, resume: bool) -> None:
@@ -307,26 +310,48 @@ def main(argv: list[str]) -> int:
     parser.add_argument("--resume", action="store_true", help="continue from the newest checkpoint in the run dir")
     parser.add_argument("--max-env-steps", type=int, default=None,
                         help="stop after training on N env steps (learner.max_env_steps)")
-    args, cfg = parse_config(parser, argv, {"max_env_steps": "learner.max_env_steps"})
+    parser.add_argument("--world-size", type=int, default=None,
+                        help="data-parallel ranks on torch.distributed (learner.world_size; see learner/ranks.py)")
+    args, cfg = parse_config(parser, argv, {"max_env_steps": "learner.max_env_steps",
+                                            "world_size": "learner.world_size"})
     logging.basicConfig(level=logging.INFO, format=f"%(asctime)s {args.id} %(levelname)s %(message)s")
     torch.set_num_threads(cfg.learner.threads or max(1, (os.cpu_count() or 2) // 2))
     run_dir = Path(cfg.run.run_dir)
-    save_resolved(cfg, run_dir, "learner")
-    learner, obs_shape = build_learner(cfg, seed=cfg.run.seed * 7919 + 17)
+    config_path = save_resolved(cfg, run_dir, "learner")
+    if cfg.learner.world_size > 1:
+        return ranks.main_data_parallel(cfg, config_path, lambda learner, obs_shape: serve(cfg, args, learner,
+                                                                                            obs_shape))
+    serve(cfg, args, *build_learner(cfg, seed=learner_seed(cfg)))
+    return 0
+
+
+def learner_seed(cfg) -> int:
+    return cfg.run.seed * 7919 + 17
+
+
+def serve(cfg, args, learner: PPGLearner, obs_shape: tuple[int, ...]) -> None:
+    """The learner service around ``learner`` (rank 0's, when data-parallel) until it stops."""
+    run_dir = Path(cfg.run.run_dir)
     intake = ChunkIntake(*policy_signature(learner.policy, obs_shape), obs_shape, cfg.actor.chunk_len)
     selector = BatchSelector(cfg.learner.max_policy_lag)
     restore(learner, selector, run_dir, args.resume)
+    parallel = getattr(learner, "sync_from_rank0", None)
+    if parallel is not None:
+        parallel()                                  # every rank starts from rank 0's (restored) state
     shell: LearnerShell | None = None
-    node = Node(cfg, "learner", args.id, extra_stats=lambda: shell.stats() if shell is not None else {})
+    node = Node(cfg, "learner", args.id, extra_stats=lambda: {**(shell.stats() if shell is not None else {}),
+                                                               **ranks.rank_stats(learner)})
     metrics = MetricsLog(run_dir, "learner")
-    learner.stop_requested = node.stop.is_set      # SIGTERM mid-iteration: stop at the next optimiser step
+    if parallel is not None:
+        learner.local_stop = node.stop.is_set      # the group agrees on a stop at each optimiser step
+    else:
+        learner.stop_requested = node.stop.is_set  # SIGTERM mid-iteration: stop at the next optimiser step
     try:
         shell = LearnerShell(cfg, learner, selector, intake, node, run_dir, metrics)
         shell.run()
     finally:
         metrics.close()
         node.close()
-    return 0
 
 
 if __name__ == "__main__":

@@ -1,10 +1,12 @@
-"""Data-parallel learner (learner/data_parallel.py): two real gloo ranks in separate interpreters train one
-iteration that equals the single-process iteration on the same batch."""
+"""Data-parallel learner (learner/data_parallel.py, learner/ranks.py): two real gloo ranks in separate
+interpreters train one iteration that equals the single-process iteration on the same batch; ``launch.py learner
+--world-size 2`` on a real router trains, resumes and stops with both ranks in step."""
 from __future__ import annotations
 
 import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -57,3 +59,58 @@ def test_two_rank_iteration_equals_single_process(tmp_path):
                 torch.testing.assert_close(value, want[key], atol=1e-5, rtol=0, msg=f"rank {r} {name}.{key}")
     for name in ("policy", "critic"):   # the two ranks are bitwise equal
         assert all(torch.equal(ranks[0][name][k], ranks[1][name][k]) for k in ranks[0][name])
+
+
+def test_launch_learner_world_size_2_trains_publishes_from_rank0_and_stops_together(bus):
+    """``launch.py learner --world-size 2`` on a real router with a real Crafter actor: one publisher (rank 0),
+    ranks in step after every iteration, checkpoints by rank 0; --resume restores both ranks; SIGTERM stops both."""
+    from common.wire import Stats
+    from learner import checkpoint
+    from tests.test_learner_service import InProcessActor, _stats_counter, _wait
+
+    run_dir = Path(bus.cfg.run.run_dir)
+    bus.cfg.actor.chunk_len = 8
+    pc = bus.cfg.policy
+    pc.impala_chans, pc.cnn_outsize, pc.hidsize, pc.n_blocks, pc.heads, pc.memory_len = [8, 8, 8], 32, 32, 1, 2, 16
+    lc = bus.cfg.learner
+    lc.reward, lc.batch_chunks, lc.minibatch_chunks, lc.threads = "env", 2, 2, 1
+    lc.aux_every, lc.aux_epochs, lc.checkpoint_every, lc.max_policy_lag = 2, 1, 2, 100
+    actor = InProcessActor(bus)
+    stats = actor.node.subscribe(actor.node.keys.stats("learner", "learner"), Stats, when_full="drop_oldest")
+    first = bus.spawn("learner", "--world-size", "2", "--max-env-steps", str(4 * 2 * 8), log_name="dp1")
+    assert _wait(lambda: first.poll() is not None, 150, actor.send_chunk), bus.log("dp1")
+    log1 = bus.log("dp1")
+    assert first.returncode == 0, log1
+    assert actor.versions and actor.versions[-1] >= 4 and actor.versions == sorted(actor.versions)
+    assert "rank 1 released after 4 iterations" in log1, log1        # rank 1 trained every iteration rank 0 did
+    assert "parameters differ" not in log1
+    assert checkpoint.list_checkpoints(run_dir)                       # rank 0 checkpointed
+
+    second = bus.spawn("learner", "--world-size", "2", "--resume", log_name="dp2")
+    assert _wait(lambda: (_stats_counter(stats, "learner_updates") or 0) >= 6, 150, actor.send_chunk), bus.log("dp2")
+    assert _wait(lambda: _stats_counter(stats, "ranks_in_step") == 1, 10, lambda: time.sleep(0.3))
+    assert _stats_counter(stats, "iterations_out_of_step") in (None, 0)
+    second.terminate()                                                # rank 0 stops both ranks, saves, exits 0
+    assert second.wait(timeout=60) == 0, bus.log("dp2")
+    log2 = bus.log("dp2")
+    assert "rank 1 released" in log2 and "parameters differ" not in log2, log2
+    saved, _ = checkpoint.load_latest(run_dir)
+    assert saved["learner"]["counters"]["iterations"] >= 6
+
+
+def test_bad_rank_settings_fail_at_start_naming_the_setting():
+    from types import SimpleNamespace
+
+    from common.config import ConfigError, load_config
+    cases = {"learner.world_size=0": "learner.world_size",
+             "learner.world_size=3": "learner.minibatch_chunks",           # 4 chunks cannot split 3 ways evenly
+             "learner.dist_backend=mpi": "learner.dist_backend",
+             "learner.first_rank=2": "learner.first_rank"}
+    for setting, named in cases.items():
+        args = SimpleNamespace(config=None, overrides=[setting] + (["learner.world_size=2"] if "rank=" in setting
+                                                                   else []))
+        with pytest.raises(ConfigError, match=named):
+            load_config(args)
+    spans = SimpleNamespace(config=None, overrides=["learner.world_size=2", "learner.ranks_here=1"])
+    with pytest.raises(ConfigError, match="learner.dist_address"):
+        load_config(spans)
