@@ -1,7 +1,8 @@
 """The rollout actor's pure core: step envs with the policy, cut trajectory chunks and labelling segments.
 
-No Zenoh here: :class:`RolloutCore` produces :class:`common.wire.TrajChunk` and :class:`common.wire.Segment`
-messages; the service shell publishes them. Envs are stepped in lockstep with one batched policy call
+No Zenoh here: :class:`RolloutCore` produces :class:`common.wire.TrajChunk` messages and :class:`SegmentFrames`
+(a segment whose viewing clip is not encoded yet: the shell encodes it to a :class:`common.wire.Segment` off
+the rollout loop); the service shell publishes them. Envs are stepped in lockstep with one batched policy call
 (``B = envs_per_actor``, ``T = 1``). The policy state at each chunk's start travels with the chunk so the
 learner replays it exactly (ratio π/π_old = 1 before an update).
 """
@@ -16,6 +17,7 @@ import numpy as np
 import torch
 
 from common.models import policy_api
+from common.video import encode_webm
 from common.wire import Segment, TrajChunk
 
 
@@ -25,6 +27,24 @@ class _SegmentRecorder:
     obs: list = field(default_factory=list)
     view: list = field(default_factory=list)
     rewards: list = field(default_factory=list)
+
+
+@dataclass
+class SegmentFrames:
+    """A finished segment with its raw viewing frames; :meth:`encode` makes the wire message (VP8/WebM clip,
+    ~0.15 CPU-s for 25 frames at 256×256)."""
+    segment_id: str
+    actor_id: str
+    policy_version: int
+    start_step: int
+    obs_thwc: np.ndarray             # uint8 [L,H,W,C] model-input frames
+    view_thwc: np.ndarray            # uint8 [L,VH,VW,C] frames rendered for people
+    env_reward_t: np.ndarray         # float32 [L] true rewards (oracle/metrics only)
+
+    def encode(self, fps: float) -> Segment:
+        return Segment(segment_id=self.segment_id, actor_id=self.actor_id, policy_version=self.policy_version,
+                       start_step=self.start_step, obs_thwc=self.obs_thwc, view_webm=encode_webm(self.view_thwc, fps),
+                       env_reward_t=self.env_reward_t, true_return=float(self.env_reward_t.sum()))
 
 
 @dataclass
@@ -64,7 +84,7 @@ class RolloutCore:
         self.policy_version = version
 
     @torch.no_grad()
-    def collect_chunk(self) -> tuple[list[TrajChunk], list[Segment]]:
+    def collect_chunk(self) -> tuple[list[TrajChunk], list[SegmentFrames]]:
         """Step every env ``chunk_len`` times; one chunk per env, plus any segments that completed."""
         n, T = len(self.envs), self.chunk_len
         state_arrays = policy_api.state_to_arrays(self._state)
@@ -75,7 +95,7 @@ class RolloutCore:
         reward_nt = np.zeros((n, T), np.float32)
         actions: dict[str, np.ndarray] = {}
         finished: list[list[tuple[float, int]]] = [[] for _ in range(n)]
-        segments: list[Segment] = []
+        segments: list[SegmentFrames] = []
         for t in range(T):
             obs_bhwc = np.stack(self._obs)
             obs_nthwc[:, t], first_nt[:, t] = obs_bhwc, self._first
@@ -138,14 +158,13 @@ class RolloutCore:
         if self.record_segments and self._recorders[i] is None and self._ep_step[i] % self.segment_every == 0:
             self._recorders[i] = _SegmentRecorder(start_step=int(self._ep_step[i]))
 
-    def _finish_segment(self, i: int, rec: _SegmentRecorder) -> Segment:
+    def _finish_segment(self, i: int, rec: _SegmentRecorder) -> SegmentFrames:
         self._segments_made += 1
         raw = f"{self.actor_id}/{self._id_salt}/{i}/{self._segments_made}/{self.env_steps}".encode()
-        rewards = np.asarray(rec.rewards, np.float32)
-        return Segment(segment_id="s" + hashlib.blake2b(raw, digest_size=10).hexdigest(), actor_id=self.actor_id,
-                       policy_version=self.policy_version, start_step=rec.start_step,
-                       obs_thwc=np.stack(rec.obs).astype(np.uint8), view_thwc=np.stack(rec.view).astype(np.uint8),
-                       env_reward_t=rewards, true_return=float(rewards.sum()))
+        return SegmentFrames(segment_id="s" + hashlib.blake2b(raw, digest_size=10).hexdigest(), actor_id=self.actor_id,
+                             policy_version=self.policy_version, start_step=rec.start_step,
+                             obs_thwc=np.stack(rec.obs).astype(np.uint8), view_thwc=np.stack(rec.view).astype(np.uint8),
+                             env_reward_t=np.asarray(rec.rewards, np.float32))
 
     def _record_episode(self, i: int, info: dict) -> None:
         self.episodes.returns.append(float(self._ep_return[i]))

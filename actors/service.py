@@ -1,7 +1,8 @@
 """``launch.py actor``: the rollout actor's Zenoh shell around :class:`actors.core.RolloutCore`.
 
 Publishes trajectory chunks on ``traj/<actor>`` (BLOCK: never silently lost) and segments on
-``segments/<actor>`` (may drop), and picks up new policy weights between chunks (``weights/policy``;
+``segments/<actor>`` (may drop; their viewing clips are encoded to WebM on a thread of their own, off the rollout
+loop: :class:`SegmentSender`), and picks up new policy weights between chunks (``weights/policy``;
 a late joiner fetches the latest by query and waits for the first version before acting, so every
 chunk it sends was produced by weights the learner knows). Flow control (``actors/flow.py``) waits for a new
 version between batches, except while the learner's stats say it waits for its first reward model.
@@ -9,12 +10,14 @@ version between batches, except while the learner's stats say it waits for its f
 from __future__ import annotations
 
 import logging
+import queue
 import sys
+import threading
 import time
 
 import torch
 
-from actors.core import RolloutCore
+from actors.core import RolloutCore, SegmentFrames
 from common.config import build_arg_parser, parse_config, save_resolved
 from common.envs import make_env
 from common.models.factory import make_policy
@@ -33,6 +36,46 @@ def load_policy_blob(policy: torch.nn.Module, blob: bytes) -> None:
         policy.load_state_dict(tensors, strict=True)
     except RuntimeError as exc:
         raise WeightsBlobError(f"policy weights do not fit this policy: {exc}") from None
+
+
+class SegmentSender:
+    """Encodes finished segments' viewing clips (VP8/WebM, ~0.15 CPU-s each; opencv releases the GIL) and
+    publishes them, on one thread, so the rollout loop never waits for a video encoder. At most ``capacity``
+    segments wait; beyond that the oldest is dropped and counted (``dropped/segments_encode``), as segments may be."""
+
+    def __init__(self, node: Node, publisher, fps: float, capacity: int = 8):
+        self.node, self.publisher, self.fps = node, publisher, fps
+        self._queue: queue.Queue[SegmentFrames | None] = queue.Queue(maxsize=capacity)
+        self._thread = threading.Thread(target=self._loop, name="segment-encode", daemon=True)
+        self._thread.start()
+
+    def send(self, frames: SegmentFrames) -> None:
+        while True:
+            try:
+                self._queue.put_nowait(frames)
+                return
+            except queue.Full:
+                try:
+                    self._queue.get_nowait()
+                    self.node.counters.inc("dropped/segments_encode")
+                except queue.Empty:
+                    pass
+
+    def _loop(self) -> None:
+        while (frames := self._queue.get()) is not None:
+            started = time.perf_counter()
+            try:
+                segment = frames.encode(self.fps)
+            except Exception as exc:      # an encoder failure costs this clip, never the actor
+                self.node.counters.inc("segments_encode_failed")
+                log.warning("segment %s not sent: its clip did not encode: %s", frames.segment_id, exc)
+                continue
+            self.node.counters.inc("seconds/segment_encode", time.perf_counter() - started)
+            self.publisher.put(segment)
+
+    def close(self, timeout: float = 5.0) -> None:
+        self._queue.put(None)
+        self._thread.join(timeout)
 
 
 def main(argv: list[str]) -> int:
@@ -54,9 +97,11 @@ def main(argv: list[str]) -> int:
         "mean_return_last20": (sum(core.episodes.returns[-20:]) / len(core.episodes.returns[-20:])
                                if core.episodes.returns else 0.0),
         **{f"seconds/{part}": s for part, s in core.seconds.items()}})
+    segment_sender: SegmentSender | None = None
     try:
         traj_pub = node.publisher(node.keys.traj(args.id), reliable=True)
         seg_pub = node.publisher(node.keys.segments(args.id), reliable=False)
+        segment_sender = SegmentSender(node, seg_pub, cfg.preference.clip_fps)
         follower = WeightsFollower(node, "policy")
         if not _wait_for_first_weights(node, follower, policy, core):
             return 0
@@ -72,7 +117,7 @@ def main(argv: list[str]) -> int:
             for chunk in chunks:
                 traj_pub.put(chunk)
             for segment in segments:
-                seg_pub.put(segment)
+                segment_sender.send(segment)
             node.counters.inc("seconds/publish", time.perf_counter() - started)
             credit.spend()
             version = core.policy_version
@@ -84,6 +129,8 @@ def main(argv: list[str]) -> int:
             if cfg.actor.max_env_steps and core.env_steps >= cfg.actor.max_env_steps:
                 break
     finally:
+        if segment_sender is not None:
+            segment_sender.close()
         node.close()
     return 0
 

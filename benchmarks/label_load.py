@@ -35,6 +35,7 @@ sys.path.insert(0, str(REPO))
 
 from common.config import Config  # noqa: E402
 from common.transport import Node, free_port, open_router, wait_for  # noqa: E402
+from common.video import encode_webm  # noqa: E402
 from common.wire import PairOffer, PairRequest, Segment  # noqa: E402
 
 
@@ -57,7 +58,7 @@ def crafter_like_segment(rng: np.random.Generator, actor: str, index: int, lengt
     obs = view[:, ::4, ::4]
     rewards = (rng.random(length) < 0.05).astype(np.float32)
     return Segment(segment_id=f"{actor}-{index}", actor_id=actor, policy_version=1, start_step=index * 100,
-                   obs_thwc=np.ascontiguousarray(obs), view_thwc=view, env_reward_t=rewards,
+                   obs_thwc=np.ascontiguousarray(obs), view_webm=encode_webm(view, 10.0), env_reward_t=rewards,
                    true_return=float(rewards.sum()))
 
 

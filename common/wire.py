@@ -2,7 +2,7 @@
 
 Nothing outside this module spells a key or packs a payload by hand. A message is a dataclass
 subclass of :class:`Message` with a type name and a schema version; :func:`encode` packs it with
-msgpack (numpy arrays as raw bytes + dtype + shape, never pickle) and :func:`decode` unpacks and
+msgpack (numpy arrays as raw or zlib-compressed bytes + dtype + shape, never pickle) and :func:`decode` unpacks and
 validates it: field presence and types, array dtypes, shapes (symbolic dims must agree across
 fields), size caps, finite floats. Anything wrong raises :class:`WireError`; services count and drop.
 """
@@ -12,6 +12,7 @@ import dataclasses
 import math
 import re
 import typing
+import zlib
 from dataclasses import dataclass, field
 from typing import ClassVar
 
@@ -108,10 +109,12 @@ def check_id(value: str) -> str:
 
 # ---------------------------------------------------------------- field specs
 
-def array(dtypes: str | tuple[str, ...], shape: tuple, finite: bool = True, empty_default: bool = False):
-    """An ndarray field: allowed dtype(s), shape of ints (fixed), strs (symbolic, shared) or None (free)."""
+def array(dtypes: str | tuple[str, ...], shape: tuple, finite: bool = True, empty_default: bool = False,
+          compress: bool = False):
+    """An ndarray field: allowed dtype(s), shape of ints (fixed), strs (symbolic, shared) or None (free).
+    ``compress``: sent zlib-compressed (frames: lossless, ~12× smaller for Crafter at ~1 ms per 64×64×64 chunk)."""
     dtypes = (dtypes,) if isinstance(dtypes, str) else dtypes
-    meta = {"array": (tuple(np.dtype(d) for d in dtypes), tuple(shape), finite)}
+    meta = {"array": (tuple(np.dtype(d) for d in dtypes), tuple(shape), finite), "compress": compress}
     if empty_default:
         return field(default_factory=lambda: np.zeros((0,) * len(shape), dtypes[0]), metadata=meta)
     return field(default=None, metadata=meta)
@@ -142,7 +145,7 @@ class TrajChunk(Message):
     chunk_index: int = 0
     policy_version: int = 0
     action_heads: list[str] = field(default_factory=list)       # column order of actions_ta
-    obs_thwc: np.ndarray = array("uint8", ("T", "H", "W", "C"))
+    obs_thwc: np.ndarray = array("uint8", ("T", "H", "W", "C"), compress=True)
     actions_ta: np.ndarray = array("int64", ("T", "A"))
     behaviour_logp_t: np.ndarray = array("float32", ("T",))
     behaviour_value_t: np.ndarray = array("float32", ("T",))    # the acting policy's value head
@@ -159,12 +162,13 @@ class TrajChunk(Message):
 class Segment(Message):
     """``segments/<actor>``: a clip of L steps offered for labelling."""
     TYPE: ClassVar[str] = "segment"
+    VERSION: ClassVar[int] = 2       # 2: the viewing frames travel as a WebM clip (was raw view_thwc)
     segment_id: str = ident()
     actor_id: str = ident()
     policy_version: int = 0
     start_step: int = 0
-    obs_thwc: np.ndarray = array("uint8", ("L", "H", "W", "C"))     # model-input frames
-    view_thwc: np.ndarray = array("uint8", ("L", "VH", "VW", "C"))  # frames rendered for people
+    obs_thwc: np.ndarray = array("uint8", ("L", "H", "W", "C"), compress=True)   # model-input frames
+    view_webm: bytes = b""           # frames rendered for people, VP8/WebM (common.video; ~130 KB, raw 4.9 MB)
     env_reward_t: np.ndarray = array("float32", ("L",))             # true rewards (oracle/metrics only)
     true_return: float = 0.0
 
@@ -277,8 +281,8 @@ class Preference(Message):
     segment_b_id: str = ident()
     mu: float = 0.5                  # P(a ≻ b): 1 a preferred, 0 b preferred, 0.5 equal (eq. 3.11)
     labeller: str = ident()
-    obs_a_thwc: np.ndarray = array("uint8", ("L", "H", "W", "C"))
-    obs_b_thwc: np.ndarray = array("uint8", ("LB", "H", "W", "C"))   # segments may differ in length, not in frame size
+    obs_a_thwc: np.ndarray = array("uint8", ("L", "H", "W", "C"), compress=True)
+    obs_b_thwc: np.ndarray = array("uint8", ("LB", "H", "W", "C"), compress=True)   # lengths may differ, frames not
     true_return_a: float = 0.0       # oracle metrics only
     true_return_b: float = 0.0
 
@@ -314,16 +318,35 @@ MESSAGE_TYPES: dict[str, type[Message]] = {
 
 # ---------------------------------------------------------------- codec
 
-def _pack_array(a: np.ndarray) -> dict:
+ZLIB_LEVEL = 1                       # compressed array fields: fastest level (Crafter frames: ~12×)
+
+
+def _pack_array(a: np.ndarray, compress: bool = False) -> dict:
     a = np.ascontiguousarray(a)
+    if compress:
+        return {"__ndz__": [a.dtype.str, list(a.shape), zlib.compress(a.tobytes(), ZLIB_LEVEL)]}
     return {"__nd__": [a.dtype.str, list(a.shape), a.tobytes()]}
 
 
+def _inflate(path: str, data: bytes, size: int) -> bytes:
+    """Exactly ``size`` bytes from zlib ``data``; never inflates more than ``size`` + 1 (no zip bombs)."""
+    if size > MAX_MESSAGE_BYTES:
+        raise WireError(f"{path}: {size} bytes exceed the cap", cause="too_big")
+    inflater = zlib.decompressobj()
+    try:
+        out = inflater.decompress(data, size + 1)
+    except zlib.error as exc:
+        raise WireError(f"{path}: bad zlib data: {exc}", cause="compressed") from None
+    if len(out) != size or not inflater.eof or inflater.unconsumed_tail or inflater.unused_data:
+        raise WireError(f"{path}: compressed data is not exactly {size} bytes", cause="compressed")
+    return out
+
+
 def _unpack_array(path: str, value) -> np.ndarray:
-    if not (isinstance(value, dict) and set(value) == {"__nd__"} and isinstance(value["__nd__"], list)
-            and len(value["__nd__"]) == 3):
+    tag = next(iter(value), None) if isinstance(value, dict) and len(value) == 1 else None
+    if tag not in ("__nd__", "__ndz__") or not isinstance(value[tag], list) or len(value[tag]) != 3:
         raise WireError(f"{path}: expected an array", cause="array")
-    dtype_str, shape, data = value["__nd__"]
+    dtype_str, shape, data = value[tag]
     if not isinstance(dtype_str, str) or not isinstance(shape, list) or not isinstance(data, bytes):
         raise WireError(f"{path}: malformed array header", cause="array")
     if len(dtype_str) > 8 or len(shape) > MAX_DIMS or not all(
@@ -336,6 +359,8 @@ def _unpack_array(path: str, value) -> np.ndarray:
     # plain numbers and bools only: no objects, records, subarrays ("(2,)<i4"), void ("V0"), strings
     if dtype.kind not in "biuf" or dtype.shape != () or dtype.names is not None or dtype.itemsize == 0:
         raise WireError(f"{path}: dtype {dtype_str!r} is not a plain numeric dtype", cause="dtype")
+    if tag == "__ndz__":
+        data = _inflate(path, data, math.prod(shape) * dtype.itemsize)
     if math.prod(shape) * dtype.itemsize != len(data):
         raise WireError(f"{path}: {len(data)} bytes do not fit shape {shape} of {dtype}", cause="shape")
     try:
@@ -359,7 +384,8 @@ def encode(msg: Message) -> bytes:
     validate(msg)
     body = {"_t": msg.TYPE, "_v": msg.VERSION}
     for f in dataclasses.fields(msg):
-        body[f.name] = _encode_value(getattr(msg, f.name))
+        value = getattr(msg, f.name)
+        body[f.name] = _pack_array(value, True) if f.metadata.get("compress") else _encode_value(value)
     return msgpack.packb(body, use_bin_type=True)
 
 

@@ -1,112 +1,30 @@
-"""Clip files of the preference service: model-input frames (``.npz``) and viewing videos (``.webm``).
-
-Viewing clips are VP8 in a WebM container, written with opencv-python-headless' bundled FFmpeg
-(``fourcc VP80``). VP8/WebM plays in every Chromium build (Debian's included, which lacks the
-proprietary H.264 decoder), and needs no extra dependency (opening a writer, opencv's FFmpeg wrapper prints "tag
-0x30385056/'VP80' is not supported with codec id 139" with a bare ``fprintf(stderr)`` that no log level silences
-in opencv 5, then writes VP8; :func:`_quiet_stderr` points file descriptor 2 at /dev/null for that call only);
-``tests/test_browser_label.py``
-proves it in a real headless Chromium. Files are written with :func:`common.fsutil.atomic_write` (temporary
+"""Clip files of the preference service: model-input frames (``.npz``) and viewing videos (``.webm``, as the
+actors encoded them: :mod:`common.video`). Files are written with :func:`common.fsutil.atomic_write` (temporary
 name, fsync, rename, fsync of the folder), so neither a crash nor a power loss leaves a half-written clip under
 a name the database points to.
 """
 from __future__ import annotations
 
-import contextlib
-import os
-import sys
-import tempfile
-import threading
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 from common.fsutil import atomic_write
+from common.video import CLIP_MIME, ClipError, WebmWriter, check_webm, encode_webm
 
-CLIP_MIME = 'video/webm; codecs="vp8"'
-_FOURCC = cv2.VideoWriter_fourcc(*"VP80")
-_STDERR_LOCK = threading.Lock()
-
-
-@contextlib.contextmanager
-def _quiet_stderr():
-    """File descriptor 2 to /dev/null while opencv opens a writer (its one line per clip is noise)."""
-    with _STDERR_LOCK:
-        sys.stderr.flush()
-        saved, null = os.dup(2), os.open(os.devnull, os.O_WRONLY)
-        try:
-            os.dup2(null, 2)
-            yield
-        finally:
-            os.dup2(saved, 2)
-            os.close(saved)
-            os.close(null)
-
-
-class ClipError(RuntimeError):
-    """A clip could not be encoded or read."""
-
-
-class WebmWriter:
-    """Streams RGB frames ``[H, W, 3]`` uint8 into a VP8/WebM file at ``path`` (odd sides padded by one pixel),
-    so a long episode's video never has to sit in memory. ``close()`` checks that a WebM was written."""
-
-    def __init__(self, path: str | Path, fps: float, height: int, width: int):
-        self.path = Path(path)
-        self.pad_h, self.pad_w = height % 2, width % 2   # the encoder's 4:2:0 chroma wants even sides
-        self.frames = 0
-        with _quiet_stderr():
-            self._writer = cv2.VideoWriter(str(self.path), _FOURCC, float(fps),
-                                           (width + self.pad_w, height + self.pad_h))
-        if not self._writer.isOpened():
-            raise ClipError("opencv's FFmpeg cannot open a VP8/WebM writer")
-
-    def write(self, frame_hwc: np.ndarray) -> None:
-        if frame_hwc.shape[-1] == 1:
-            frame_hwc = np.repeat(frame_hwc, 3, axis=-1)
-        if self.pad_h or self.pad_w:
-            frame_hwc = np.pad(frame_hwc, ((0, self.pad_h), (0, self.pad_w), (0, 0)), mode="edge")
-        self._writer.write(np.ascontiguousarray(frame_hwc[:, :, ::-1]))   # RGB -> BGR
-        self.frames += 1
-
-    def close(self) -> Path:
-        self._writer.release()
-        with open(self.path, "rb") as f:
-            head = f.read(32)
-        if len(head) < 32 or head[:4] != b"\x1a\x45\xdf\xa3":   # EBML magic of a Matroska/WebM file
-            raise ClipError(f"encoder produced no WebM in {self.path} ({len(head)} bytes)")
-        return self.path
-
-
-def encode_webm(view_thwc: np.ndarray, fps: float) -> bytes:
-    """VP8/WebM bytes of RGB frames ``[L, H, W, 3]`` uint8 (odd sides are padded by one pixel)."""
-    if view_thwc.ndim != 4 or view_thwc.shape[-1] not in (1, 3) or view_thwc.dtype != np.uint8:
-        raise ClipError(f"expected uint8 frames [L,H,W,3], got {view_thwc.dtype} {view_thwc.shape}")
-    fd, tmp = tempfile.mkstemp(suffix=".webm")
-    os.close(fd)
-    try:
-        writer = WebmWriter(tmp, fps, view_thwc.shape[1], view_thwc.shape[2])
-        for frame in view_thwc:
-            writer.write(frame)
-        writer.close()
-        data = Path(tmp).read_bytes()
-    finally:
-        Path(tmp).unlink(missing_ok=True)
-    return data
+__all__ = ["CLIP_MIME", "ClipError", "ClipStore", "WebmWriter", "encode_webm"]
 
 
 class ClipStore:
     """Files of each segment under ``root``: ``<id>.obs.npz`` and ``<id>.webm``."""
 
-    def __init__(self, root: str | Path, fps: float = 10.0):
+    def __init__(self, root: str | Path):
         self.root = Path(root)
         self.root.mkdir(parents=True, exist_ok=True)
-        self.fps = fps
 
-    def write(self, segment_id: str, obs_thwc: np.ndarray, view_thwc: np.ndarray) -> tuple[str, str, int]:
-        """Write both files; returns (obs file name, clip file name, bytes used)."""
-        clip = encode_webm(view_thwc, self.fps)
+    def write(self, segment_id: str, obs_thwc: np.ndarray, clip: bytes) -> tuple[str, str, int]:
+        """Write both files (``clip``: WebM bytes); returns (obs file name, clip file name, bytes used)."""
+        check_webm(clip)
         obs_name, clip_name = f"{segment_id}.obs.npz", f"{segment_id}.webm"
         atomic_write(self.root / clip_name, clip)
         obs_path = atomic_write(self.root / obs_name, lambda fh: np.savez_compressed(fh, obs_thwc=obs_thwc))

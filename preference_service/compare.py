@@ -13,6 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from common.video import encode_webm
 from common.wire import Segment
 from learner.eval_rollout import EpisodeRecord
 from preference_service.ratings import head_to_head, rate_games
@@ -48,7 +49,8 @@ def segment_id(agent: str, episode: int, start: int) -> str:
     return f"{agent}-e{episode:03d}-t{start:06d}"
 
 
-def cut_segments(agent: str, episode: int, record: EpisodeRecord, plan: ClipPlan, common_len: int) -> list[Segment]:
+def cut_segments(agent: str, episode: int, record: EpisodeRecord, plan: ClipPlan, common_len: int,
+                 fps: float = 10.0) -> list[Segment]:
     """The agent's clips of one episode at the plan's positions that lie within ``common_len`` steps."""
     out = []
     for start in plan.starts():
@@ -58,7 +60,7 @@ def cut_segments(agent: str, episode: int, record: EpisodeRecord, plan: ClipPlan
         rewards_t = record.rewards_t[start:stop].astype(np.float32)
         out.append(Segment(segment_id=segment_id(agent, episode, start), actor_id=agent, policy_version=0,
                            start_step=start, obs_thwc=record.obs_thwc[start:stop],
-                           view_thwc=np.stack([record.views[t] for t in range(start, stop)]),
+                           view_webm=encode_webm(np.stack([record.views[t] for t in range(start, stop)]), fps),
                            env_reward_t=rewards_t, true_return=float(rewards_t.sum())))
     return out
 

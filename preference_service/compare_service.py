@@ -115,7 +115,7 @@ def roll_out_and_pair(core: PreferenceCore, env, agents: dict, plan: ClipPlan, e
                    for name, agent in agents.items()}
         common_len = min(r.length for r in records.values())
         for name, record in records.items():
-            for seg in cut_segments(name, k, record, plan, common_len):
+            for seg in cut_segments(name, k, record, plan, common_len, core.cfg.clip_fps):
                 core.add_segment(seg)
         starts_by_episode[k] = [s for s in plan.starts() if s + plan.clip_len <= common_len]
         log.info("episode %d: %s; %d clip positions", k, ", ".join(f"{n} return {r.total:.1f}"

@@ -35,6 +35,7 @@ import numpy as np
 from common.config import PreferenceConfig
 from common.wire import (LABEL_CHOICES, PREFS_PAGE, LabelAck, LabelSubmit, PairOffer, PairRequest, Preference,
                          PreferenceSkip, Segment, WireError, check_id, validate)
+from common.video import check_webm
 from preference_service.clips import CLIP_MIME, ClipError, ClipStore
 from preference_service.store import LabelRow, LeaseRow, PairRow, PrefRow, SegmentRow, Store
 
@@ -76,7 +77,7 @@ class PreferenceCore:
         self.rng = rng or np.random.default_rng()
         root = Path(run_dir) / "preference"
         self.store = Store(root / "preferences.sqlite")
-        self.clips = ClipStore(root / "clips", fps=cfg.clip_fps)
+        self.clips = ClipStore(root / "clips")
         self.ranker: PairRanker | None = None      # set by the shell when reward weights arrive
         self.counters: Counter = Counter()
         self._lock = threading.RLock()
@@ -90,15 +91,20 @@ class PreferenceCore:
     def add_segment(self, seg: Segment) -> str:
         """Store one segment (files, then row); returns "stored" or "duplicate". Evicts to stay in bounds."""
         length = seg.obs_thwc.shape[0]
-        if length < 1 or seg.view_thwc.shape[0] != length or seg.env_reward_t.shape[0] != length:
+        if length < 1 or seg.env_reward_t.shape[0] != length:
             self.counters["segments_rejected"] += 1
-            raise WireError(f"segment {seg.segment_id}: obs, view and reward lengths differ or are 0")
+            raise WireError(f"segment {seg.segment_id}: obs and reward lengths differ or are 0")
+        try:
+            check_webm(seg.view_webm)
+        except ClipError as exc:
+            self.counters["segments_rejected"] += 1
+            raise WireError(f"segment {seg.segment_id}: {exc}", cause="clip") from None
         with self._lock:
             if self.store.segment(seg.segment_id) is not None:
                 self.counters["segments_duplicate"] += 1
                 return "duplicate"
-        # encoding takes ~0.1-0.3 s: outside the lock, so pairs and labels are served meanwhile
-        obs_name, clip_name, nbytes = self.clips.write(seg.segment_id, seg.obs_thwc, seg.view_thwc)
+        # writing files (fsync): outside the lock, so pairs and labels are served meanwhile
+        obs_name, clip_name, nbytes = self.clips.write(seg.segment_id, seg.obs_thwc, seg.view_webm)
         with self._lock:
             try:
                 with self.store.transaction():

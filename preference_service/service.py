@@ -92,9 +92,9 @@ class PreferenceShell:
         while item is not None:
             done += 1
             short, seg = item
-            if seg.obs_thwc.nbytes + seg.view_thwc.nbytes > self.max_segment_bytes:
+            if seg.obs_thwc.nbytes + len(seg.view_webm) > self.max_segment_bytes:
                 self.node.reject(short, "segment_too_big", f"segment {seg.segment_id} of "
-                                 f"{(seg.obs_thwc.nbytes + seg.view_thwc.nbytes) / 2**20:.1f} MiB exceeds "
+                                 f"{(seg.obs_thwc.nbytes + len(seg.view_webm)) / 2**20:.1f} MiB exceeds "
                                  "preference.max_segment_mb; dropped")
             else:
                 try:

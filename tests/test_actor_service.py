@@ -6,6 +6,7 @@ import numpy as np
 from common.envs import make_env
 from common.models.factory import make_policy
 from common.transport import WeightsPublisher
+from common.video import decode_webm
 from common.weights_blob import pack_state
 from common.wire import Segment, Stats, TrajChunk
 
@@ -42,7 +43,8 @@ def test_actor_streams_chunks_and_follows_weights(bus):
             break
     assert 3 in versions
     seg = segments.get(timeout=30)
-    assert seg is not None and seg[1].obs_thwc.shape == (5, 64, 64, 3) and seg[1].view_thwc.shape[1] == 256
+    assert seg is not None and seg[1].obs_thwc.shape == (5, 64, 64, 3)
+    assert decode_webm(seg[1].view_webm).shape == (5, 256, 256, 3)      # the clip, encoded by the actor
     assert np.isclose(seg[1].true_return, seg[1].env_reward_t.sum())
     assert _wait_counter(stats, "policy_version", 3)
 

@@ -21,6 +21,7 @@ import numpy as np
 import pytest
 
 from common.transport import Node, wait_for
+from common.video import encode_webm
 from common.wire import LabelSubmit, PairOffer, PairRequest, Preference, Segment
 from preference_service.label_client import LabelLink
 from preference_service.service import FAULT_KILL_AFTER_COMMIT
@@ -77,7 +78,7 @@ class LabelBus(Bus):
             rewards = np.zeros(length, np.float32)
             rewards[rng.integers(length)] = float(i % 4)
             pub.put(Segment(segment_id=f"seg{seed}-{i}", actor_id="actor-t", policy_version=1, start_step=i * 10,
-                            obs_thwc=obs, view_thwc=frames, env_reward_t=rewards, true_return=float(rewards.sum())))
+                            obs_thwc=obs, view_webm=encode_webm(frames, 10.0), env_reward_t=rewards, true_return=float(rewards.sum())))
             if i % 8 == 7 or i == n - 1:   # segments may drop by design (small inbox): pace like an actor
                 assert wait_for(lambda: self.count("segments") >= min(i + 1, n), 30.0, 0.1), "segments lost"
 
@@ -206,9 +207,10 @@ def test_malformed_and_oversized_segments_are_counted_and_dropped(bus):
     node = bus.node("actor-feed")
     bus.wait_ready(node)
     node.session.put(node.keys.segments("actor-bad"), b"\x93garbage")
-    big = np.zeros((40, 64, 64, 3), np.uint8)                       # 0.9 MiB of frames > the 0.5 MiB cap
+    big = np.zeros((80, 64, 64, 3), np.uint8)                       # 0.94 MiB of frames > the 0.5 MiB cap
     node.publisher(node.keys.segments("actor-big"), reliable=True).put(Segment(
-        segment_id="big", actor_id="actor-big", obs_thwc=big, view_thwc=big, env_reward_t=np.zeros(40, np.float32)))
+        segment_id="big", actor_id="actor-big", obs_thwc=big, view_webm=encode_webm(big[:2], 10.0),
+        env_reward_t=np.zeros(80, np.float32)))
     bus.publish_segments(node, 2)                                    # the service keeps working
     # wait for the stats that say so, not for a time: the database is written before the next stats go out
     assert wait_for(lambda: board.value("preference", "rejected/segments/actor-bad") == 1

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from common.transport import wait_for
+from common.video import encode_webm
 from common.wire import LabelSubmit, LabelAck, PairOffer, PairRequest, Preference, Segment, Stats
 from tests.test_reward_service import configure
 
@@ -24,7 +25,7 @@ def segment(i: int, length: int, rng: np.random.Generator) -> Segment:
     obs = rng.integers(0, 255, (length, SIDE, SIDE, 3), dtype=np.uint8)
     rewards = rng.random(length, dtype=np.float32)
     return Segment(segment_id=f"L{length}-{i}", actor_id=f"actor-{length}", policy_version=1, start_step=i * 30,
-                   obs_thwc=obs, view_thwc=obs, env_reward_t=rewards, true_return=float(rewards.sum()))
+                   obs_thwc=obs, view_webm=encode_webm(obs, 10.0), env_reward_t=rewards, true_return=float(rewards.sum()))
 
 
 def label_one(node, labeller: str = "oracle-t") -> tuple[PairOffer, LabelAck] | None:

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from common.config import PreferenceConfig
+from common.video import encode_webm
 from common.wire import LabelSubmit, PairRequest, Segment, WireError, decode, encode, Preference
 from preference_service.core import LabelImportError, PreferenceCore, new_id
 
@@ -28,7 +29,7 @@ def make_segment(seg_id: str, rewards=(0.0, 0.0, 1.0, 0.0), fill: int | None = N
     view = np.repeat(np.repeat(obs, 2, axis=1), 2, axis=2)
     r = np.asarray(rewards, np.float32)
     return Segment(segment_id=seg_id, actor_id=actor, policy_version=3, start_step=0, obs_thwc=obs,
-                   view_thwc=view, env_reward_t=r, true_return=float(r.sum()))
+                   view_webm=encode_webm(view, 10.0), env_reward_t=r, true_return=float(r.sum()))
 
 
 def make_core(tmp_path, clock=None, **cfg):
@@ -258,13 +259,18 @@ def test_disagreement_picks_the_top_ranked_candidate(tmp_path):
     assert core.counters["pairs_made_disagreement"] == 2      # a batch of the two best
 
 
-def test_segment_with_inconsistent_lengths_is_rejected(tmp_path):
+def test_segment_with_inconsistent_lengths_or_no_webm_clip_is_rejected(tmp_path):
     core = make_core(tmp_path)
     seg = make_segment("s1")
-    seg.view_thwc = seg.view_thwc[:2]
+    seg.env_reward_t = seg.env_reward_t[:2]
     with pytest.raises(WireError):
         core.add_segment(seg)
-    assert db_count(core, "segments") == 0
+    not_a_clip = make_segment("s2")
+    not_a_clip.view_webm = b"\x00" * 64
+    with pytest.raises(WireError, match="not a WebM clip"):
+        core.add_segment(not_a_clip)
+    assert db_count(core, "segments") == 0 and core.counters["segments_rejected"] == 2
+    assert not list((tmp_path / "clips").glob("s2*"))
 
 
 @pytest.mark.parametrize("selection", ["random", "disagreement"])

@@ -2,6 +2,8 @@
 from __future__ import annotations
 
 import dataclasses
+import tracemalloc
+import zlib
 
 import msgpack
 import numpy as np
@@ -106,8 +108,11 @@ def test_size_caps_rejected():
     big = np.zeros((wire.MAX_STEPS + 1,), np.float32)
     _rejects(_replace_array(body, "behaviour_logp_t", big), match="exceeds cap")
     body = _body(wire_samples.traj_chunk())
-    body["obs_thwc"]["__nd__"][1] = [8, 16, 16, 4000]   # header lies about the data size
+    body["behaviour_value_t"]["__nd__"][1] = [4000]   # header lies about the data size
     _rejects(_pack(body), match="do not fit")
+    body = _body(wire_samples.traj_chunk())
+    body["obs_thwc"]["__ndz__"][1] = [8, 16, 16, 4000]   # ... of a compressed array
+    _rejects(_pack(body), match="not exactly")
 
 
 def test_nan_and_inf_rejected():
@@ -123,7 +128,7 @@ def test_nan_and_inf_rejected():
 
 def test_object_dtype_rejected():
     body = _body(wire_samples.traj_chunk())
-    body["obs_thwc"]["__nd__"][0] = "|O"
+    body["obs_thwc"]["__ndz__"][0] = "|O"
     _rejects(_pack(body), match="dtype")
 
 
@@ -192,3 +197,34 @@ def test_rejections_carry_a_cause():
             wire.decode(wire.TrajChunk, raw)
         causes[name] = caught.value.cause
     assert causes == {"garbage": "not_msgpack", "list": "not_map", "type": "wrong_type"}
+
+
+def test_frames_travel_compressed_and_decode_exactly():
+    chunk = wire_samples.traj_chunk()
+    raw = wire.encode(chunk)
+    body = _body(chunk)
+    assert set(body["obs_thwc"]) == {"__ndz__"} and set(body["first_t"]) == {"__nd__"}
+    np.testing.assert_array_equal(wire.decode(wire.TrajChunk, raw).obs_thwc, chunk.obs_thwc)
+    smooth = np.zeros_like(chunk.obs_thwc)                           # game-like frames compress a lot
+    chunk.obs_thwc = smooth
+    assert len(zlib.compress(smooth.tobytes(), 1)) < smooth.nbytes // 20
+    plain = _replace_array(_body(chunk), "obs_thwc", chunk.obs_thwc)   # an uncompressed array is accepted too
+    np.testing.assert_array_equal(wire.decode(wire.TrajChunk, plain).obs_thwc, smooth)
+
+
+def test_compressed_arrays_that_inflate_wrong_are_rejected_without_inflating_them():
+    chunk = wire_samples.traj_chunk()
+    want = chunk.obs_thwc.nbytes
+    for data, why in ((b"not zlib at all", "bad zlib"),
+                      (zlib.compress(bytes(want - 1)), "not exactly"),
+                      (zlib.compress(bytes(64 << 20)), "not exactly"),        # a 64 MiB bomb in 64 KB
+                      (zlib.compress(chunk.obs_thwc.tobytes()) + b"tail", "not exactly")):
+        body = _body(chunk)
+        body["obs_thwc"]["__ndz__"][2] = data
+        payload = _pack(body)
+        tracemalloc.start()
+        with pytest.raises(wire.WireError, match=why) as err:
+            wire.decode(wire.TrajChunk, payload)
+        peak = tracemalloc.get_traced_memory()[1]
+        tracemalloc.stop()
+        assert err.value.cause == "compressed" and peak < 4 * len(payload) + (1 << 20), peak   # never inflated

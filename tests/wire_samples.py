@@ -4,6 +4,7 @@ from __future__ import annotations
 import numpy as np
 
 from common import wire
+from common.video import encode_webm
 
 
 def traj_chunk(T: int = 8, size: int = 16, actor: str = "actor-0", version: int = 1) -> wire.TrajChunk:
@@ -24,7 +25,7 @@ def segment(L: int = 5, size: int = 16, view: int = 32, seg_id: str = "s0") -> w
     rewards = rng.random(L, dtype=np.float32)
     return wire.Segment(segment_id=seg_id, actor_id="actor-0", policy_version=2, start_step=100,
                         obs_thwc=rng.integers(0, 255, (L, size, size, 3), dtype=np.uint8),
-                        view_thwc=rng.integers(0, 255, (L, view, view, 3), dtype=np.uint8),
+                        view_webm=encode_webm(rng.integers(0, 255, (L, view, view, 3), dtype=np.uint8), 10.0),
                         env_reward_t=rewards, true_return=float(rewards.sum()))
 
 
