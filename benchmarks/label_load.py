@@ -8,6 +8,11 @@ A Zenoh router runs in this process; the preference service and the 8 labellers 
 - lost_labels: labels the labellers saw acked that are not in the database (target 0);
 - rss_growth: the preference service's resident memory at the end ÷ after warm-up (target < 1.10).
 
+``--labellers N`` with N > 16 simulates the labellers as threads (``benchmarks/_labellers.py``, 25 per process,
+each fetching clips, looking for ``--delay`` s, answering as the oracle) instead of one ``launch.py label`` process
+each, and adds the ``pairs_next_p99_ms`` line: the 99th percentile of the ``pairs/next`` reply time over every
+ask (target < 50 ms with 100 labellers).
+
 Prints one JSON line per result and exits 0 whether or not the targets are met.
 ``--quick`` runs 40 s instead of 10 minutes, with a 60-segment store (300 in the full run) so that eviction
 reaches its steady state before the warm-up RSS is taken.
@@ -31,6 +36,8 @@ from pathlib import Path
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
+MAX_LABELLER_PROCESSES = 16          # more labellers than this run as threads (benchmarks/_labellers.py)...
+PER_PROCESS = 25                     # ...this many to a process
 sys.path.insert(0, str(REPO))
 
 from common.config import Config  # noqa: E402
@@ -108,10 +115,18 @@ def main() -> int:
     threads = [threading.Thread(target=actor_loop, args=(i,), daemon=True) for i in range(args.actors)]
     for t in threads:
         t.start()
-    labellers = [subprocess.Popen([sys.executable, "-m", "preference_service.label_client", *common,
-                                   "--synthetic", "noisy", "--labeller", f"bench-lab{i}", "--delay", str(args.delay),
-                                   "--set", "label.poll_s=0.3"], cwd=REPO, stdout=subprocess.PIPE, stderr=logs,
-                                  text=True) for i in range(args.labellers)]
+    many = args.labellers > MAX_LABELLER_PROCESSES
+    if many:      # threads, PER_PROCESS to a process: 100 label clients would be 100 interpreters
+        labellers = [subprocess.Popen([sys.executable, str(REPO / "benchmarks" / "_labellers.py"), "--connect",
+                                       endpoint, "--run-name", cfg.run.name, "--first", str(first), "--count",
+                                       str(min(PER_PROCESS, args.labellers - first)), "--delay", str(args.delay),
+                                       "--seconds", str(duration)], cwd=REPO, stdout=subprocess.PIPE, stderr=logs,
+                                      text=True) for first in range(0, args.labellers, PER_PROCESS)]
+    else:
+        labellers = [subprocess.Popen([sys.executable, "-m", "preference_service.label_client", *common,
+                                       "--synthetic", "noisy", "--labeller", f"bench-lab{i}", "--delay",
+                                       str(args.delay), "--set", "label.poll_s=0.3"], cwd=REPO,
+                                      stdout=subprocess.PIPE, stderr=logs, text=True) for i in range(args.labellers)]
     started = time.monotonic()
     warm_up = duration * (0.5 if args.quick else 0.2)   # RSS settles once the segment store is full (evicting)
     time.sleep(warm_up)
@@ -123,12 +138,14 @@ def main() -> int:
         t.join()
     reports = []
     for proc in labellers:
-        proc.send_signal(signal.SIGTERM)
+        if not many:                 # the thread labellers stop by themselves after the duration
+            proc.send_signal(signal.SIGTERM)
     for proc in labellers:
-        out, _ = proc.communicate(timeout=60)
+        out, _ = proc.communicate(timeout=120)
         lines = [ln for ln in out.splitlines() if ln.startswith("{")]
         reports.append(json.loads(lines[-1]) if lines else {})
-    acked = sum(r.get("stored", 0) for r in reports)
+    acked = sum(r.get("acked" if many else "stored", 0) for r in reports)
+    latencies = np.array([x for r in reports for x in r.get("latency_ms", [])])
     service.send_signal(signal.SIGTERM)
     service.wait(timeout=30)
     for node in actors:
@@ -156,7 +173,16 @@ def main() -> int:
                "segments_published": sum(published), "segments_kept": segments_kept, "labels_acked": acked,
                "labels_stored": stored, "leases": len(rows), "quick": args.quick}
     growth = rss_end / rss_warm if rss_warm else float("nan")
-    for line in ({"bench": "label_load", "result": "double_leases", "value": double, "target": 0,
+    lines = []
+    if many:
+        p99 = float(np.quantile(latencies, 0.99)) if latencies.size else float("nan")
+        lines.append({"bench": "label_load", "result": "pairs_next_p99_ms", "value": round(p99, 1), "target": 50,
+                      "met": p99 < 50, "p50_ms": round(float(np.median(latencies)), 1) if latencies.size else None,
+                      "max_ms": round(float(latencies.max()), 1) if latencies.size else None,
+                      "asks_with_pair": int(latencies.size),
+                      "asks_without_pair": sum(r.get("no_pair", 0) for r in reports), "delay_s": args.delay,
+                      **details})
+    for line in (*lines, {"bench": "label_load", "result": "double_leases", "value": double, "target": 0,
                   "met": double == 0, **details},
                  {"bench": "label_load", "result": "lost_labels", "value": lost, "target": 0, "met": lost == 0,
                   **details},

@@ -152,9 +152,13 @@ class LearnerConfig:
     ranks_here: int = 0          # ranks this host starts (0 = world_size - first_rank)
     dist_address: str = ""       # host:port of rank 0's rendezvous ("" = 127.0.0.1 and a free port: one host only)
     dist_backend: str = "auto"   # auto (nccl on cuda, gloo on cpu) | gloo | nccl
+    publish_dtype: str = "float32"  # policy weights sent to actors as float32 | bfloat16 (half the bytes; actors
+                                    # act with the rounded weights, the PPO ratio corrects for it)
 
     def validate(self) -> None:
         self._validate_ranks()
+        if self.publish_dtype not in ("float32", "bfloat16"):
+            raise ConfigError(f"learner.publish_dtype: expected float32|bfloat16, got {self.publish_dtype!r}")
         if self.reward not in ("model", "env"):
             raise ConfigError(f"learner.reward: expected model|env, got {self.reward!r}")
         for name in ("batch_chunks", "minibatch_chunks", "policy_epochs", "aux_every", "checkpoint_every",

@@ -412,6 +412,7 @@ class WeightsFollower:
                                  f"{self.kind} weights v{first.version} ignored: {exc}")
                 return None
             if blob is not None:
+                self.node.counters.inc(f"bytes_fetched/weights/{self.kind}", len(blob.blob))
                 self.held_version = blob.version
                 self._announced = max(self._announced, blob.version)
                 return blob

@@ -115,8 +115,12 @@ class ChunkPool:
             return batch, returns
 
 
-def policy_blob(policy: torch.nn.Module, version: int) -> bytes:
-    return pack_state(policy.state_dict(), {"version": str(version), "kind": "policy"})
+def policy_blob(policy: torch.nn.Module, version: int, dtype: str = "float32") -> bytes:
+    """The policy's state dict as a weights blob; ``dtype="bfloat16"`` rounds its float32 tensors (half the bytes)."""
+    state = policy.state_dict()
+    if dtype == "bfloat16":
+        state = {k: v.to(torch.bfloat16) if v.dtype == torch.float32 else v for k, v in state.items()}
+    return pack_state(state, {"version": str(version), "kind": "policy", "dtype": dtype})
 
 
 def _read_published(run_dir: Path) -> int:
@@ -209,7 +213,7 @@ class LearnerShell:
 
     def publish(self) -> None:
         version = self.learner.counters.policy_version
-        self.weights.publish(version, policy_blob(self.learner.policy, version))
+        self.weights.publish(version, policy_blob(self.learner.policy, version, self.lc.publish_dtype))
         _write_published(self.run_dir, version)
 
     def save(self) -> None:
