@@ -20,11 +20,11 @@ def _count_fsyncs(monkeypatch) -> list[int]:
 
 
 def test_clip_files_are_fsynced_with_their_folder(tmp_path, monkeypatch):
-    from preference_service.clips import ClipStore
+    from preference_service.clips import ClipStore, encode_webm
     calls = _count_fsyncs(monkeypatch)
     store = ClipStore(tmp_path / "clips")
     frames = np.zeros((3, 16, 16, 3), np.uint8)
-    obs_name, clip_name, _ = store.write("s1", frames, frames)
+    obs_name, clip_name, _ = store.write("s1", frames, encode_webm(frames, 10.0))
     assert len(calls) == 4                       # the .webm and the .obs.npz, each file then the folder
     assert np.array_equal(store.read_obs(obs_name), frames)
     assert sorted(p.name for p in (tmp_path / "clips").iterdir()) == sorted([obs_name, clip_name])

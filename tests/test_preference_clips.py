@@ -46,7 +46,7 @@ def test_odd_sides_and_grey_frames_are_padded_and_bad_frames_refused(tmp_path):
 def test_clip_store_files(tmp_path):
     store = ClipStore(tmp_path / "clips")
     obs = np.arange(4 * 8 * 8 * 3, dtype=np.uint8).reshape(4, 8, 8, 3)
-    obs_name, clip_name, nbytes = store.write("seg1", obs, np.repeat(np.repeat(obs, 4, 1), 4, 2))
+    obs_name, clip_name, nbytes = store.write("seg1", obs, encode_webm(np.repeat(np.repeat(obs, 4, 1), 4, 2), 10.0))
     np.testing.assert_array_equal(store.read_obs(obs_name), obs)
     assert store.read_clip(clip_name)[:4] == b"\x1a\x45\xdf\xa3"
     assert nbytes == store.disk_bytes() and not list((tmp_path / "clips").glob("*.tmp*"))
