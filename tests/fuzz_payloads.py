@@ -7,6 +7,7 @@ shape int of 2**63), truncated messages, and a few huge (50 MB) garbage payloads
 from __future__ import annotations
 
 import dataclasses
+import zlib
 
 import msgpack
 import numpy as np
@@ -52,9 +53,14 @@ class PayloadFactory:
         if choice == 0:
             body[self.pick(names)] = self.pick(BAD_SCALARS)
         elif choice == 1:
-            arrays = [n for n in names if isinstance(body[n], dict) and "__nd__" in body[n]]
+            arrays = [n for n in names if isinstance(body[n], dict) and {"__nd__", "__ndz__"} & set(body[n])]
             if arrays:
-                body[self.pick(arrays)] = {"__nd__": list(self.pick(ODD_ARRAYS))}
+                name = self.pick(arrays)
+                tag = next(iter(body[name]))         # a compressed field gets an odd compressed array
+                odd = list(self.pick(ODD_ARRAYS))
+                if tag == "__ndz__" and isinstance(odd[2], bytes) and self.rng.random() < 0.5:
+                    odd[2] = zlib.compress(odd[2])
+                body[name] = {tag: odd}
             else:
                 body[self.pick(names)] = {"__nd__": list(self.pick(ODD_ARRAYS))}
         elif choice == 2:
