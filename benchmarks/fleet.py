@@ -71,17 +71,24 @@ def start(argv: list[str], log, stdin=None) -> subprocess.Popen:
                             text=True, env=dict(os.environ, PYTHONPATH=str(ROOT), PYTHONUNBUFFERED="1"))
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--quick", action="store_true", help="two levels of 10 s")
     parser.add_argument("--actors", type=int, default=64)
     parser.add_argument("--actor-procs", type=int, default=4)
     parser.add_argument("--levels", default="", help="offered env steps/s, comma-separated")
     parser.add_argument("--seconds", type=float, default=None, help="per level")
-    args = parser.parse_args()
-    levels = [float(x) for x in args.levels.split(",")] if args.levels else \
-        ([5000, 20000] if args.quick else [5000, 10000, 20000, 40000, 80000])
+    args = parser.parse_args(argv)
+    try:
+        levels = [float(x) for x in args.levels.split(",")] if args.levels else \
+            ([5000, 20000] if args.quick else [5000, 10000, 20000, 40000, 80000])
+    except ValueError:
+        parser.error(f"--levels must be comma-separated numbers, got {args.levels!r}")
     seconds = args.seconds or (10.0 if args.quick else 30.0)
+    for name, value in (("--actors", args.actors), ("--actor-procs", args.actor_procs), ("--seconds", seconds),
+                        ("--levels", min(levels))):
+        if value <= 0:
+            parser.error(f"{name} must be > 0, got {value}")
     tmp = Path(tempfile.mkdtemp(prefix="fleet-"))
     chunks_path, segment_path, segment_every = record(tmp)
     run, port = "fleet", free_port()

@@ -147,3 +147,12 @@ def test_bad_vs_sb3_settings_fail_at_start_naming_the_setting(argv, capsys, monk
     with pytest.raises(SystemExit) as exit_info:
         vs_sb3.main()
     assert exit_info.value.code == 2 and "--steps must be >= 2048 and --episodes >= 1" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("argv, setting", [(["--actors", "0"], "--actors"), (["--levels", "5000,-1"], "--levels"),
+                                           (["--levels", "many"], "--levels"), (["--seconds", "-1"], "--seconds")])
+def test_bad_fleet_settings_fail_at_start_naming_the_setting(argv, setting, capsys):
+    import fleet
+    with pytest.raises(SystemExit) as exit_info:
+        fleet.main(argv)
+    assert exit_info.value.code == 2 and f"{setting} must be" in capsys.readouterr().err
