@@ -10,8 +10,9 @@ and a fresh segment every ``actor.segment_every`` steps (DROP allowed, as actors
 
 The offered rate steps up through ``--levels`` (total env steps/s); per level one JSON line: steps/s ingested,
 chunks sent and received, the intake's bounded-queue drops, put→intake latency p50/p99, segments stored/s, CPU seconds per 1k ingested steps of each process, and the wire MB/s. The last
-line names the saturation point (the highest level ingested at ≥ 95 % of what was offered) and the chunks lost
-over the whole run after in-flight ones arrived (sent − received − rejected; counted drops are the queue's).
+line names the saturation point (the highest level ingested at ≥ 95 % of what was offered) and the chunks
+unaccounted over the whole run ``--drain-s`` after the last level (sent − received − rejected: lost, or still
+queued when the intake is far behind; counted drops are the intake queue's own).
 """
 from __future__ import annotations
 
@@ -78,6 +79,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--actor-procs", type=int, default=4)
     parser.add_argument("--levels", default="", help="offered env steps/s, comma-separated")
     parser.add_argument("--seconds", type=float, default=None, help="per level")
+    parser.add_argument("--drain-s", type=float, default=15.0, help="wait after the last level before counting")
     args = parser.parse_args(argv)
     try:
         levels = [float(x) for x in args.levels.split(",")] if args.levels else \
@@ -132,7 +134,7 @@ def main(argv: list[str] | None = None) -> None:
             mark(level / args.actors)
             time.sleep(seconds)
         mark(0.0)
-        time.sleep(3.0)                                           # what is in flight arrives
+        time.sleep(args.drain_s)                                  # what is in flight (queued behind BLOCK) arrives
         mark(0.0)
         for proc in [intake, *actor_procs]:
             proc.stdin.close()
@@ -186,7 +188,7 @@ def main(argv: list[str] | None = None) -> None:
     rejected_total = last.get("rejected", 0) - first.get("rejected", 0)
     report("fleet", (saturated_at or 0) / 20000, 1.0, result="saturation",
            chunks_sent=sent_total, chunks_received=received_total, chunks_rejected=rejected_total,
-           chunks_lost=sent_total - received_total - rejected_total,
+           chunks_unaccounted=sent_total - received_total - rejected_total,   # lost, or still queued after --drain-s
            highest_level_ingested_at_95pct=saturated_at, target_steps_per_s=20000, levels=levels,
            chunk_kib=round(chunk_bytes / 1024, 1), cpus=os.cpu_count())
 
