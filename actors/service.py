@@ -27,8 +27,12 @@ log = logging.getLogger("hppg.actor")
 
 
 def load_policy_blob(policy: torch.nn.Module, blob: bytes) -> None:
-    """Load a policy weights blob (safetensors state dict) into ``policy``; raises WeightsBlobError."""
+    """Load a policy weights blob (safetensors state dict) into ``policy``; raises WeightsBlobError (then
+    ``policy`` is unchanged: NaN or infinite weights are refused before anything is copied)."""
     tensors, _meta = unpack_state(blob)
+    bad = next((name for name, t in tensors.items() if t.is_floating_point() and not torch.isfinite(t).all()), None)
+    if bad is not None:
+        raise WeightsBlobError(f"policy weights: non-finite values in {bad!r}")
     try:
         policy.load_state_dict(tensors, strict=True)
     except RuntimeError as exc:
@@ -76,7 +80,7 @@ def main(argv: list[str]) -> int:
             node.counters.inc("seconds/publish", time.perf_counter() - started)
             credit.spend()
             version = core.policy_version
-            _apply(follower.poll(), policy, core, node)
+            _follow(follower, policy, core, node)
             if core.policy_version == version and credit.exhausted() and not learner.waiting_for_reward():
                 _wait_for_newer_weights(node, follower, policy, core, cfg.actor.max_wait_for_weights_s, learner)
             if core.policy_version != version or credit.exhausted():   # a new version, or waited long enough
@@ -125,7 +129,7 @@ def _wait_for_newer_weights(node: Node, follower: WeightsFollower, policy, core,
     started = time.monotonic()
     version = core.policy_version
     while not node.stop.is_set() and time.monotonic() - started < max_wait_s:
-        if _apply(follower.poll(), policy, core, node) and core.policy_version != version:
+        if _follow(follower, policy, core, node) and core.policy_version != version:
             break
         if learner is not None and learner.waiting_for_reward():
             break
@@ -133,24 +137,22 @@ def _wait_for_newer_weights(node: Node, follower: WeightsFollower, policy, core,
     node.counters.inc("waited_for_weights_s", time.monotonic() - started)
 
 
-def _apply(blob, policy, core: RolloutCore, node: Node) -> bool:
-    if blob is None:
-        return False
-    started = time.perf_counter()
-    try:
-        load_policy_blob(policy, blob.blob)
+def _follow(follower: WeightsFollower, policy, core: RolloutCore, node: Node, force_query: bool = False,
+            timeout: float = 5.0) -> bool:
+    """Load newer policy weights if there are any; the follower records a version only after it loaded here."""
+    def load(blob) -> bool:
+        started = time.perf_counter()
+        load_policy_blob(policy, blob.blob)      # WeightsBlobError: refused by the follower, counted
         node.counters.inc("seconds/load_weights", time.perf_counter() - started)
-    except WeightsBlobError as exc:
-        node.reject("weights/policy/latest", "weights_unusable", f"ignoring policy weights v{blob.version}: {exc}")
-        return False
-    core.set_policy_version(blob.version)
-    return True
+        core.set_policy_version(blob.version)
+        return True
+    return bool(follower.poll(force_query=force_query, timeout=timeout, load=load))
 
 
 def _wait_for_first_weights(node: Node, follower: WeightsFollower, policy, core) -> bool:
     announced = False
     while not node.stop.is_set():
-        if _apply(follower.poll(force_query=True, timeout=2.0), policy, core, node):
+        if _follow(follower, policy, core, node, force_query=True, timeout=2.0):
             log.info("acting with policy version %d", core.policy_version)
             return True
         if not announced:

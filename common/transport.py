@@ -22,7 +22,7 @@ import zenoh
 
 from common.config import TransportConfig
 from common.stop_signals import stop_on_signals, supervisor_gone
-from common.wire import (WEIGHTS_PART_BYTES, Keys, Message, Stats, WeightsAnnounce, WeightsBlob, WeightsPart,
+from common.wire import (MAX_WEIGHTS_BYTES, WEIGHTS_PART_BYTES, Keys, Message, Stats, WeightsAnnounce, WeightsBlob, WeightsPart,
                          WeightsPartRequest, WireError, decode, encode)
 
 log = logging.getLogger("hppg.transport")
@@ -286,16 +286,19 @@ class Node:
         self._closers.append(queryable.undeclare)
         return queryable
 
-    def query(self, key: str, request: Message | None, reply_type, timeout: float = 5.0) -> list[Message]:
+    def query(self, key: str, request: Message | None, reply_type, timeout: float = 5.0,
+              every_queryable: bool = False) -> list[Message]:
         """All valid replies of one query (malformed ones counted under ``rejected/<key>``).
 
         Consolidation is off: zenoh's default keeps only the latest reply per key expression, and every
-        reply of a paged queryable (``prefs/since/<n>``) carries the query's key.
+        reply of a paged queryable (``prefs/since/<n>``) carries the query's key. Zenoh asks only the nearest
+        complete queryable unless ``every_queryable`` (weights: a forged queryable must not hide the real one).
         """
         payload = encode(request) if request is not None else None
         out = []
         short = self.keys.short(key)
-        for reply in self.session.get(key, payload=payload, timeout=timeout,
+        target = zenoh.QueryTarget.ALL if every_queryable else zenoh.QueryTarget.BEST_MATCHING
+        for reply in self.session.get(key, payload=payload, timeout=timeout, target=target,
                                       consolidation=zenoh.ConsolidationMode.NONE):
             if reply.ok is not None:
                 msg = self.decode_or_count(reply_type, reply.ok.payload.to_bytes(), short)
@@ -387,18 +390,30 @@ class WeightsFollower:
     A blob is fetched piece by piece into one preallocated buffer and its digest computed as the pieces
     arrive, so a receiver holds one copy of it (``unpack_state`` reads tensors out of that buffer without
     copying). If the publisher moves to a newer version mid-transfer, the fetch starts over on the newest.
+
+    A version counts as held only once the caller's ``load`` has taken it: a blob that does not load (or fails
+    the caller's checks: finite values, a sane normaliser, a network of the expected size) is refused, counted,
+    and remembered by (version, digest), so a bad blob at a huge version never hides the real later ones.
     """
 
-    def __init__(self, node: Node, kind: str):
-        self.node, self.kind = node, kind
+    MAX_REFUSED = 64   # (version, digest) pairs remembered as unusable
+
+    def __init__(self, node: Node, kind: str, max_bytes: int = MAX_WEIGHTS_BYTES):
+        self.node, self.kind, self.max_bytes = node, kind, max_bytes
         self.held_version = -1
         self._announced = -1
+        self._refused: dict[tuple[int, str], None] = {}     # insertion-ordered, oldest forgotten first
         self._inbox = node.subscribe(node.keys.weights(kind), WeightsAnnounce, capacity=8, when_full="drop_oldest")
 
-    def poll(self, force_query: bool = False, timeout: float = 5.0) -> WeightsBlob | None:
-        """A blob newer than the held one, or None. Late joiners call with ``force_query=True``."""
+    def poll(self, force_query: bool = False, timeout: float = 5.0,
+             load: Callable[[WeightsBlob], object] | None = None):
+        """``load(blob)`` of a blob newer than the held one, or None. Late joiners call with ``force_query=True``.
+
+        ``load`` returns what the caller keeps (default: the blob itself) and raises ``ValueError`` (e.g.
+        ``WeightsBlobError``) for a blob it cannot use; only then is the version recorded as held."""
         for _key, ann in self._inbox.drain():
-            self._announced = max(self._announced, ann.version)
+            if (ann.version, ann.digest) not in self._refused:
+                self._announced = max(self._announced, ann.version)
         if not force_query and self._announced <= self.held_version:
             return None
         for _attempt in range(3):            # a newer version replacing the one being fetched: start over
@@ -406,22 +421,40 @@ class WeightsFollower:
             if first is None or first.version <= self.held_version:
                 return None
             try:
+                if first.total_size > self.max_bytes:
+                    raise WireError(f"{first.total_size}-byte blob exceeds the {self.max_bytes}-byte limit")
                 blob = self._fetch(first, timeout)
             except WireError as exc:          # counted; fetching the same version again would fail the same way
-                self.node.reject(self.node.keys.short(self.node.keys.weights_latest(self.kind)), "pieces",
-                                 f"{self.kind} weights v{first.version} ignored: {exc}")
+                self._refuse(first.version, first.digest, "pieces", f"{self.kind} weights v{first.version} "
+                             f"ignored: {exc}")
                 return None
-            if blob is not None:
-                self.held_version = blob.version
-                self._announced = max(self._announced, blob.version)
-                return blob
+            if blob is None:
+                continue
+            try:
+                loaded = blob if load is None else load(blob)
+            except ValueError as exc:
+                self._refuse(blob.version, blob.digest, "weights_unusable",
+                             f"ignoring {self.kind} weights v{blob.version}: {exc}")
+                return None
+            self.held_version = blob.version
+            self._announced = max(self._announced, blob.version)
+            return loaded
         return None
+
+    def _refuse(self, version: int, digest: str, cause: str, detail: str) -> None:
+        self._refused[(version, digest)] = None
+        while len(self._refused) > self.MAX_REFUSED:
+            self._refused.pop(next(iter(self._refused)))
+        if self._announced == version:
+            self._announced = self.held_version
+        self.node.reject(self.node.keys.short(self.node.keys.weights_latest(self.kind)), cause, detail)
 
     def _part(self, version: int, offset: int, timeout: float) -> WeightsPart | None:
         replies = self.node.query(self.node.keys.weights_latest(self.kind),
                                   WeightsPartRequest(kind=self.kind, version=version, offset=offset),
-                                  WeightsPart, timeout=timeout)
-        return max(replies, key=lambda p: p.version, default=None)
+                                  WeightsPart, timeout=timeout, every_queryable=True)
+        usable = [p for p in replies if (p.version, p.digest) not in self._refused]
+        return max(usable, key=lambda p: p.version, default=None)
 
     def _fetch(self, first: WeightsPart, timeout: float) -> WeightsBlob | None:
         """The rest of ``first``'s blob; None if its version went away; WireError if a piece does not fit."""

@@ -19,6 +19,7 @@ import msgpack
 import numpy as np
 
 MAX_MESSAGE_BYTES = 1 << 30          # hard cap on any payload (weights blobs are the biggest)
+MAX_WEIGHTS_BYTES = 4 << 30          # cap on a whole weights blob, fetched in pieces (3x VPT fp32: 2.1 GB)
 MAX_FRAME_SIDE = 1024                # H, W of any frame array
 MAX_STEPS = 4096                     # T / L of any chunk or segment
 MAX_STR = 4096                       # any plain string field

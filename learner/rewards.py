@@ -130,16 +130,14 @@ class RewardSource(ChunkRewards):
             force = True
         if force:
             self._last_query = time.monotonic()
-        blob = self._follower.poll(force_query=force, timeout=2.0)
-        if blob is None:
-            return
-        from reward_service.scoring import RewardScorer, RewardWeightsError
-        try:
+        from reward_service.scoring import RewardScorer
+
+        def load(blob) -> RewardScorer:   # RewardWeightsError: refused by the follower, counted
             scorer = RewardScorer.from_weights(blob.blob, device=self.device)
-        except RewardWeightsError as exc:
-            self.node.reject("weights/reward/latest", "weights_unusable",
-                             f"ignoring reward weights v{blob.version}: {exc}")
+            scorer.version = blob.version
+            return scorer
+        scorer = self._follower.poll(force_query=force, timeout=2.0, load=load)
+        if scorer is None:
             return
-        scorer.version = blob.version
         self.set_scorer(scorer)
         log.info("scoring with reward model version %d", self.version)

@@ -106,20 +106,19 @@ class PreferenceShell:
     def poll_reward_weights(self, force: bool = False) -> None:
         if self.reward_weights is None:
             return
-        blob = self.reward_weights.poll(force_query=force, timeout=2.0)
-        if blob is None:
-            return
-        try:
-            from reward_service.scoring import RewardScorer
-            from reward_service.selection import rank_pairs_by_disagreement
+        from reward_service.scoring import RewardScorer
+        from reward_service.selection import rank_pairs_by_disagreement
+
+        def load(blob) -> RewardScorer:   # RewardWeightsError: refused by the follower, counted
             scorer = RewardScorer.from_weights(blob.blob)
-        except Exception as exc:
-            self.node.reject("weights/reward/latest", "weights_unusable",
-                             f"reward weights v{blob.version} unusable for pair selection: {exc}")
+            scorer.version = blob.version
+            return scorer
+        scorer = self.reward_weights.poll(force_query=force, timeout=2.0, load=load)
+        if scorer is None:
             return
         self.core.ranker = lambda candidates: rank_pairs_by_disagreement(scorer, list(candidates))
-        self.node.counters.set("reward_version", blob.version)
-        log.info("ranking pairs by disagreement with reward weights v%d", blob.version)
+        self.node.counters.set("reward_version", scorer.version)
+        log.info("ranking pairs by disagreement with reward weights v%d", scorer.version)
 
 
 def main(argv: list[str]) -> int:

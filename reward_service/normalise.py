@@ -19,6 +19,7 @@ import numpy as np
 import torch
 
 _MIN_STD = 1e-6
+MAX_TARGET_STD = 1e3   # a normaliser received with weights may not scale rewards beyond this (a forged ×1e300)
 
 
 class RewardNormaliser:
@@ -57,13 +58,19 @@ class RewardNormaliser:
 
     @classmethod
     def from_json(cls, text: str, n_members: int) -> "RewardNormaliser":
+        """Stats received with reward weights: finite, stds ≥ the fit's floor, ``0 < target_std ≤ MAX_TARGET_STD``
+        (else ValueError), so a received normaliser can never turn rewards into NaN or ±1e300."""
         data = json.loads(text)
-        out = cls(n_members, float(data["target_std"]))
+        target_std = float(data["target_std"])
+        if not (math.isfinite(target_std) and 0 < target_std <= MAX_TARGET_STD):
+            raise ValueError(f"normalisation target_std {target_std} outside (0, {MAX_TARGET_STD:g}]")
+        out = cls(n_members, target_std)
         mean, std = np.asarray(data["mean"], np.float64), np.asarray(data["std"], np.float64)
         if mean.shape != (n_members,) or std.shape != (n_members,):
             raise ValueError(f"normalisation stats for {n_members} members expected, got {mean.shape}/{std.shape}")
-        values = [*mean, *std, data["std_ens"]]
-        if not all(math.isfinite(v) for v in values) or (std <= 0).any() or data["std_ens"] <= 0:
-            raise ValueError("normalisation stats must be finite with positive stds")
-        out.mean_m, out.std_m, out.std_ens, out.n_fit = mean, std, float(data["std_ens"]), int(data["n_fit"])
+        std_ens = float(data["std_ens"])
+        values = [*mean, *std, std_ens]
+        if not all(math.isfinite(v) for v in values) or (std < _MIN_STD).any() or std_ens < _MIN_STD:
+            raise ValueError(f"normalisation stats must be finite with positive stds (>= {_MIN_STD:g})")
+        out.mean_m, out.std_m, out.std_ens, out.n_fit = mean, std, std_ens, int(data["n_fit"])
         return out

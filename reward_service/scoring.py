@@ -15,6 +15,7 @@ import numpy as np
 import torch
 
 from common.weights_blob import WeightsBlobError, pack_state, unpack_state
+from common.models.reward_net import build_reward_net
 from reward_service.ensemble import RewardEnsemble
 from reward_service.normalise import RewardNormaliser
 
@@ -66,6 +67,7 @@ class RewardScorer:
         if not isinstance(arch_kwargs, dict) or not 1 <= n_members <= 64:
             raise RewardWeightsError(f"reward weights: bad arch_kwargs / ensemble_size {n_members}")
         try:
+            _check_sizes(meta["arch"], arch_kwargs, n_members, tensors)
             ensemble = RewardEnsemble(meta["arch"], arch_kwargs, n_members)
             for m, member in enumerate(ensemble.members):
                 prefix = f"member{m}."
@@ -105,6 +107,18 @@ class RewardScorer:
             rewards = self.normaliser.apply(self.ensemble.member_rewards(chunk))
             out[start:start + len(chunk)] = rewards.float().cpu().numpy()
         return out
+
+
+def _check_sizes(arch: str, arch_kwargs: dict, n_members: int, tensors: dict[str, torch.Tensor]) -> None:
+    """The network ``arch_kwargs`` describe must hold exactly the blob's tensors, checked on the meta device
+    (no memory) before anything is allocated: the sender's metadata alone never sizes an allocation."""
+    with torch.device("meta"):
+        shapes = {k: tuple(v.shape) for k, v in build_reward_net(arch, **arch_kwargs).state_dict().items()}
+    for m in range(n_members):
+        got = {k[len(f"member{m}."):]: tuple(t.shape) for k, t in tensors.items() if k.startswith(f"member{m}.")}
+        if got != shapes:
+            raise RewardWeightsError(f"reward weights: member {m}'s tensors do not match arch {arch!r} "
+                                     f"{arch_kwargs} ({len(got)} tensors for {len(shapes)} parameters)")
 
 
 def _check_frames(frames_nhwc) -> np.ndarray:
