@@ -90,7 +90,7 @@ def main() -> int:
                                cwd=REPO, stdout=logs, stderr=logs, env={**os.environ, **extra_env})
     actors = [Node(cfg, "actor", f"bench-actor-{i}", handle_signals=False) for i in range(args.actors)]
     probe = actors[0]
-    wait_for(lambda: bool(probe.query(probe.keys.pairs_next(), PairRequest(labeller="probe", want_clips=False),
+    wait_for(lambda: bool(probe.query(probe.keys.pairs_next("probe"), PairRequest(labeller="probe", want_clips=False),
                                       PairOffer, timeout=1.0)), 60.0, 0.3)
     stop = threading.Event()
     published = [0] * args.actors

@@ -7,14 +7,19 @@ of the wrong type fail at start with a :class:`ConfigError` that names the setti
 from __future__ import annotations
 
 import argparse
+import copy
 import dataclasses
 import json
+import os
 import tomllib
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from common.fsutil import atomic_write
+
+
+PASSWORD_ENV = "HPPG_ZENOH_PASSWORD"   # the zenoh password, so it is neither on a command line nor in a file
 
 
 class ConfigError(ValueError):
@@ -34,8 +39,10 @@ class TransportConfig:
     connect: list[str] = field(default_factory=list)   # router endpoints, e.g. ["tcp/10.0.0.5:7447"]
     listen: list[str] = field(default_factory=list)    # endpoints to listen on (router / peer mode)
     multicast_scouting: bool = False  # zenoh multicast discovery; off so runs never join strangers
+    zenoh_config: str = ""          # a zenoh JSON5 config file read first (TLS, mTLS, ACL: see deploy/, docs/security.md)
     user: str = ""                  # zenoh user/password authentication (optional)
-    password: str = ""
+    password: str = ""              # prefer password_file or $HPPG_ZENOH_PASSWORD; never written to saved configs
+    password_file: str = ""         # file holding the password (one line; keep it mode 0600)
     block_timeout_s: float = 60.0   # how long a BLOCK put may wait on a stalled receiver before the link closes
     stats_every_s: float = 2.0      # period of stats/<service>/<id> publications
 
@@ -45,6 +52,21 @@ class TransportConfig:
         for ep in self.connect + self.listen:
             if "/" not in ep:
                 raise ConfigError(f"transport endpoint {ep!r}: expected PROTO/HOST:PORT, e.g. tcp/127.0.0.1:7447")
+        if self.mode == "peer" and not self.listen:   # zenoh's own default is every interface (tcp/[::]:0)
+            raise ConfigError("transport.mode=peer needs transport.listen (e.g. tcp/127.0.0.1:0): zenoh would "
+                              "otherwise listen on every interface")
+        if self.zenoh_config and not Path(self.zenoh_config).is_file():
+            raise ConfigError(f"transport.zenoh_config: no such file {self.zenoh_config!r}")
+        if self.password_file and not Path(self.password_file).is_file():
+            raise ConfigError(f"transport.password_file: no such file {self.password_file!r}")
+        if (self.password or self.password_file or os.environ.get(PASSWORD_ENV)) and not self.user:
+            raise ConfigError("transport.password given without transport.user")
+
+    def resolved_password(self) -> str:
+        """The password: ``password_file``, else ``$HPPG_ZENOH_PASSWORD``, else ``password``."""
+        if self.password_file:
+            return Path(self.password_file).read_text().strip()
+        return os.environ.get(PASSWORD_ENV) or self.password
 
 
 @dataclass
@@ -224,7 +246,7 @@ class PreferenceConfig:
     selection: str = "random"    # pair selection: random | disagreement
     lease_s: float = 120.0       # a leased pair goes back to the pool if no label arrives within this
     max_segments: int = 5000     # disk bound: the oldest never-paired segments are evicted beyond this many
-    max_disk_mb: float = 2048.0  # disk bound on clip files (same eviction rule)
+    max_disk_mb: float = 2048.0  # hard cap on clip files: oldest never-paired evicted, then new ones refused
     double_label_fraction: float = 0.0  # share of new pairs sent to two labellers (agreement statistics)
     oversample: int = 10         # disagreement: candidates ranked per pair made (Christiano et al.: 10x)
     pairs_per_batch: int = 4     # disagreement: pairs made per ranking (reward weights change slowly)
@@ -488,7 +510,9 @@ def save_resolved(cfg: Config, run_dir: str | Path, service: str = "") -> Path:
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     path = run_dir / (f"config.{service}.toml" if service else "config.toml")
-    return atomic_write(path, dump_toml(cfg))
+    saved = copy.deepcopy(cfg)
+    saved.transport.password = ""   # secrets never go into saved configs (children get it by $HPPG_ZENOH_PASSWORD)
+    return atomic_write(path, dump_toml(saved))
 
 
 def parse_config(parser: argparse.ArgumentParser, argv: list[str],

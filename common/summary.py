@@ -29,16 +29,39 @@ CUMULATIVE = ("dropped", "rejected", "rejected_cause")   # counter kinds summed 
 
 
 class StatsBoard:
-    """Subscribes to ``stats/**`` on ``session`` and keeps each node's latest :class:`Stats`."""
+    """Subscribes to ``stats/**`` on ``session`` and keeps each node's latest :class:`Stats`.
 
-    def __init__(self, session, run: str):
+    A message counts only if it arrived on its own node's key (``stats/<service>/<node id>``). For the
+    ``guarded`` services only the nodes announced with :meth:`expect` count, and only with an incarnation
+    given them (``launch.py all`` hands one to each child it starts); anything else is dropped and counted
+    in ``untrusted``, so a forged ``stats/learner/...`` neither ends a run nor enters its summary."""
+
+    def __init__(self, session, run: str, guarded: tuple[str, ...] = ()):
         self.keys = Keys(run)
         self._lock = threading.Lock()
         self.latest: dict[tuple[str, str], Stats] = {}
         self.rejected = 0
+        self.untrusted = 0
+        self.guarded = tuple(guarded)
+        self._expected: dict[tuple[str, str], set[str]] = {}
         self.carried: dict[tuple[str, str], dict[str, float]] = {}   # counts of earlier incarnations per node
         self._incarnations: dict[tuple[str, str], set[str]] = {}
         self._sub = session.declare_subscriber(self.keys.stats_all(), self._on_sample)
+
+    def expect(self, service: str, node_id: str, incarnation: str) -> None:
+        """Trust stats of ``service/node_id`` carrying ``incarnation`` (earlier incarnations stay trusted)."""
+        with self._lock:
+            self._expected.setdefault((service, node_id), set()).add(incarnation)
+
+    def _trusted(self, key: str, msg: Stats) -> bool:
+        try:
+            own_key = self.keys.stats(msg.service, msg.node_id)
+        except WireError:
+            return False
+        if key != own_key:
+            return False
+        return msg.service not in self.guarded or \
+            msg.text.get("incarnation", "") in self._expected.get((msg.service, msg.node_id), ())
 
     def _on_sample(self, sample) -> None:
         try:
@@ -48,6 +71,9 @@ class StatsBoard:
                 self.rejected += 1
             return
         with self._lock:
+            if not self._trusted(str(sample.key_expr), msg):
+                self.untrusted += 1
+                return
             node, incarnation = (msg.service, msg.node_id), msg.text.get("incarnation", "")
             old = self.latest.get(node)
             seen = self._incarnations.setdefault(node, set())
@@ -114,6 +140,7 @@ class StatsBoard:
             "rejected": dict(rejected),               # per key, summed over every restart of every node
             "rejected_by_cause": dict(causes),        # <key kind>/<cause>
             "stats_rejected": self.rejected,
+            "stats_untrusted": self.untrusted,        # forged: wrong key, or not a process launch.py all started
             "nodes": {f"{s.service}/{s.node_id}": s.counters for s in stats},
         }
 

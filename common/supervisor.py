@@ -22,16 +22,19 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from common.config import build_arg_parser, parse_config, save_resolved
+from common.config import PASSWORD_ENV, build_arg_parser, parse_config, save_resolved
 from common.fsutil import atomic_write
 from common.progress import RunProgress
 from common.run_dir import RunDirInUse, check_run_dir
 from common.stop_signals import SUPERVISOR_PID_ENV, StopSignals
 from common.summary import StatsBoard
-from common.transport import free_port, open_router
+from common.transport import INCARNATION_ENV, free_port, open_router
 
 log = logging.getLogger("hppg.all")
 LAUNCH = str(Path(__file__).resolve().parent.parent / "launch.py")
+# only the processes started here count for these services (their stats carry the incarnation given them):
+# a forged stats/learner/... with env_steps 1e9 must not end the run or write the summary
+SUPERVISED_SERVICES = ("learner", "reward", "preference", "actor")
 STOP_GRACE_S = 15.0   # SIGTERM → SIGKILL: room for a training step and a checkpoint on a loaded 2-core machine
 
 
@@ -46,12 +49,18 @@ class Child:
     finished: bool = False
     restart_argv: list[str] = field(default_factory=list)   # added on restarts (the learner's --resume)
     log_file: object = field(default=None, repr=False)
+    node: tuple[str, str] = ("", "")        # (service, node id) its stats arrive as
+    board: StatsBoard | None = field(default=None, repr=False)
 
     def start(self, restart: bool = False) -> None:
         if self.log_file:
             self.log_file.close()
         self.log_file = open(self.log_path, "ab")
-        env = dict(os.environ, PYTHONUNBUFFERED="1", **{SUPERVISOR_PID_ENV: str(os.getpid())})
+        incarnation = os.urandom(8).hex()   # the board counts only stats carrying this (forged ones are dropped)
+        if self.board is not None:
+            self.board.expect(*self.node, incarnation)
+        env = dict(os.environ, PYTHONUNBUFFERED="1", **{SUPERVISOR_PID_ENV: str(os.getpid()),
+                                                        INCARNATION_ENV: incarnation})
         argv = self.argv + [a for a in self.restart_argv if restart and a not in self.argv]
         # its own process group: a terminal's Ctrl-C goes to the supervisor alone, which stops children in order
         self.proc = subprocess.Popen([sys.executable, LAUNCH, *argv], stdout=self.log_file,
@@ -66,12 +75,14 @@ def build_children(cfg, config_path: Path, labeller: str, logs: Path, resume: bo
     its first start does too (the reward and preference services always continue from their run dir)."""
     common = ["--config", str(config_path)]
     labels_used = not (labeller == "none" and cfg.learner.reward == "env")   # true-reward baseline: nothing labels
-    specs = [("preference", ["preference"]), ("reward", ["reward"])] if labels_used else []
-    specs += [("learner", ["learner"] + (["--resume"] if resume else []))]
+    specs = [("preference", ["preference", "--id", "preference-0"]),
+             ("reward", ["reward", "--id", "reward-0"])] if labels_used else []
+    specs += [("learner", ["learner", "--id", "learner"] + (["--resume"] if resume else []))]
     specs += [(f"actor-{i}", ["actor", "--id", f"actor-{i}"]) for i in range(cfg.actor.num_actors)]
     if labeller == "synthetic":
         specs.append(("labeller", ["label", "--synthetic", cfg.label.synthetic or "oracle", "--id", "synthetic-0"]))
-    return [Child(name, argv + common, logs / f"{name}.log", restart_argv=["--resume"] if name == "learner" else [])
+    return [Child(name, argv + common, logs / f"{name}.log", restart_argv=["--resume"] if name == "learner" else [],
+                  node=(argv[0], argv[argv.index("--id") + 1]))
             for name, argv in specs]
 
 
@@ -121,12 +132,16 @@ class Supervisor:
         listen = f"tcp/{self.host}:{self.port}"
         connect_host = "127.0.0.1" if self.host in ("0.0.0.0", "[::]") else self.host
         self.cfg.transport.connect = [f"tcp/{connect_host}:{self.port}"]
-        config_path = save_resolved(self.cfg, self.run_dir)
+        config_path = save_resolved(self.cfg, self.run_dir)   # without the password: children get it by env
+        if self.cfg.transport.user:
+            os.environ[PASSWORD_ENV] = self.cfg.transport.resolved_password()
         router = open_router(self.cfg.transport, [listen])
-        board = StatsBoard(router, self.cfg.run.name)
+        board = StatsBoard(router, self.cfg.run.name, guarded=SUPERVISED_SERVICES)
         print(f"router on {listen}; labellers connect with:  python launch.py label --connect {listen}"
               f" --run-name {self.cfg.run.name}", flush=True)
         children = build_children(self.cfg, config_path, self.labeller, logs, self.resume)
+        for child in children:
+            child.board = board
         try:
             self._supervise(children, board)
         finally:

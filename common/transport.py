@@ -22,10 +22,11 @@ import zenoh
 
 from common.config import TransportConfig
 from common.stop_signals import stop_on_signals, supervisor_gone
-from common.wire import (MAX_WEIGHTS_BYTES, WEIGHTS_PART_BYTES, Keys, Message, Stats, WeightsAnnounce, WeightsBlob, WeightsPart,
+from common.wire import (MAX_MESSAGE_BYTES, MAX_WEIGHTS_BYTES, WEIGHTS_PART_BYTES, Keys, Message, Stats, WeightsAnnounce, WeightsBlob, WeightsPart,
                          WeightsPartRequest, WireError, decode, encode)
 
 log = logging.getLogger("hppg.transport")
+INCARNATION_ENV = "HPPG_INCARNATION"   # set by launch.py all: the incarnation a child's stats must carry
 MAX_REJECTED_KEYS = 64   # distinct keys with their own rejected/<key> counter (the Stats map holds 4096 entries)
 
 
@@ -38,7 +39,7 @@ def free_port() -> int:
 
 def zenoh_config(tc: TransportConfig, mode: str | None = None, listen: list[str] | None = None,
                  connect: list[str] | None = None) -> zenoh.Config:
-    cfg = zenoh.Config()
+    cfg = zenoh.Config.from_file(tc.zenoh_config) if tc.zenoh_config else zenoh.Config()   # TLS, ACL ...
     cfg.insert_json5("mode", json.dumps(mode or tc.mode))
     cfg.insert_json5("scouting/multicast/enabled", json.dumps(bool(tc.multicast_scouting)))
     if not tc.multicast_scouting:
@@ -54,7 +55,7 @@ def zenoh_config(tc: TransportConfig, mode: str | None = None, listen: list[str]
                      str(int(tc.block_timeout_s * 1e6)))
     if tc.user:
         cfg.insert_json5("transport/auth/usrpwd/user", json.dumps(tc.user))
-        cfg.insert_json5("transport/auth/usrpwd/password", json.dumps(tc.password))
+        cfg.insert_json5("transport/auth/usrpwd/password", json.dumps(tc.resolved_password()))
     return cfg
 
 
@@ -110,14 +111,18 @@ class Inbox:
     ``"drop_oldest"`` keeps the newest ``capacity`` messages and counts what it drops.
     """
 
-    def __init__(self, node: "Node", key: str, msg_type, capacity: int, when_full: str):
+    def __init__(self, node: "Node", key: str, msg_type, capacity: int, when_full: str,
+                 max_bytes: int = MAX_MESSAGE_BYTES):
         self._queue: queue.Queue = queue.Queue(maxsize=capacity)
-        self._node, self._type, self._when_full = node, msg_type, when_full
+        self._node, self._type, self._when_full, self._max_bytes = node, msg_type, when_full, max_bytes
         self.key = key
         self._sub = node.session.declare_subscriber(key, self._on_sample)
 
     def _on_sample(self, sample) -> None:
         short = self._node.keys.short(str(sample.key_expr))
+        if len(sample.payload) > self._max_bytes:   # checked before any byte is copied or decoded
+            self._node.reject(short, "too_big", f"{len(sample.payload)}-byte payload exceeds {self._max_bytes}")
+            return
         msg = self._node.decode_or_count(self._type, sample.payload.to_bytes(), short)
         if msg is None:
             return
@@ -197,7 +202,8 @@ class Node:
         self.cfg, self.service, self.node_id = cfg, service, node_id
         self.keys = Keys(cfg.run.name)
         self.counters = Counters()
-        self.incarnation = os.urandom(6).hex()   # tells a restarted process's stats from its predecessor's
+        # tells a restarted process's stats from its predecessor's; launch.py all hands each child its own
+        self.incarnation = os.environ.pop(INCARNATION_ENV, "") or os.urandom(6).hex()
         self.stop = threading.Event()
         self._warned: set[tuple[str, str]] = set()
         self._rejected_keys: set[str] = set()
@@ -241,8 +247,9 @@ class Node:
         self._closers.append(pub.close)
         return pub
 
-    def subscribe(self, key: str, msg_type, capacity: int = 256, when_full: str = "block") -> Inbox:
-        inbox = Inbox(self, key, msg_type, capacity, when_full)
+    def subscribe(self, key: str, msg_type, capacity: int = 256, when_full: str = "block",
+                  max_bytes: int = MAX_MESSAGE_BYTES) -> Inbox:
+        inbox = Inbox(self, key, msg_type, capacity, when_full, max_bytes)
         self._closers.append(inbox.close)
         return inbox
 

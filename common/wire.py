@@ -57,8 +57,11 @@ class Keys:
     def segments_all(self) -> str: return f"{self.root}/segments/*"
     def weights(self, kind: str) -> str: return f"{self.root}/weights/{_kind(kind)}"
     def weights_latest(self, kind: str) -> str: return f"{self.root}/weights/{_kind(kind)}/latest"
-    def pairs_next(self) -> str: return f"{self.root}/pairs/next"
-    def labels(self) -> str: return f"{self.root}/labels"
+    # a labeller asks on keys of its own id, so a router's ACL can tie the id to the authenticated user
+    def pairs_next(self, labeller: str) -> str: return f"{self.root}/pairs/next/{check_id(labeller)}"
+    def pairs_next_all(self) -> str: return f"{self.root}/pairs/next/*"
+    def labels(self, labeller: str) -> str: return f"{self.root}/labels/{check_id(labeller)}"
+    def labels_all(self) -> str: return f"{self.root}/labels/*"
     def prefs(self) -> str: return f"{self.root}/prefs"
     def prefs_since(self, seq: int) -> str:
         """Queryable replying with the preferences of seq > ``seq``, oldest first, at most PREFS_PAGE."""
@@ -66,6 +69,7 @@ class Keys:
     def prefs_since_all(self) -> str: return f"{self.root}/prefs/since/*"
     def alive(self, service: str, node: str) -> str: return f"{self.root}/alive/{check_id(service)}/{check_id(node)}"
     def alive_all(self) -> str: return f"{self.root}/alive/**"
+    def alive_of(self, service: str) -> str: return f"{self.root}/alive/{check_id(service)}/*"
     def stats(self, service: str, node: str) -> str: return f"{self.root}/stats/{check_id(service)}/{check_id(node)}"
     def stats_all(self) -> str: return f"{self.root}/stats/**"
     def stats_of(self, service: str) -> str: return f"{self.root}/stats/{check_id(service)}/*"
@@ -83,6 +87,13 @@ class Keys:
     def run_of(key: str) -> str:
         """The run name in a key ``hppg/<run>/...``."""
         return key.split("/")[1]
+
+    @staticmethod
+    def check_labeller(short_key: str, labeller: str) -> None:
+        """A request on ``pairs/next/<id>`` or ``labels/<id>`` must name that same labeller (WireError)."""
+        if short_key.rsplit("/", 1)[-1] != labeller:
+            raise WireError(f"labeller {labeller[:40]!r} asked on {short_key[:80]!r}, another labeller's key",
+                            cause="labeller")
 
     @staticmethod
     def seq_from_prefs_since(key: str) -> int:

@@ -33,7 +33,7 @@ from common.config import build_arg_parser, parse_config, save_resolved
 from common.envs import make_env
 from common.summary import table_4_1
 from common.transport import Node, free_port, open_router
-from common.wire import LabelSubmit, PairRequest
+from common.wire import Keys, LabelSubmit, PairRequest
 from learner.eval_rollout import AgentError, load_agent, rollout
 from preference_service.compare import ClipPlan, cut_segments, plan_pairs, results
 from preference_service.core import PreferenceCore
@@ -140,8 +140,10 @@ def serve_until_labelled(core: PreferenceCore, cfg, args, out: Path) -> None:
     node = Node(cfg, "compare", "compare-0", extra_stats=core.stats)
     teacher = None
     try:
-        node.serve(node.keys.pairs_next(), PairRequest, lambda req, _key: core.next_pair(req))
-        node.serve(node.keys.labels(), LabelSubmit, lambda msg, _key: core.submit_label(msg)[0])
+        node.serve(node.keys.pairs_next_all(), PairRequest,
+                   lambda req, key: (Keys.check_labeller(key, req.labeller), core.next_pair(req))[1])
+        node.serve(node.keys.labels_all(), LabelSubmit,
+                   lambda msg, key: (Keys.check_labeller(key, msg.labeller), core.submit_label(msg)[0])[1])
         print(f"comparison pairs: {core.open_pairs()}; labellers connect with:  python launch.py label --connect "
               f"{cfg.transport.connect[0]} --run-name {cfg.run.name}", flush=True)
         if args.labeller == "synthetic":

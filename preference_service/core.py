@@ -40,7 +40,6 @@ from preference_service.store import LabelRow, LeaseRow, PairRow, PrefRow, Segme
 
 log = logging.getLogger(__name__)
 
-MIN_UNPAIRED_KEPT = 8   # the disk bound never evicts the newest few unshown segments
 
 # μ = P(left ≻ right) (thesis §3.3.2, eq. 3.11): all mass on the chosen clip, uniform for "equal"
 CHOICE_MU = {"left": 1.0, "right": 0.0, "equal": 0.5, "incomparable": None}
@@ -115,25 +114,33 @@ class PreferenceCore:
             self.counters["segments_received"] += 1
             if not self.evaluation:   # evaluation clips wait unpaired until add_pair; nothing is spare
                 self._evict()
+                if self.store.segment(seg.segment_id) is None:
+                    self.counters["segments_refused_disk_full"] += 1
+                    return "refused"
             return "stored"
 
     def _evict(self) -> None:
         """Delete the oldest never-paired segments while more than ``max_segments`` of them wait or the clip
-        files exceed ``max_disk_mb``. Paired segments are kept (their labels are replayed with their frames),
-        and the newest ``MIN_UNPAIRED_KEPT`` never-paired ones always stay so that labelling can go on."""
+        files exceed ``max_disk_mb``. The byte bound is hard: past it never-paired segments go, down to none,
+        the one just stored included (``add_segment`` then returns "refused", ``segments_refused_disk_full``). Paired segments are kept (their labels are replayed with
+        their frames); when they alone fill the budget, new segments are refused (``disk_over_budget``)."""
         max_bytes = int(self.cfg.max_disk_mb * 1024 * 1024)
         while True:
             unpaired = self.store.count_unpaired()
             _, nbytes = self.store.segment_totals()
-            excess = max(unpaired - self.cfg.max_segments, 0)
-            if nbytes > max_bytes:
-                excess = max(excess, min(16, unpaired - MIN_UNPAIRED_KEPT))
-                if excess <= 0:
+            victims = self.store.evictable_segments(max(unpaired - self.cfg.max_segments, 0))
+            over = nbytes - sum(v.bytes for v in victims) - max_bytes
+            if over > 0:                          # then the oldest never-paired until the files fit
+                for v in self.store.evictable_segments(16 + len(victims))[len(victims):]:
+                    victims.append(v)
+                    over -= v.bytes
+                    if over <= 0:
+                        break
+                if not victims:
                     self.counters["disk_over_budget"] += 1   # labelled segments alone fill the budget
                     return
-            if excess <= 0:
+            if not victims:
                 return
-            victims = self.store.evictable_segments(excess)
             with self.store.transaction():
                 for v in victims:
                     self.store.delete_segment(v.segment_id)

@@ -46,7 +46,7 @@ class LabelLink:
         self.node, self.labeller, self.timeout = node, labeller, query_timeout_s
 
     def next_pair(self, want_clips: bool) -> PairOffer:
-        replies = self.node.query(self.node.keys.pairs_next(), PairRequest(labeller=self.labeller,
+        replies = self.node.query(self.node.keys.pairs_next(self.labeller), PairRequest(labeller=self.labeller,
                                                                            want_clips=want_clips),
                                   PairOffer, timeout=self.timeout)
         if not replies:
@@ -62,7 +62,7 @@ class LabelLink:
         attempt = 0
         while True:
             attempt += 1
-            replies = self.node.query(self.node.keys.labels(), label, LabelAck, timeout=self.timeout)
+            replies = self.node.query(self.node.keys.labels(label.labeller), label, LabelAck, timeout=self.timeout)
             acks = [a for a in replies if a.label_id == label.label_id]
             if acks:
                 if attempt > 1:

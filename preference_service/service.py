@@ -44,20 +44,24 @@ class PreferenceShell:
         self._kill_after_commit = os.environ.get(FAULT_KILL_AFTER_COMMIT) == "1"
         self.max_segment_bytes = int(cfg.preference.max_segment_mb * 2**20)
         self._outbox: queue.Queue = queue.Queue(maxsize=256)   # committed preferences waiting for prefs
-        self.segments = node.subscribe(keys.segments_all(), Segment, capacity=16, when_full="drop_oldest")
+        # a payload over the cap is refused before it is decoded (1 MiB of room for the non-frame fields)
+        self.segments = node.subscribe(keys.segments_all(), Segment, capacity=16, when_full="drop_oldest",
+                                       max_bytes=self.max_segment_bytes + 2**20)
         self.prefs_pub = node.publisher(keys.prefs(), reliable=True)
-        node.serve(keys.pairs_next(), PairRequest, self._on_pairs_next)
-        node.serve(keys.labels(), LabelSubmit, self._on_label)
+        node.serve(keys.pairs_next_all(), PairRequest, self._on_pairs_next)
+        node.serve(keys.labels_all(), LabelSubmit, self._on_label)
         node.serve(keys.prefs_since_all(), None, self._on_prefs_since)
         self.reward_weights = WeightsFollower(node, "reward") if cfg.preference.selection == "disagreement" else None
         self._pusher = threading.Thread(target=self._push_prefs, daemon=True, name="prefs-push")
         self._pusher.start()
 
     # ---- queryables (zenoh threads; the core serialises)
-    def _on_pairs_next(self, request: PairRequest, _key):
+    def _on_pairs_next(self, request: PairRequest, key):
+        Keys.check_labeller(key, request.labeller)
         return self.core.next_pair(request)
 
-    def _on_label(self, msg: LabelSubmit, _key):
+    def _on_label(self, msg: LabelSubmit, key):
+        Keys.check_labeller(key, msg.labeller)
         ack, pref = self.core.submit_label(msg)
         if self._kill_after_commit and ack.status == "stored":
             os.kill(os.getpid(), signal.SIGKILL)

@@ -51,8 +51,8 @@ def plan(keys: wire.Keys) -> list[tuple[str, str, wire.Message, object, str]]:
         ("put", keys.prefs(), wire_samples.preference(), wire.PREFERENCE_TYPES, "reward"),
         ("put", keys.weights("policy"), ann, wire.WeightsAnnounce, "actor"),
         ("put", keys.weights("reward"), ann, wire.WeightsAnnounce, "learner+preference"),
-        ("query", keys.pairs_next(), wire.PairRequest(labeller="fuzz"), wire.PairRequest, "preference"),
-        ("query", keys.labels(), wire.LabelSubmit(label_id="l", pair_id="p", lease_id="q", labeller="u"),
+        ("query", keys.pairs_next("fuzz"), wire.PairRequest(labeller="fuzz"), wire.PairRequest, "preference"),
+        ("query", keys.labels("u"), wire.LabelSubmit(label_id="l", pair_id="p", lease_id="q", labeller="u"),
          wire.LabelSubmit, "preference"),
     ]
 
@@ -122,8 +122,8 @@ def test_ten_thousand_malformed_messages_are_counted_and_harmless(bus):
                     ("actor", "rejected/weights/policy"): sent[keys.weights("policy")],
                     ("learner", "rejected/weights/reward"): sent[keys.weights("reward")],
                     ("preference", "rejected/weights/reward"): sent[keys.weights("reward")],
-                    ("preference", "rejected/pairs/next"): sent[keys.pairs_next()],
-                    ("preference", "rejected/labels"): sent[keys.labels()],
+                    ("preference", "rejected/pairs/next"): sent[keys.pairs_next("fuzz")],
+                    ("preference", "rejected/labels"): sent[keys.labels("u")],
                     ("preference", "rejected/prefs/since/"): since_sent}
 
         def all_counted() -> bool:

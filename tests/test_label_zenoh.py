@@ -64,7 +64,7 @@ class LabelBus(Bus):
     def wait_ready(self, node: Node, timeout: float = 30.0) -> None:
         """The service answers pairs/next (its segment subscriber is declared before its queryables)."""
         def answered():
-            return bool(node.query(node.keys.pairs_next(), PairRequest(labeller="probe", want_clips=False),
+            return bool(node.query(node.keys.pairs_next("probe"), PairRequest(labeller="probe", want_clips=False),
                                    PairOffer, timeout=1.0))
         assert wait_for(answered, timeout, interval=0.2), "preference service did not come up"
 

@@ -28,14 +28,14 @@ def segment(i: int, length: int, rng: np.random.Generator) -> Segment:
 
 
 def label_one(node, labeller: str = "oracle-t") -> tuple[PairOffer, LabelAck] | None:
-    offers = node.query(node.keys.pairs_next(), PairRequest(labeller=labeller, want_clips=False), PairOffer, 5.0)
+    offers = node.query(node.keys.pairs_next(labeller), PairRequest(labeller=labeller, want_clips=False), PairOffer, 5.0)
     if not offers or offers[0].status != "ok":
         return None
     offer = offers[0]
     left, right = offer.left_env_reward_t.sum(), offer.right_env_reward_t.sum()
     submit = LabelSubmit(label_id=uuid.uuid4().hex, pair_id=offer.pair_id, lease_id=offer.lease_id,
                          choice="left" if left >= right else "right", labeller=labeller)
-    acks = node.query(node.keys.labels(), submit, LabelAck, 10.0)
+    acks = node.query(node.keys.labels(labeller), submit, LabelAck, 10.0)
     return offer, acks[0]
 
 
@@ -55,7 +55,7 @@ def test_mixed_lengths_missing_frames_and_forged_seqs_never_stall_reward_trainin
     bus.spawn("preference", log_name="preference")
     bus.spawn("reward", log_name="reward")
     probe = PairRequest(labeller="probe", want_clips=False)
-    assert wait_for(lambda: bool(node.query(node.keys.pairs_next(), probe, PairOffer, 1.0)), 60, interval=0.3), \
+    assert wait_for(lambda: bool(node.query(node.keys.pairs_next("probe"), probe, PairOffer, 1.0)), 60, interval=0.3), \
         bus.log("preference")                # up: its segment subscriber is declared before its queryables
     assert wait_for(lambda: "last_seq" in reward_counters(), 60, interval=0.3), bus.log("reward")
     pub = node.publisher(node.keys.segments("actor-mixed"), reliable=True)
@@ -76,9 +76,9 @@ def test_mixed_lengths_missing_frames_and_forged_seqs_never_stall_reward_trainin
     assert {a for a, _ in lengths} <= {25, 17}
 
     # the frames of the next pair vanish between pairing and labelling (a lost disk, an outside hand)
-    offer = node.query(node.keys.pairs_next(), PairRequest(labeller="oracle-t", want_clips=False), PairOffer, 5.0)[0]
+    offer = node.query(node.keys.pairs_next("oracle-t"), PairRequest(labeller="oracle-t", want_clips=False), PairOffer, 5.0)[0]
     (run_dir / "preference" / "clips" / f"{offer.left_segment_id}.obs.npz").unlink()
-    ack = node.query(node.keys.labels(), LabelSubmit(label_id=uuid.uuid4().hex, pair_id=offer.pair_id,
+    ack = node.query(node.keys.labels("oracle-t"), LabelSubmit(label_id=uuid.uuid4().hex, pair_id=offer.pair_id,
                                                      lease_id=offer.lease_id, choice="left", labeller="oracle-t"),
                      LabelAck, 10.0)[0]
     assert ack.status == "stored"

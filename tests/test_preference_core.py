@@ -327,3 +327,29 @@ def test_segments_are_reused_in_at_most_max_pairs_per_segment_pairs(tmp_path):
         assert served == expected_pairs
         counts = [r[0] for r in core.store.db.execute("SELECT times_paired FROM segments")]
         assert cap == 0 or max(counts) <= cap
+
+
+def test_the_disk_bytes_bound_is_hard_even_when_labelled_segments_fill_most_of_it(tmp_path):
+    """Only never-paired segments may go, and the newest 8 of them used to stay whatever the budget: with the
+    labelled ones filling it, the clip files grew past max_disk_mb (11x in the audit). Now new ones are refused."""
+    one = make_core(tmp_path / "probe")
+    one.add_segment(make_segment("probe"))
+    per_segment = one.store.segment_totals()[1]
+    budget = 5.5 * per_segment
+    clock = FakeClock()
+    core = make_core(tmp_path / "run", clock=clock, max_disk_mb=budget / 2**20)
+    for i in range(4):
+        clock.t += 1
+        core.add_segment(make_segment(f"old{i}"))
+    for _ in range(2):                                              # old0..old3 paired and labelled
+        core.submit_label(label_for(core.next_pair(PairRequest(labeller="ann")), "ann"))
+    results = []
+    for i in range(12):
+        clock.t += 1
+        results.append(core.add_segment(make_segment(f"new{i}")))
+        assert core.store.segment_totals()[1] <= budget and core.clips.disk_bytes() <= budget
+    kept = {r[0] for r in core.store.db.execute("SELECT segment_id FROM segments")}
+    assert {"old0", "old1", "old2", "old3"} <= kept and len(kept) <= 6   # the labelled four + at most 2 new
+    assert set(results) <= {"stored", "refused"} and core.counters["segments_evicted"] >= 10
+    assert core.counters["segments_refused_disk_full"] == results.count("refused")
+    assert len(core.prefs_since(0)) == 2

@@ -35,7 +35,7 @@ def test_services_survive_malformed_messages_on_every_key(bus):
                     keys.prefs(), keys.stats("evil", "x")):
             probe.session.put(key, GARBAGE)
             probe.session.put(key, b"\xff\x00 truncated")
-        for key in (keys.pairs_next(), keys.labels()):
+        for key in (keys.pairs_next("probe"), keys.labels("probe")):
             for reply in probe.session.get(key, payload=b"\xff\x00 junk", timeout=10):
                 assert reply.err is not None, f"{key} answered junk with a success reply"
         for reply in probe.session.get(keys.prefs_since(0).replace("/0", "/x"), timeout=10):
