@@ -29,7 +29,7 @@ import numpy as np
 
 from common.config import build_arg_parser, parse_config
 from common.transport import Node, describe_runs
-from common.wire import LabelAck, LabelSubmit, PairOffer, PairRequest
+from common.wire import LabelAck, LabelSubmit, PairOffer, PairRequest, check_id
 from preference_service.teachers import PRESETS, Teacher, make_params
 
 log = logging.getLogger("hppg.label")
@@ -74,6 +74,13 @@ class LabelLink:
 
 
 def default_labeller_id(cfg, synthetic: str) -> str:
+    """The authenticated user when there is one (a router's ACL lets it ask only on keys of that id), else
+    label.labeller, else a name made from the host."""
+    if cfg.transport.user:
+        if cfg.label.labeller and cfg.label.labeller != cfg.transport.user:
+            raise ValueError(f"label.labeller {cfg.label.labeller!r}: with transport.user set the labeller id is "
+                             f"the authenticated user {cfg.transport.user!r}")
+        return check_id(cfg.transport.user)
     if cfg.label.labeller:
         return cfg.label.labeller
     if synthetic:
@@ -131,8 +138,9 @@ def run_synthetic(link: LabelLink, teacher: Teacher, delay_s: float, poll_s: flo
 
 def build_parser():
     parser = build_arg_parser("launch.py label", __doc__)
-    parser.add_argument("--user", help="Zenoh user name (router with user/password authentication)")
-    parser.add_argument("--password", help="Zenoh password")
+    parser.add_argument("--user", help="Zenoh user name (router with user/password authentication); it is also "
+                                       "the labeller id. The password comes from --set transport.password_file=... "
+                                       "or $HPPG_ZENOH_PASSWORD, never from the command line")
     parser.add_argument("--synthetic", nargs="?", const="oracle", default=None, choices=sorted(PRESETS),
                         help="be a simulated teacher instead of a person (default model: oracle)")
     parser.add_argument("--beta", type=float, help="teacher rationality β (≤0: deterministic; noisy: 1)")
@@ -155,8 +163,11 @@ def main(argv: list[str]) -> int:
                                             "max_labels": "label.max_labels", "host": "label.http_host",
                                             "port": "label.http_port", "synthetic": "label.synthetic"})
     if args.user is not None:
-        cfg.transport.user, cfg.transport.password = args.user, args.password or ""
-    labeller = default_labeller_id(cfg, cfg.label.synthetic)
+        cfg.transport.user = args.user
+    try:
+        labeller = default_labeller_id(cfg, cfg.label.synthetic)
+    except ValueError as exc:
+        parser.error(str(exc))
     logging.basicConfig(level=logging.INFO, format=f"%(asctime)s {labeller} %(levelname)s %(message)s")
     if cfg.label.synthetic:
         return _main_synthetic(cfg, args, labeller)

@@ -1,18 +1,27 @@
 """The labeller's local web server (stdlib ``http.server``, threaded): the page in ``web/`` talks to it, it
 talks Zenoh to the preference service.
 
-Routes: ``GET /`` (+ ``/app.js``, ``/style.css``) the page; ``GET /api/pair`` the next leased pair as JSON
+Routes: ``GET /`` (+ ``/app.js``, ``/style.css``) the page; ``POST /api/pair`` leases the next pair, as JSON
 (or ``{"status": "none" | "unreachable", "message": ...}``); ``GET /clip/<pair>/<left|right>`` the clip bytes
-(with HTTP Range support, which Chromium uses for media); ``POST /api/label`` ``{label_id, pair_id, lease_id,
-choice, time_taken_s}`` → the service's ack. The page makes the label id once per pair and resends the
-same id until acked, and this server retries each label over Zenoh too, so nothing is stored twice.
+(always ``video/webm``, with HTTP Range support, which Chromium uses for media); ``POST /api/label``
+``{label_id, pair_id, lease_id, choice, time_taken_s}`` → the service's ack. The page makes the label id once
+per pair and resends the same id until acked, and this server retries each label over Zenoh too, so nothing
+is stored twice.
+
+Only the labeller's own browser may act (docs/security.md): the page's address carries a per-labeller token in
+its fragment (``/#token=...``, never sent in a request line), which the page sends as ``X-HPPG-Token`` (clips:
+``?token=``); every request must name this server in ``Host`` (no DNS rebinding), a POST must come from this
+server's ``Origin``, and a lease is only taken by POST. Every reply carries nosniff, a CSP with
+``frame-ancestors 'none'`` and no referrer.
 """
 from __future__ import annotations
 
 import json
 import logging
 import os
+import hmac
 import re
+import secrets
 import signal
 import sys
 import threading
@@ -35,13 +44,18 @@ STATIC = {"/": ("index.html", "text/html; charset=utf-8"),
 MAX_BODY = 64 * 1024
 _CLIP_RE = re.compile(r"^/clip/([A-Za-z0-9_.\-]{1,128})/(left|right)$")
 _RANGE_RE = re.compile(r"^bytes=(\d*)-(\d*)$")
+CLIP_TYPE = "video/webm"   # fixed: a type from the wire (text/html, say) would let a clip run script here
+SECURITY_HEADERS = {"X-Content-Type-Options": "nosniff", "X-Frame-Options": "DENY", "Referrer-Policy": "no-referrer",
+                    "Content-Security-Policy": "default-src 'self'; media-src 'self'; object-src 'none'; "
+                                               "base-uri 'none'; form-action 'none'; frame-ancestors 'none'"}
 
 
 class LabelApp:
     """State behind the page: the Zenoh link (opened in the background, retried) and the current clips."""
 
-    def __init__(self, cfg, labeller: str):
+    def __init__(self, cfg, labeller: str, token: str | None = None):
         self.cfg, self.labeller = cfg, labeller
+        self.token = token or secrets.token_urlsafe(18)   # in the page's address; required on every API call
         self.endpoints = ", ".join(cfg.transport.connect) or "(no --connect given)"
         self.link: LabelLink | None = None
         self.node: Node | None = None
@@ -100,15 +114,16 @@ class LabelApp:
             while len(self._clips) > 4:
                 self._clips.pop(next(iter(self._clips)))
         return {**base, "status": "ok", "pair_id": offer.pair_id, "lease_id": offer.lease_id,
-                "lease_expires_s": offer.lease_expires_s, "mime": offer.clip_mime,
-                "left_url": f"/clip/{offer.pair_id}/left", "right_url": f"/clip/{offer.pair_id}/right"}
+                "lease_expires_s": offer.lease_expires_s, "mime": CLIP_TYPE,
+                "left_url": f"/clip/{offer.pair_id}/left?token={self.token}",
+                "right_url": f"/clip/{offer.pair_id}/right?token={self.token}"}
 
     def clip(self, pair_id: str, side: str) -> tuple[bytes, str] | None:
         with self._lock:
             entry = self._clips.get(pair_id)
         if entry is None:
             return None
-        return (entry[0] if side == "left" else entry[1]), entry[2].split(";")[0]
+        return (entry[0] if side == "left" else entry[1]), CLIP_TYPE
 
     def api_label(self, body: dict) -> tuple[int, dict]:
         try:
@@ -142,7 +157,7 @@ class Handler(BaseHTTPRequestHandler):
         self.send_header("Content-Type", ctype)
         self.send_header("Content-Length", str(len(body)))
         self.send_header("Cache-Control", "no-store")
-        for k, v in (extra or {}).items():
+        for k, v in {**SECURITY_HEADERS, **(extra or {})}.items():
             self.send_header(k, v)
         self.end_headers()
         if self.command != "HEAD":
@@ -151,16 +166,35 @@ class Handler(BaseHTTPRequestHandler):
     def _json(self, code: int, data: dict) -> None:
         self._send(code, json.dumps(data).encode(), "application/json")
 
+    def _refused(self, post: bool) -> str:
+        """Why this request may not act for the labeller ("" when it may)."""
+        port = self.server.server_address[1]
+        own = {f"{h}:{port}" for h in ("127.0.0.1", "localhost", "[::1]", self.server.server_address[0])}
+        host = self.headers.get("Host", "")
+        if host not in own:
+            return f"Host {host[:80]!r} is not this labelling server"
+        origin = self.headers.get("Origin")
+        if post and origin is not None and origin != f"http://{host}":
+            return f"Origin {origin[:80]!r} is not this labelling page"
+        query = dict(p.split("=", 1) for p in self.path.partition("?")[2].split("&") if "=" in p)
+        token = self.headers.get("X-HPPG-Token") or query.get("token", "")
+        if not hmac.compare_digest(token.encode(), self.app.token.encode()):
+            return "missing or wrong token: open the address launch.py label printed"
+        return ""
+
     def do_HEAD(self):
         self.do_GET()
 
     def do_GET(self):
         path = self.path.split("?", 1)[0]
-        if path in STATIC:
+        refused = self._refused(post=False)
+        if path in STATIC and not refused.startswith("Host"):   # the page itself holds nothing; the API does
             name, ctype = STATIC[path]
             self._send(HTTPStatus.OK, (WEB_DIR / name).read_bytes(), ctype)
+        elif refused:
+            self._json(HTTPStatus.FORBIDDEN, {"status": "error", "message": refused})
         elif path == "/api/pair":
-            self._json(HTTPStatus.OK, self.app.api_pair())
+            self._json(HTTPStatus.METHOD_NOT_ALLOWED, {"status": "error", "message": "a lease is taken by POST"})
         elif m := _CLIP_RE.match(path):
             found = self.app.clip(m.group(1), m.group(2))
             if found is None:
@@ -188,6 +222,15 @@ class Handler(BaseHTTPRequestHandler):
                    {"Accept-Ranges": "bytes", "Content-Range": f"bytes {start}-{end}/{size}"})
 
     def do_POST(self):
+        refused = self._refused(post=True)
+        if refused:
+            self._json(HTTPStatus.FORBIDDEN, {"status": "error", "message": refused})
+            return
+        if self.path == "/api/pair":
+            length = int(self.headers.get("Content-Length") or 0)
+            self.rfile.read(min(max(length, 0), MAX_BODY))   # the body says nothing; the connection stays in step
+            self._json(HTTPStatus.OK, self.app.api_pair())
+            return
         if self.path != "/api/label":
             self._json(HTTPStatus.NOT_FOUND, {"status": "error", "message": f"no endpoint {self.path}"})
             return
@@ -232,7 +275,7 @@ def serve_labelling_page(cfg, labeller: str) -> int:
             os._exit(128 + signum.value)
 
     StopSignals(on_signal)
-    print(f"labelling page for {labeller}: open http://{host}:{port}/ in your browser "
+    print(f"labelling page for {labeller}: open http://{host}:{port}/#token={app.token} in your browser "
           f"(preference service via {app.endpoints})", flush=True)
     try:
         server.serve_forever(poll_interval=0.2)

@@ -77,7 +77,7 @@ def _wait(predicate, timeout: float, what: str, interval: float = 0.2):
 
 def _page_url(proc) -> str:
     line = proc.stdout.readline()
-    match = re.search(r"http://127\.0\.0\.1:(\d+)/", line)
+    match = re.search(r"http://127\.0\.0\.1:(\d+)/#token=[A-Za-z0-9_\-]+", line)
     assert match, f"label client did not print its page address: {line!r}"
     return match.group(0)
 

@@ -17,13 +17,14 @@ from common.transport import free_port
 from preference_service.web_server import LabelApp, make_server
 
 REPO = Path(__file__).resolve().parents[1]
+TOKEN = "t0ken-of-ann"
 
 
 @pytest.fixture
 def page():
     cfg = Config()
     cfg.transport.connect = ["tcp/127.0.0.1:9"]
-    app = LabelApp(cfg, "ann")
+    app = LabelApp(cfg, "ann", token=TOKEN)
     server = make_server(app, "127.0.0.1", 0)
     thread = threading.Thread(target=server.serve_forever, daemon=True)
     thread.start()
@@ -33,7 +34,7 @@ def page():
 
 
 def get(url, headers=None):
-    req = urllib.request.Request(url, headers=headers or {})
+    req = urllib.request.Request(url, headers={"X-HPPG-Token": TOKEN, **(headers or {})})
     try:
         with urllib.request.urlopen(req, timeout=5) as r:
             return r.status, dict(r.headers), r.read()
@@ -41,8 +42,9 @@ def get(url, headers=None):
         return e.code, dict(e.headers), e.read()
 
 
-def post(url, body: bytes):
-    req = urllib.request.Request(url, data=body, method="POST", headers={"Content-Type": "application/json"})
+def post(url, body: bytes, headers=None):
+    req = urllib.request.Request(url, data=body, method="POST", headers={"Content-Type": "application/json",
+                                                                         "X-HPPG-Token": TOKEN, **(headers or {})})
     try:
         with urllib.request.urlopen(req, timeout=5) as r:
             return r.status, json.loads(r.read())
@@ -63,8 +65,7 @@ def test_page_and_static_files(page):
 def test_unreachable_service_is_reported_not_crashed(page):
     app, base = page
     app.connect_error = "cannot reach the preference service's router at tcp/127.0.0.1:9: refused"
-    status, _, body = get(base + "/api/pair")
-    data = json.loads(body)
+    status, data = post(base + "/api/pair", b"{}")
     assert status == 200 and data["status"] == "unreachable" and "tcp/127.0.0.1:9" in data["message"]
     code, reply = post(base + "/api/label", json.dumps({"label_id": "a1", "pair_id": "p1", "lease_id": "l1",
                                                          "choice": "left"}).encode())
@@ -88,7 +89,7 @@ def test_bad_label_posts_get_clear_errors(page, body, expected):
 def test_clips_are_served_with_byte_ranges(page):
     app, base = page
     left, right = bytes(range(256)) * 4, b"R" * 100
-    app._clips["pair1"] = (left, right, 'video/webm; codecs="vp8"')
+    app._clips["pair1"] = (left, right, "text/html")           # the wire's type is never what is served
     status, headers, body = get(base + "/clip/pair1/left")
     assert status == 200 and body == left and headers["Content-Type"] == "video/webm"
     assert headers["Accept-Ranges"] == "bytes"
@@ -115,3 +116,23 @@ def test_label_command_bad_input():
     assert nobody.returncode == 1 and "cannot reach" in nobody.stderr
     helped = run("--help")
     assert helped.returncode == 0 and "--synthetic" in helped.stdout and "--delay" in helped.stdout
+
+
+def test_only_the_labellers_own_page_may_act(page):
+    """No Host/Origin check, no token, a GET that took a lease: any web page the labeller visited could label
+    in their name (issue 16). Now each is refused, and every reply carries the security headers."""
+    app, base = page
+    app._clips["pair1"] = (b"L" * 10, b"R" * 10, "text/html")
+    label = json.dumps({"label_id": "a1", "pair_id": "p1", "lease_id": "l1", "choice": "left"}).encode()
+    assert post(base + "/api/pair", b"{}", {"X-HPPG-Token": "guess"})[0] == 403
+    assert post(base + "/api/label", label, {"X-HPPG-Token": ""})[0] == 403
+    assert post(base + "/api/pair", b"{}", {"Host": "evil.example:80"})[0] == 403        # DNS rebinding
+    assert post(base + "/api/label", label, {"Origin": "http://evil.example"})[0] == 403   # a cross-site form
+    assert get(base + "/api/pair")[0] == 405                                             # leases only by POST
+    assert get(base + "/clip/pair1/left", {"X-HPPG-Token": ""})[0] == 403
+    status, headers, body = get(base + f"/clip/pair1/left?token={TOKEN}", {"X-HPPG-Token": ""})
+    assert status == 200 and body == b"L" * 10 and headers["Content-Type"] == "video/webm"
+    status, headers, _ = get(base + "/", {"X-HPPG-Token": ""})                          # the page itself: no secret
+    assert status == 200
+    for h in (headers, get(base + "/clip/pair1/left")[1]):
+        assert h["X-Content-Type-Options"] == "nosniff" and "frame-ancestors 'none'" in h["Content-Security-Policy"]

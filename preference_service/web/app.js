@@ -5,6 +5,9 @@ const KEYS = { "1": "left", "2": "right", "3": "equal", "4": "incomparable" };
 const state = { pair: null, labelId: null, shownAt: 0, busy: false, sent: 0, lastAck: null };
 window.hppgState = state;   // for the browser test and for curious labellers
 
+// the labeller's token travels in the address' fragment (never in a request line) and goes with every API call
+const TOKEN = new URLSearchParams(location.hash.slice(1)).get("token") || "";
+const API_HEADERS = { "Content-Type": "application/json", "X-HPPG-Token": TOKEN };
 const $ = (id) => document.getElementById(id);
 const sleep = (ms) => new Promise((r) => setTimeout(r, ms));
 
@@ -53,7 +56,7 @@ async function loadPair() {
   for (;;) {
     let d;
     try {
-      const r = await fetch("/api/pair", { cache: "no-store" });
+      const r = await fetch("/api/pair", { method: "POST", cache: "no-store", headers: API_HEADERS, body: "{}" });
       d = await r.json();
     } catch (e) {
       d = { status: "unreachable", message: "the local labelling client (launch.py label) is not running" };
@@ -77,7 +80,7 @@ async function choose(choice) {
   for (;;) {
     let d;
     try {
-      const r = await fetch("/api/label", { method: "POST", headers: { "Content-Type": "application/json" }, body });
+      const r = await fetch("/api/label", { method: "POST", headers: API_HEADERS, body });
       d = await r.json();
     } catch (e) {
       d = { status: "unreachable", message: "the local labelling client is not running" };
