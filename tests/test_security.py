@@ -130,3 +130,21 @@ def test_peer_mode_without_a_listen_address_is_refused_at_start():
     cfg.transport.mode = "peer"
     with pytest.raises(ConfigError, match="transport.listen"):
         cfg.transport.validate()
+
+
+def test_the_deploy_example_is_what_secure_writes():
+    import json
+
+    import zenoh
+
+    from common.security import access_control
+    from tests.bus import ROOT
+    example = zenoh.Config.from_file(str(ROOT / "deploy" / "router-acl.example.json5"))
+    expected = access_control("crafter", {"learner": "learner", "actor": "actor", "alice": "labeller"})
+    got = json.loads(example.get_json("access_control"))   # zenoh adds its defaults: compare what we set
+
+    def view(acl):
+        return ([{k: r[k] for k in ("id", "messages", "flows", "permission", "key_exprs")} for r in acl["rules"]],
+                {s["id"]: s["usernames"] for s in acl["subjects"]},
+                [(p["rules"], p["subjects"]) for p in acl["policies"]], acl["default_permission"])
+    assert view(got) == view(expected)
