@@ -8,7 +8,8 @@ import pytest
 
 from common.config import Config, ConfigError, save_resolved
 from common.security import make_secure_dir
-from common.transport import Node, WeightsFollower, WeightsPublisher, free_port, open_router, wait_for
+from common.transport import (Node, WeightsFollower, WeightsPublisher, alive_nodes, free_port, open_router,
+                              wait_for)
 from common.wire import PairOffer, PairRequest, Preference, Stats, WeightsPart, WeightsPartRequest
 from tests import wire_samples
 
@@ -85,7 +86,11 @@ def test_each_role_does_its_part_and_nothing_more(nodes):
     assert follower.held_version == 3
     assert wait_for(lambda: stats_seen.get(timeout=0.1) is not None, 5)                   # its stats arrive
 
+    WeightsPublisher(reward, "reward").publish(2, b"real reward weights")
     WeightsPublisher(mallory, "policy").publish(10 ** 15, b"forged weights")             # a labeller's try
+    WeightsPublisher(mallory, "reward").publish(10 ** 15, b"forged reward weights")
+    fake_actors = [mallory.session.liveliness().declare_token(mallory.keys.alive("actor", f"fake-{i}"))
+                   for i in range(5)]
     request = WeightsPartRequest(kind="policy", version=0, offset=0)
     mallory_pub = mallory.publisher(mallory.keys.stats("learner", "learner"), reliable=True)
     prefs_pub = mallory.publisher(mallory.keys.prefs(), reliable=True)
@@ -97,6 +102,12 @@ def test_each_role_does_its_part_and_nothing_more(nodes):
     versions = [p.version for p in actor.query(actor.keys.weights_latest("policy"), request, WeightsPart,
                                                timeout=2, every_queryable=True)]
     assert versions == [3]                                       # nothing served by the labeller arrives
+    reward_request = WeightsPartRequest(kind="reward", version=0, offset=0)
+    assert [p.version for p in learner.query(learner.keys.weights_latest("reward"), reward_request, WeightsPart,
+                                             timeout=2, every_queryable=True)] == [2]
+    assert [k for k in alive_nodes(actor.session, actor.keys) if "fake" in k] == []   # no fake actors counted
+    for token in fake_actors:
+        token.undeclare()
     assert prefs_seen.get(timeout=0.5) is None
     forged = [m for _k, m in stats_seen.drain() if m.counters.get("env_steps") == 1e9]
     assert forged == []
@@ -148,3 +159,28 @@ def test_the_deploy_example_is_what_secure_writes():
                 {s["id"]: s["usernames"] for s in acl["subjects"]},
                 [(p["rules"], p["subjects"]) for p in acl["policies"]], acl["default_permission"])
     assert view(got) == view(expected)
+
+
+def test_the_systemd_unit_runs_as_its_own_user():
+    from tests.bus import ROOT
+    unit = (ROOT / "deploy" / "hppg@.service").read_text()
+    users = [line.split("=", 1)[1].strip() for line in unit.splitlines() if line.startswith("User=")]
+    assert users == ["hppg"] and "NoNewPrivileges=yes" in unit and "transport.password_file" in unit
+
+
+def test_with_mtls_a_client_needs_a_certificate_of_the_ca(tmp_path):
+    endpoint = f"tls/127.0.0.1:{free_port()}"
+    out = tmp_path / "mtls"
+    cfg = Config()
+    cfg.run.name = RUN
+    cfg.transport.zenoh_config = str(make_secure_dir(out, RUN, [], [endpoint], ["alice"], mtls=True))
+    router = open_router(cfg.transport, [endpoint])
+    try:
+        (tmp_path / "ca-only.json5").write_text('{transport: {link: {tls: {root_ca_certificate: "%s"}}}}'
+                                                % (out / "ca.pem"))
+        with pytest.raises(ConnectionError):
+            Node(_cfg((out, endpoint), "alice", zenoh_config=str(tmp_path / "ca-only.json5")), "label", "alice",
+                 handle_signals=False)
+        Node(_cfg((out, endpoint), "alice"), "label", "alice", handle_signals=False).close()
+    finally:
+        router.close()
