@@ -140,10 +140,15 @@ def serve_until_labelled(core: PreferenceCore, cfg, args, out: Path) -> None:
     node = Node(cfg, "compare", "compare-0", extra_stats=core.stats)
     teacher = None
     try:
-        node.serve(node.keys.pairs_next_all(), PairRequest,
-                   lambda req, key: (Keys.check_labeller(key, req.labeller), core.next_pair(req))[1])
-        node.serve(node.keys.labels_all(), LabelSubmit,
-                   lambda msg, key: (Keys.check_labeller(key, msg.labeller), core.submit_label(msg)[0])[1])
+        def next_pair(request: PairRequest, key: str):
+            Keys.check_labeller(key, request.labeller)   # a labeller asks on its own key only
+            return core.next_pair(request)
+
+        def submit_label(label: LabelSubmit, key: str):
+            Keys.check_labeller(key, label.labeller)
+            return core.submit_label(label)[0]
+        node.serve(node.keys.pairs_next_all(), PairRequest, next_pair)
+        node.serve(node.keys.labels_all(), LabelSubmit, submit_label)
         print(f"comparison pairs: {core.open_pairs()}; labellers connect with:  python launch.py label --connect "
               f"{cfg.transport.connect[0]} --run-name {cfg.run.name}", flush=True)
         if args.labeller == "synthetic":

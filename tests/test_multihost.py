@@ -1,42 +1,25 @@
-"""Separate hosts stood in for by network namespaces (made here with `ip netns` + veth):
+"""Separate hosts stood in for by network namespaces (`tests/netns.py`: `ip netns` + veth):
 a router on host A, an actor on host B that only knows `--connect tcp/10.x.y.1:PORT`."""
 from __future__ import annotations
 
 import json
-import os
 import subprocess
 import sys
 
 import pytest
 
 from tests.bus import ROOT
+from tests.netns import skip_unless_netns, star
 
 PORT = 17447
 
 
-def _ip(*args: str) -> None:
-    subprocess.run(["ip", *args], check=True, capture_output=True)
-
-
 @pytest.fixture
 def two_hosts():
-    tag = f"{os.getpid() % 10000}"
-    a, b = f"hppgA{tag}", f"hppgB{tag}"
-    subnet = f"10.{77 + os.getpid() % 100}.{os.getpid() % 250}"
-    _ip("netns", "add", a)
-    _ip("netns", "add", b)
-    try:
-        _ip("link", "add", f"va{tag}", "type", "veth", "peer", "name", f"vb{tag}")
-        _ip("link", "set", f"va{tag}", "netns", a)
-        _ip("link", "set", f"vb{tag}", "netns", b)
-        for ns, dev, addr in ((a, f"va{tag}", f"{subnet}.1/24"), (b, f"vb{tag}", f"{subnet}.2/24")):
-            _ip("-n", ns, "addr", "add", addr, "dev", dev)
-            _ip("-n", ns, "link", "set", dev, "up")
-            _ip("-n", ns, "link", "set", "lo", "up")
-        yield a, b, f"{subnet}.1"
-    finally:
-        subprocess.run(["ip", "netns", "del", a], capture_output=True)
-        subprocess.run(["ip", "netns", "del", b], capture_output=True)
+    skip_unless_netns()
+    with star("routerA", ["actorB"]) as (host_a, hosts):
+        host_b, _addr_b, addr_a = hosts["actorB"]
+        yield host_a, host_b, addr_a
 
 
 def test_actor_on_another_host_reaches_the_learner_through_the_router(two_hosts, tmp_path):

@@ -56,7 +56,7 @@ def test_query_handler_errors_and_bad_requests_do_not_kill_the_queryable(bus):
     server.serve(server.keys.labels_all(), Stats, handler)
     assert wait_for(lambda: "alive/preference/p0" in alive_nodes(client.session, client.keys), 5)
     assert client.query(client.keys.labels("u0"), Stats(service="a", node_id="boom"), Stats) == []
-    assert client.counters.get("error_replies/labels") == 1
+    assert client.counters.get("error_replies/labels/u0") == 1
     for reply in client.session.get(client.keys.labels("u0"), payload=b"not msgpack", timeout=5):
         assert reply.err is not None
     assert server.counters.get("rejected/labels/u0") == 1
