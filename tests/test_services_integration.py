@@ -26,8 +26,8 @@ def test_services_survive_malformed_messages_on_every_key(bus):
     services_up = lambda: {k.split("/")[1] for k in alive_nodes(probe.session, probe.keys)}  # noqa: E731
     assert wait_for(lambda: wanted <= services_up(), 90), f"{services_up()}\n{logs()}"
     keys = probe.keys
-    expected = ("traj/evil", "weights/reward", "segments/evil", "pairs/next", "labels", "prefs", "prefs/since/x",
-                "weights/policy")
+    expected = ("traj/evil", "weights/reward", "segments/evil", "pairs/next/probe", "labels/probe", "prefs",
+                "prefs/since/x", "weights/policy")
 
     def inject_garbage() -> None:
         # services are alive a little before they subscribe, so garbage goes out until each one counted it
