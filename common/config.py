@@ -39,7 +39,7 @@ class TransportConfig:
     connect: list[str] = field(default_factory=list)   # router endpoints, e.g. ["tcp/10.0.0.5:7447"]
     listen: list[str] = field(default_factory=list)    # endpoints to listen on (router / peer mode)
     multicast_scouting: bool = False  # zenoh multicast discovery; off so runs never join strangers
-    zenoh_config: str = ""          # a zenoh JSON5 config file read first (TLS, mTLS, ACL: see deploy/, docs/security.md)
+    zenoh_config: str = ""          # a zenoh JSON5 file read first (TLS, mTLS, ACL: deploy/, docs/security.md)
     user: str = ""                  # zenoh user/password authentication (optional)
     password: str = ""              # prefer password_file or $HPPG_ZENOH_PASSWORD; never written to saved configs
     password_file: str = ""         # file holding the password (one line; keep it mode 0600)

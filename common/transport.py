@@ -22,8 +22,8 @@ import zenoh
 
 from common.config import TransportConfig
 from common.stop_signals import stop_on_signals, supervisor_gone
-from common.wire import (MAX_MESSAGE_BYTES, MAX_WEIGHTS_BYTES, WEIGHTS_PART_BYTES, Keys, Message, Stats, WeightsAnnounce, WeightsBlob, WeightsPart,
-                         WeightsPartRequest, WireError, decode, encode)
+from common.wire import (MAX_MESSAGE_BYTES, MAX_WEIGHTS_BYTES, WEIGHTS_PART_BYTES, Keys, Message, Stats,
+                         WeightsAnnounce, WeightsBlob, WeightsPart, WeightsPartRequest, WireError, decode, encode)
 
 log = logging.getLogger("hppg.transport")
 INCARNATION_ENV = "HPPG_INCARNATION"   # set by launch.py all: the incarnation a child's stats must carry
@@ -416,8 +416,8 @@ class WeightsFollower:
              load: Callable[[WeightsBlob], object] | None = None):
         """``load(blob)`` of a blob newer than the held one, or None. Late joiners call with ``force_query=True``.
 
-        ``load`` returns what the caller keeps (default: the blob itself) and raises ``ValueError`` (e.g.
-        ``WeightsBlobError``) for a blob it cannot use; only then is the version recorded as held."""
+        ``load`` returns what the caller keeps (default: the blob itself) or raises ``ValueError`` (e.g.
+        ``WeightsBlobError``) for a blob it cannot use; the version is recorded as held only once it returned."""
         for _key, ann in self._inbox.drain():
             if (ann.version, ann.digest) not in self._refused:
                 self._announced = max(self._announced, ann.version)

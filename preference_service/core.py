@@ -122,8 +122,9 @@ class PreferenceCore:
     def _evict(self) -> None:
         """Delete the oldest never-paired segments while more than ``max_segments`` of them wait or the clip
         files exceed ``max_disk_mb``. The byte bound is hard: past it never-paired segments go, down to none,
-        the one just stored included (``add_segment`` then returns "refused", ``segments_refused_disk_full``). Paired segments are kept (their labels are replayed with
-        their frames); when they alone fill the budget, new segments are refused (``disk_over_budget``)."""
+        the one just stored included (``add_segment`` then returns "refused", ``segments_refused_disk_full``).
+        Paired segments are kept (their labels are replayed with their frames); when they alone fill the
+        budget, new segments are refused (``disk_over_budget``)."""
         max_bytes = int(self.cfg.max_disk_mb * 1024 * 1024)
         while True:
             unpaired = self.store.count_unpaired()
