@@ -136,6 +136,9 @@ class Supervisor:
         if self.cfg.transport.user:
             os.environ[PASSWORD_ENV] = self.cfg.transport.resolved_password()
         router = open_router(self.cfg.transport, [listen])
+        if self.host not in ("127.0.0.1", "localhost", "::1"):
+            log.warning("the router listens on %s with no TLS, passwords or ACL: anyone who reaches it can take "
+                        "the run over; across hosts use launch.py router --secure (docs/security.md)", listen)
         board = StatsBoard(router, self.cfg.run.name, guarded=SUPERVISED_SERVICES)
         print(f"router on {listen}; labellers connect with:  python launch.py label --connect {listen}"
               f" --run-name {self.cfg.run.name}", flush=True)
