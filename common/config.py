@@ -59,8 +59,8 @@ class TransportConfig:
             raise ConfigError(f"transport.zenoh_config: no such file {self.zenoh_config!r}")
         if self.password_file and not Path(self.password_file).is_file():
             raise ConfigError(f"transport.password_file: no such file {self.password_file!r}")
-        if (self.password or self.password_file or os.environ.get(PASSWORD_ENV)) and not self.user:
-            raise ConfigError("transport.password given without transport.user")
+        if (self.password or self.password_file) and not self.user:
+            raise ConfigError("transport.password / transport.password_file given without transport.user")
 
     def resolved_password(self) -> str:
         """The password: ``password_file``, else ``$HPPG_ZENOH_PASSWORD``, else ``password``."""
