@@ -184,3 +184,15 @@ def test_with_mtls_a_client_needs_a_certificate_of_the_ca(tmp_path):
         Node(_cfg((out, endpoint), "alice"), "label", "alice", handle_signals=False).close()
     finally:
         router.close()
+
+
+def test_bad_security_settings_fail_at_start_naming_the_setting(tmp_path):
+    for setting, value, named in (("password_file", str(tmp_path / "missing"), "transport.password_file"),
+                                  ("zenoh_config", str(tmp_path / "missing.json5"), "transport.zenoh_config"),
+                                  ("password", "pw", "transport.user")):
+        cfg = Config()
+        if setting == "password_file":
+            cfg.transport.user = "alice"
+        setattr(cfg.transport, setting, value)
+        with pytest.raises(ConfigError, match=named.replace(".", r"\.")):
+            cfg.transport.validate()
