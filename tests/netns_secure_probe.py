@@ -71,18 +71,24 @@ def watch(secure: Path, endpoint: str, min_seconds: float, max_seconds: float) -
         stats = actor.subscribe(actor.keys.stats_of("learner"), Stats, capacity=4096, when_full="drop_oldest")
         prefs = reward.subscribe(reward.keys.prefs(), Preference, capacity=4096, when_full="drop_oldest")
         versions: set[int] = set()
+        learner_stats, seen_prefs = [], []
         started = time.monotonic()
         while time.monotonic() < started + max_seconds:   # until the learner trained once, after min_seconds
             request = WeightsPartRequest(kind="policy", version=0, offset=0)
             versions |= {p.version for p in actor.query(actor.keys.weights_latest("policy"), request, WeightsPart,
                                                         timeout=2, every_queryable=True)}
-            if time.monotonic() > started + min_seconds and max(versions, default=0) >= 1:
+            learner_stats += [m for _k, m in stats.drain()]
+            seen_prefs += [m for _k, m in prefs.drain()]
+            trained = any(m.counters.get("env_steps", 0) > 0 and m.text.get("incarnation") != "forged"
+                          for m in learner_stats)
+            if time.monotonic() > started + min_seconds and max(versions, default=0) >= 1 and trained:
                 break
             time.sleep(0.5)
-        learner_stats = [m for _k, m in stats.drain()]
-        seen_prefs = [m for _k, m in prefs.drain()]
+        learner_stats += [m for _k, m in stats.drain()]
+        seen_prefs += [m for _k, m in prefs.drain()]
         return {"policy_versions": sorted(versions),
-                "learner_env_steps": sorted({m.counters.get("env_steps", 0) for m in learner_stats}),
+                "learner_env_steps": sorted({m.counters.get("env_steps", 0) for m in learner_stats
+                                             if m.text.get("incarnation") != "forged"}),
                 "forged_stats": sum(m.text.get("incarnation") == "forged" for m in learner_stats),
                 "prefs": len(seen_prefs), "forged_prefs": sum(p.pair_id == FORGED_PAIR for p in seen_prefs)}
     finally:
