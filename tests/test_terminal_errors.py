@@ -82,10 +82,14 @@ def test_label_page_with_a_wrong_run_name_says_so_on_the_terminal_and_the_page(b
     port = free_port()
     proc = _launch("label", "--connect", bus.endpoint, "--run-name", "wrong", "--port", str(port),
                    "--run-dir", str(tmp_path))
-    err = Lines(proc.stderr)
+    err, out = Lines(proc.stderr), Lines(proc.stdout)
     try:
         assert err.wait_for(f"connected to {bus.endpoint}", 60), err.text
-        with urllib.request.urlopen(f"http://127.0.0.1:{port}/api/pair", timeout=30) as reply:
+        assert out.wait_for("#token=", 30), out.text
+        token = out.text.split("#token=", 1)[1].split()[0]             # the page's address carries it
+        request = urllib.request.Request(f"http://127.0.0.1:{port}/api/pair", data=b"{}", method="POST",
+                                         headers={"X-HPPG-Token": token})
+        with urllib.request.urlopen(request, timeout=30) as reply:
             page = json.loads(reply.read())
         expected = f"no preference service answers on run 'wrong' at {bus.endpoint} (runs on this router: test"
         assert page["status"] == "unreachable" and expected in page["message"], page
