@@ -22,10 +22,11 @@ import zenoh
 
 from common.config import TransportConfig
 from common.stop_signals import stop_on_signals, supervisor_gone
-from common.wire import (WEIGHTS_PART_BYTES, Keys, Message, Stats, WeightsAnnounce, WeightsBlob, WeightsPart,
-                         WeightsPartRequest, WireError, decode, encode)
+from common.wire import (MAX_MESSAGE_BYTES, MAX_WEIGHTS_BYTES, WEIGHTS_PART_BYTES, Keys, Message, Stats,
+                         WeightsAnnounce, WeightsBlob, WeightsPart, WeightsPartRequest, WireError, decode, encode)
 
 log = logging.getLogger("hppg.transport")
+INCARNATION_ENV = "HPPG_INCARNATION"   # set by launch.py all: the incarnation a child's stats must carry
 MAX_REJECTED_KEYS = 64   # distinct keys with their own rejected/<key> counter (the Stats map holds 4096 entries)
 
 
@@ -38,7 +39,7 @@ def free_port() -> int:
 
 def zenoh_config(tc: TransportConfig, mode: str | None = None, listen: list[str] | None = None,
                  connect: list[str] | None = None) -> zenoh.Config:
-    cfg = zenoh.Config()
+    cfg = zenoh.Config.from_file(tc.zenoh_config) if tc.zenoh_config else zenoh.Config()   # TLS, ACL ...
     cfg.insert_json5("mode", json.dumps(mode or tc.mode))
     cfg.insert_json5("scouting/multicast/enabled", json.dumps(bool(tc.multicast_scouting)))
     if not tc.multicast_scouting:
@@ -54,7 +55,7 @@ def zenoh_config(tc: TransportConfig, mode: str | None = None, listen: list[str]
                      str(int(tc.block_timeout_s * 1e6)))
     if tc.user:
         cfg.insert_json5("transport/auth/usrpwd/user", json.dumps(tc.user))
-        cfg.insert_json5("transport/auth/usrpwd/password", json.dumps(tc.password))
+        cfg.insert_json5("transport/auth/usrpwd/password", json.dumps(tc.resolved_password()))
     return cfg
 
 
@@ -110,14 +111,18 @@ class Inbox:
     ``"drop_oldest"`` keeps the newest ``capacity`` messages and counts what it drops.
     """
 
-    def __init__(self, node: "Node", key: str, msg_type, capacity: int, when_full: str):
+    def __init__(self, node: "Node", key: str, msg_type, capacity: int, when_full: str,
+                 max_bytes: int = MAX_MESSAGE_BYTES):
         self._queue: queue.Queue = queue.Queue(maxsize=capacity)
-        self._node, self._type, self._when_full = node, msg_type, when_full
+        self._node, self._type, self._when_full, self._max_bytes = node, msg_type, when_full, max_bytes
         self.key = key
         self._sub = node.session.declare_subscriber(key, self._on_sample)
 
     def _on_sample(self, sample) -> None:
         short = self._node.keys.short(str(sample.key_expr))
+        if len(sample.payload) > self._max_bytes:   # checked before any byte is copied or decoded
+            self._node.reject(short, "too_big", f"{len(sample.payload)}-byte payload exceeds {self._max_bytes}")
+            return
         msg = self._node.decode_or_count(self._type, sample.payload.to_bytes(), short)
         if msg is None:
             return
@@ -197,7 +202,8 @@ class Node:
         self.cfg, self.service, self.node_id = cfg, service, node_id
         self.keys = Keys(cfg.run.name)
         self.counters = Counters()
-        self.incarnation = os.urandom(6).hex()   # tells a restarted process's stats from its predecessor's
+        # tells a restarted process's stats from its predecessor's; launch.py all hands each child its own
+        self.incarnation = os.environ.pop(INCARNATION_ENV, "") or os.urandom(6).hex()
         self.stop = threading.Event()
         self._warned: set[tuple[str, str]] = set()
         self._rejected_keys: set[str] = set()
@@ -241,8 +247,9 @@ class Node:
         self._closers.append(pub.close)
         return pub
 
-    def subscribe(self, key: str, msg_type, capacity: int = 256, when_full: str = "block") -> Inbox:
-        inbox = Inbox(self, key, msg_type, capacity, when_full)
+    def subscribe(self, key: str, msg_type, capacity: int = 256, when_full: str = "block",
+                  max_bytes: int = MAX_MESSAGE_BYTES) -> Inbox:
+        inbox = Inbox(self, key, msg_type, capacity, when_full, max_bytes)
         self._closers.append(inbox.close)
         return inbox
 
@@ -286,16 +293,19 @@ class Node:
         self._closers.append(queryable.undeclare)
         return queryable
 
-    def query(self, key: str, request: Message | None, reply_type, timeout: float = 5.0) -> list[Message]:
+    def query(self, key: str, request: Message | None, reply_type, timeout: float = 5.0,
+              every_queryable: bool = False) -> list[Message]:
         """All valid replies of one query (malformed ones counted under ``rejected/<key>``).
 
         Consolidation is off: zenoh's default keeps only the latest reply per key expression, and every
-        reply of a paged queryable (``prefs/since/<n>``) carries the query's key.
+        reply of a paged queryable (``prefs/since/<n>``) carries the query's key. Zenoh asks only the nearest
+        complete queryable unless ``every_queryable`` (weights: a forged queryable must not hide the real one).
         """
         payload = encode(request) if request is not None else None
         out = []
         short = self.keys.short(key)
-        for reply in self.session.get(key, payload=payload, timeout=timeout,
+        target = zenoh.QueryTarget.ALL if every_queryable else zenoh.QueryTarget.BEST_MATCHING
+        for reply in self.session.get(key, payload=payload, timeout=timeout, target=target,
                                       consolidation=zenoh.ConsolidationMode.NONE):
             if reply.ok is not None:
                 msg = self.decode_or_count(reply_type, reply.ok.payload.to_bytes(), short)
@@ -387,18 +397,30 @@ class WeightsFollower:
     A blob is fetched piece by piece into one preallocated buffer and its digest computed as the pieces
     arrive, so a receiver holds one copy of it (``unpack_state`` reads tensors out of that buffer without
     copying). If the publisher moves to a newer version mid-transfer, the fetch starts over on the newest.
+
+    A version counts as held only once the caller's ``load`` has taken it: a blob that does not load (or fails
+    the caller's checks: finite values, a sane normaliser, a network of the expected size) is refused, counted,
+    and remembered by (version, digest), so a bad blob at a huge version never hides the real later ones.
     """
 
-    def __init__(self, node: Node, kind: str):
-        self.node, self.kind = node, kind
+    MAX_REFUSED = 64   # (version, digest) pairs remembered as unusable
+
+    def __init__(self, node: Node, kind: str, max_bytes: int = MAX_WEIGHTS_BYTES):
+        self.node, self.kind, self.max_bytes = node, kind, max_bytes
         self.held_version = -1
         self._announced = -1
+        self._refused: dict[tuple[int, str], None] = {}     # insertion-ordered, oldest forgotten first
         self._inbox = node.subscribe(node.keys.weights(kind), WeightsAnnounce, capacity=8, when_full="drop_oldest")
 
-    def poll(self, force_query: bool = False, timeout: float = 5.0) -> WeightsBlob | None:
-        """A blob newer than the held one, or None. Late joiners call with ``force_query=True``."""
+    def poll(self, force_query: bool = False, timeout: float = 5.0,
+             load: Callable[[WeightsBlob], object] | None = None):
+        """``load(blob)`` of a blob newer than the held one, or None. Late joiners call with ``force_query=True``.
+
+        ``load`` returns what the caller keeps (default: the blob itself) or raises ``ValueError`` (e.g.
+        ``WeightsBlobError``) for a blob it cannot use; the version is recorded as held only once it returned."""
         for _key, ann in self._inbox.drain():
-            self._announced = max(self._announced, ann.version)
+            if (ann.version, ann.digest) not in self._refused:
+                self._announced = max(self._announced, ann.version)
         if not force_query and self._announced <= self.held_version:
             return None
         for _attempt in range(3):            # a newer version replacing the one being fetched: start over
@@ -406,23 +428,41 @@ class WeightsFollower:
             if first is None or first.version <= self.held_version:
                 return None
             try:
+                if first.total_size > self.max_bytes:
+                    raise WireError(f"{first.total_size}-byte blob exceeds the {self.max_bytes}-byte limit")
                 blob = self._fetch(first, timeout)
             except WireError as exc:          # counted; fetching the same version again would fail the same way
-                self.node.reject(self.node.keys.short(self.node.keys.weights_latest(self.kind)), "pieces",
-                                 f"{self.kind} weights v{first.version} ignored: {exc}")
+                self._refuse(first.version, first.digest, "pieces", f"{self.kind} weights v{first.version} "
+                             f"ignored: {exc}")
                 return None
-            if blob is not None:
-                self.node.counters.inc(f"bytes_fetched/weights/{self.kind}", len(blob.blob))
-                self.held_version = blob.version
-                self._announced = max(self._announced, blob.version)
-                return blob
+            if blob is None:
+                continue
+            self.node.counters.inc(f"bytes_fetched/weights/{self.kind}", len(blob.blob))
+            try:
+                loaded = blob if load is None else load(blob)
+            except ValueError as exc:
+                self._refuse(blob.version, blob.digest, "weights_unusable",
+                             f"ignoring {self.kind} weights v{blob.version}: {exc}")
+                return None
+            self.held_version = blob.version
+            self._announced = max(self._announced, blob.version)
+            return loaded
         return None
+
+    def _refuse(self, version: int, digest: str, cause: str, detail: str) -> None:
+        self._refused[(version, digest)] = None
+        while len(self._refused) > self.MAX_REFUSED:
+            self._refused.pop(next(iter(self._refused)))
+        if self._announced == version:
+            self._announced = self.held_version
+        self.node.reject(self.node.keys.short(self.node.keys.weights_latest(self.kind)), cause, detail)
 
     def _part(self, version: int, offset: int, timeout: float) -> WeightsPart | None:
         replies = self.node.query(self.node.keys.weights_latest(self.kind),
                                   WeightsPartRequest(kind=self.kind, version=version, offset=offset),
-                                  WeightsPart, timeout=timeout)
-        return max(replies, key=lambda p: p.version, default=None)
+                                  WeightsPart, timeout=timeout, every_queryable=True)
+        usable = [p for p in replies if (p.version, p.digest) not in self._refused]
+        return max(usable, key=lambda p: p.version, default=None)
 
     def _fetch(self, first: WeightsPart, timeout: float) -> WeightsBlob | None:
         """The rest of ``first``'s blob; None if its version went away; WireError if a piece does not fit."""

@@ -33,7 +33,7 @@ from common.config import build_arg_parser, parse_config, save_resolved
 from common.envs import make_env
 from common.summary import table_4_1
 from common.transport import Node, free_port, open_router
-from common.wire import LabelSubmit, PairRequest
+from common.wire import Keys, LabelSubmit, PairRequest
 from learner.eval_rollout import AgentError, load_agent, rollout
 from preference_service.compare import ClipPlan, cut_segments, plan_pairs, results
 from preference_service.core import PreferenceCore
@@ -140,8 +140,15 @@ def serve_until_labelled(core: PreferenceCore, cfg, args, out: Path) -> None:
     node = Node(cfg, "compare", "compare-0", extra_stats=core.stats)
     teacher = None
     try:
-        node.serve(node.keys.pairs_next(), PairRequest, lambda req, _key: core.next_pair(req))
-        node.serve(node.keys.labels(), LabelSubmit, lambda msg, _key: core.submit_label(msg)[0])
+        def next_pair(request: PairRequest, key: str):
+            Keys.check_labeller(key, request.labeller)   # a labeller asks on its own key only
+            return core.next_pair(request)
+
+        def submit_label(label: LabelSubmit, key: str):
+            Keys.check_labeller(key, label.labeller)
+            return core.submit_label(label)[0]
+        node.serve(node.keys.pairs_next_all(), PairRequest, next_pair)
+        node.serve(node.keys.labels_all(), LabelSubmit, submit_label)
         print(f"comparison pairs: {core.open_pairs()}; labellers connect with:  python launch.py label --connect "
               f"{cfg.transport.connect[0]} --run-name {cfg.run.name}", flush=True)
         if args.labeller == "synthetic":

@@ -26,8 +26,8 @@ def test_services_survive_malformed_messages_on_every_key(bus):
     services_up = lambda: {k.split("/")[1] for k in alive_nodes(probe.session, probe.keys)}  # noqa: E731
     assert wait_for(lambda: wanted <= services_up(), 90), f"{services_up()}\n{logs()}"
     keys = probe.keys
-    expected = ("traj/evil", "weights/reward", "segments/evil", "pairs/next", "labels", "prefs", "prefs/since/x",
-                "weights/policy")
+    expected = ("traj/evil", "weights/reward", "segments/evil", "pairs/next/probe", "labels/probe", "prefs",
+                "prefs/since/x", "weights/policy")
 
     def inject_garbage() -> None:
         # services are alive a little before they subscribe, so garbage goes out until each one counted it
@@ -35,7 +35,7 @@ def test_services_survive_malformed_messages_on_every_key(bus):
                     keys.prefs(), keys.stats("evil", "x")):
             probe.session.put(key, GARBAGE)
             probe.session.put(key, b"\xff\x00 truncated")
-        for key in (keys.pairs_next(), keys.labels()):
+        for key in (keys.pairs_next("probe"), keys.labels("probe")):
             for reply in probe.session.get(key, payload=b"\xff\x00 junk", timeout=10):
                 assert reply.err is not None, f"{key} answered junk with a success reply"
         for reply in probe.session.get(keys.prefs_since(0).replace("/0", "/x"), timeout=10):
