@@ -103,7 +103,9 @@ def test_actor_keeps_collecting_while_the_learner_waits_for_its_first_reward_mod
     learner.counters.set("waiting_for_reward", 1)            # the stand-in learner's stats now say it waits
     assert _versions(chunks, 4, bus) == [1, 1, 1, 1]
     learner.counters.set("waiting_for_reward", 0)
-    for _ in range(6):                                        # drain what was under way when it stopped waiting
+    # drain what was under way until the actor has read the new stats (0.3 s period; an 8-step chunk of the small
+    # policy takes tens of ms, so a few dozen may come), then it must wait for version 2 again
+    for _ in range(100):
         if chunks.get(timeout=6) is None:
             break
     else:
