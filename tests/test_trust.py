@@ -17,11 +17,13 @@ def test_an_oversized_payload_is_refused_before_it_is_decoded(bus):
     inbox = receiver.subscribe(receiver.keys.segments_all(), Segment, capacity=4, when_full="drop_oldest",
                                max_bytes=64 * 1024)
     assert wait_for(lambda: "alive/preference/p0" in alive_nodes(sender.session, sender.keys), 5)
-    frames = np.zeros((8, 64, 64, 3), np.uint8)                      # 96 KiB of frames each way
-    seg = Segment(segment_id="s0", actor_id="a0", obs_thwc=frames, view_thwc=frames,
+    # noise does not compress: 96 KiB of frames and a 96 KiB clip field put the payload past 64 KiB
+    frames = np.random.default_rng(0).integers(0, 256, (8, 64, 64, 3), dtype=np.uint8)
+    seg = Segment(segment_id="s0", actor_id="a0", obs_thwc=frames, view_webm=frames.tobytes(),
                   env_reward_t=np.zeros(8, np.float32))
+    assert len(encode(seg)) > 64 * 1024
     sender.session.put(sender.keys.segments("a0"), encode(seg))
-    small = Segment(segment_id="s1", actor_id="a0", obs_thwc=frames[:1], view_thwc=frames[:1],
+    small = Segment(segment_id="s1", actor_id="a0", obs_thwc=frames[:1], view_webm=b"",
                     env_reward_t=np.zeros(1, np.float32))
     sender.session.put(sender.keys.segments("a0"), encode(small))
     item = inbox.get(timeout=5)
