@@ -30,6 +30,7 @@ import numpy as np
 
 import _common
 from _common import report
+from _systems import stop_all
 
 from common.transport import free_port
 from common.wire import encode
@@ -141,15 +142,7 @@ def main(argv: list[str] | None = None) -> None:
         got_intake = json.loads(intake.stdout.readline())
         got_actors = [json.loads(p.stdout.readline()) for p in actor_procs]
     finally:
-        for proc in procs:
-            if proc.poll() is None:
-                proc.terminate()
-        for proc in procs:
-            try:
-                proc.wait(timeout=30)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
+        stop_all(*procs, timeout=30)
     chunk_bytes = len(chunks_path.read_bytes()) / max(1, chunks_path.read_bytes().count(b"\n--chunk--\n") + 1)
     lat = np.array(got_intake["latencies_ms"])
     saturated_at = None
