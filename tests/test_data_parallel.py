@@ -81,7 +81,8 @@ def test_launch_learner_world_size_2_trains_publishes_from_rank0_and_stops_toget
     assert _wait(lambda: first.poll() is not None, 150, actor.send_chunk), bus.log("dp1")
     log1 = bus.log("dp1")
     assert first.returncode == 0, log1
-    assert actor.versions and actor.versions[-1] >= 4 and actor.versions == sorted(actor.versions)
+    # version 4 is published as the learner exits, so the polling actor may not fetch it before it is gone
+    assert actor.versions and actor.versions[-1] >= 3 and actor.versions == sorted(actor.versions)
     assert "rank 1 released after 4 iterations" in log1, log1        # rank 1 trained every iteration rank 0 did
     assert "parameters differ" not in log1
     assert checkpoint.list_checkpoints(run_dir)                       # rank 0 checkpointed
