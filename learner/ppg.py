@@ -7,7 +7,8 @@ clipped value loss on the disjoint critic) → every N_π iterations ``aux_phase
 
 Models: ``policy`` is the actor's network; its own value head is PPG's *auxiliary* value head and is
 trained only in the aux phase. ``critic`` is a second network of the same family (by default narrower,
-``learner.critic_policy``) whose value head is the critic (V_θV); only its value output is used. ``prior`` is a frozen copy of the policy
+``learner.critic_policy``) whose value head is the critic (V_θV); only its value output is used.
+``prior`` is a frozen copy of the policy
 training started from (BC or foundation weights). See :mod:`learner.replay` for how recurrent states
 are replayed.
 """
