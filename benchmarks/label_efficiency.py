@@ -1,78 +1,190 @@
-"""Label efficiency (DESIGN §7): (HPPG with a simulated teacher − random) ÷ (true-reward PPG − random), final
-Crafter return at equal env steps; target ≥ 0.8.
+"""Label efficiency (DESIGN §7): does HPPG learn from labels? Normalised ratio (arm − random) ÷ (true-reward −
+random) of the mean true Crafter return at equal env steps; target ≥ 0.8 for the oracle teacher at the largest
+label budget with disagreement selection, and disagreement ≥ random selection at every budget.
 
-Side by side in one run, both from the same randomly initialised default policy and the same learner
-settings (the built-in Crafter defaults): (1) ``launch.py all`` with the synthetic labeller (oracle
-teacher on the true return of each clip) and the learner on the reward model, (2) ``launch.py all`` with
-``learner.reward=env``, then each run's newest checkpoint and uniformly random actions are evaluated over
-the same seeds. The full run is 200k env steps per arm (hours on 2 CPU cores); ``--quick`` is 12k, where
-neither arm has learned much and the ratio is mostly noise: it checks the pipeline, not the claim.
+Arms, each ``launch.py all`` from the same randomly initialised default policy under the built-in Crafter
+defaults, one after the other:
 
-Returns are not timings, so the arms need not share the machine: ``--baseline-run DIR`` evaluates an existing
-true-reward run (its newest checkpoint, under the config its learner saved) instead of training that arm.
+- ``true-reward``: PPG on the env's reward (``learner.reward=env``, no labels);
+- ``oracle-<N>-<selection>``: the synthetic oracle teacher answering at most N pairs, picked by
+  ``disagreement`` (ensemble variance, Christiano et al.) or ``random``; for every N in ``--labels``;
+- ``<noise>-<N>-disagreement``: B-Pref's noisy teachers (``mistake``: 10 % flipped; ``equal``: "equal" below
+  10 % of a segment's mean |return|) at the largest N;
+- ``random``: uniformly random actions (evaluated only).
+
+An arm asks for its N labels over its whole run: segments are cut at a mean gap of 1.5 × steps ÷ N per env,
+so about N/1.5 segments arise, which pair into at most 4/2 × N/1.5 ≈ 1.3 N pairs, and the teacher stops at N
+(``label.max_labels``). Every arm's newest checkpoint plays ``--episodes`` episodes on the same seeds
+(``launch.py eval``): mean and std of the true return, and the Crafter score (geometric mean of achievement
+success rates). One JSON line per arm as it ends, then the result line; ``--keep DIR`` also writes
+``DIR/arms.jsonl`` and ``DIR/return_vs_steps.png`` (training return against env steps, every arm).
+
+An arm whose run and evaluation are already in ``--keep DIR`` is read, not run again, so a stopped run goes on
+where it stopped (``--arms`` picks arms by name). Full run: 102 400 env steps (100 learner iterations) per arm,
+9 training arms, about 2 hours on 2 CPU cores. ``--quick``: 12k steps, 60 labels, no noisy arms, 5 episodes, a
+pipeline check where nothing has learned much.
 """
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import tempfile
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
-import _common
+import _common  # noqa: F401  (repo importable)
 from _common import evaluate, launch, report
 
 
-def train(run_dir: Path, steps: int, *extra: str) -> dict:
-    launch("all", "--run-dir", str(run_dir), "--max-env-steps", str(steps), *extra)
-    return json.loads((run_dir / "summary.json").read_text())
+@dataclass(frozen=True)
+class Arm:
+    name: str
+    teacher: str = ""        # "" = true reward; oracle | mistake | equal
+    labels: int = 0
+    selection: str = ""      # disagreement | random
+
+    def overrides(self, steps: int) -> list[str]:
+        if not self.teacher:
+            return ["--labeller", "none", "--set", "learner.reward=env", "--set", "actor.segment_every=1000000"]
+        gap = max(1, round(1.5 * steps / self.labels))
+        return ["--labeller", "synthetic", "--set", f"label.synthetic={self.teacher}",
+                "--set", f"label.max_labels={self.labels}", "--set", f"preference.selection={self.selection}",
+                "--set", f"actor.segment_every={gap}"]
 
 
-def _checkpoint_steps(run_dir: Path) -> int:
-    """Env steps trained by the newest checkpoint in ``run_dir`` (the baseline arm's budget)."""
-    from learner.checkpoint import load_latest
-    found = load_latest(run_dir)
-    if found is None:
-        raise SystemExit(f"--baseline-run: no learner checkpoint in {run_dir}/checkpoints")
-    return int(found[0]["learner"]["counters"]["env_steps"])
+def plan(labels: list[int], noisy: list[str]) -> list[Arm]:
+    """The arms in the order they run: the claim's arms first, so a run stopped early still answers it."""
+    top = max(labels)
+    arms = [Arm("true-reward"), Arm(f"oracle-{top}-disagreement", "oracle", top, "disagreement"),
+            Arm(f"oracle-{top}-random", "oracle", top, "random")]
+    arms += [Arm(f"oracle-{n}-disagreement", "oracle", n, "disagreement") for n in sorted(labels, reverse=True)[1:]]
+    arms += [Arm(f"{kind}-{top}-disagreement", kind, top, "disagreement") for kind in noisy]
+    arms += [Arm(f"oracle-{n}-random", "oracle", n, "random") for n in sorted(labels, reverse=True)[1:]]
+    return arms
+
+
+def training_curve(run_dir: Path, bins: int = 20) -> list[tuple[int, float]]:
+    """(env steps, mean true return of the episodes that ended in that bin) from the learner's metrics."""
+    path = run_dir / "metrics" / "learner.jsonl"
+    rows = [json.loads(line) for line in path.read_text().splitlines()] if path.is_file() else []
+    rows = [r for r in rows if r.get("episodes")]
+    if not rows:
+        return []
+    last = rows[-1]["env_steps"]
+    curve = []
+    for b in range(bins):
+        lo, hi = last * b / bins, last * (b + 1) / bins
+        inside = [r for r in rows if lo < r["env_steps"] <= hi]
+        episodes = sum(r["episodes"] for r in inside)
+        if episodes:
+            curve.append((int(hi), sum(r["episode_return_mean"] * r["episodes"] for r in inside) / episodes))
+    return curve
+
+
+def run_arm(arm: Arm, base: Path, steps: int, seed: int, episodes: str, extra: list[str]) -> dict:
+    run_dir = base / f"{arm.name}-s{seed}"
+    result_file = run_dir / "arm.json"
+    if result_file.is_file():
+        return json.loads(result_file.read_text())
+    started = time.monotonic()
+    launch("all", "--run-dir", str(run_dir), "--fresh", "--max-env-steps", str(steps), "--set", f"run.seed={seed}",
+           *arm.overrides(steps), *extra)
+    summary = json.loads((run_dir / "summary.json").read_text())
+    score = evaluate("--run-dir", str(run_dir), "--episodes", episodes, "--no-video")
+    result = {"arm": arm.name, "seed": seed, "teacher": arm.teacher or "env", "labels_asked": arm.labels,
+              "selection": arm.selection, "labels_stored": summary["labels_stored"],
+              "env_steps": summary["env_steps"], "mean_return": score["mean_return"],
+              "std_return": score["std_return"], "crafter_score": score.get("crafter_score"),
+              "train_wall_seconds": round(time.monotonic() - started, 1), "curve": training_curve(run_dir)}
+    result_file.write_text(json.dumps(result))
+    return result
+
+
+def plot(path: Path, results: list[dict], random_return: float) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(figsize=(8, 5))
+    for r in results:
+        if r["curve"]:
+            xs, ys = zip(*r["curve"])
+            ax.plot(xs, ys, label=f"{r['arm']} (s{r['seed']})", lw=2 if r["teacher"] == "env" else 1.2)
+    ax.axhline(random_return, color="grey", ls="--", label="random actions")
+    ax.set_xlabel("env steps")
+    ax.set_ylabel("true return of training episodes")
+    ax.set_title("Crafter: HPPG with simulated teachers vs true-reward PPG")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--quick", action="store_true", help="12k env steps per arm, 5 eval episodes")
-    parser.add_argument("--steps", type=int, default=None, help="env steps per arm (default 200000; quick 12000)")
+    parser.add_argument("--quick", action="store_true", help="12k env steps per arm, 60 labels, 5 eval episodes")
+    parser.add_argument("--steps", type=int, default=None, help="env steps per arm (default 102400; quick 12000)")
+    parser.add_argument("--labels", default=None, help="label budgets, comma-separated (default 250,500,1000)")
+    parser.add_argument("--noisy", default=None, help="noisy teachers at the largest budget (default mistake,equal)")
+    parser.add_argument("--seeds", default="0", help="run seeds, comma-separated (each arm runs once per seed)")
+    parser.add_argument("--arms", default="", help="run only these arms (comma-separated names)")
     parser.add_argument("--episodes", type=int, default=None, help="eval episodes per policy (default 20; quick 5)")
-    parser.add_argument("--keep", metavar="DIR", help="keep both run directories under DIR")
-    parser.add_argument("--baseline-run", metavar="DIR",
-                        help="an existing learner.reward=env run at the same env steps: evaluated, not trained")
+    parser.add_argument("--keep", metavar="DIR", help="keep every run under DIR (and resume from it)")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE",
-                        help="passed to both arms' launch.py all, e.g. --set learner.device=cuda")
+                        help="passed to every arm's launch.py all, e.g. --set learner.device=cuda")
     args = parser.parse_args()
-    steps = args.steps or (12_000 if args.quick else 200_000)
+    steps = args.steps or (12_000 if args.quick else 102_400)
+    labels = [int(x) for x in (args.labels or ("60" if args.quick else "250,500,1000")).split(",")]
+    noisy = [x for x in (args.noisy if args.noisy is not None else ("" if args.quick else "mistake,equal")).split(",")
+             if x]
     episodes = str(args.episodes or (5 if args.quick else 20))
+    arms = plan(labels, noisy)
+    if args.arms:
+        wanted = set(args.arms.split(","))
+        unknown = wanted - {a.name for a in arms}
+        if unknown:
+            raise SystemExit(f"--arms: unknown {sorted(unknown)}; arms are {[a.name for a in arms]}")
+        arms = [a for a in arms if a.name in wanted or a.name == "true-reward"]
+    extra = [f"--set={o}" for o in args.overrides]
     with tempfile.TemporaryDirectory() as tmp:
         base = Path(args.keep) if args.keep else Path(tmp)
-        started = time.monotonic()
-        extra = [f"--set={o}" for o in args.overrides]
-        if args.baseline_run:   # checked before hours of training, not after
-            baseline_dir = Path(args.baseline_run)
-            true_reward = {"env_steps": _checkpoint_steps(baseline_dir)}
-        hppg = train(base / "hppg", steps, "--labeller", "synthetic", *extra)
-        if not args.baseline_run:
-            baseline_dir = base / "true-reward"
-            true_reward = train(baseline_dir, steps, "--labeller", "none", "--set", "learner.reward=env",
-                                "--set", "actor.segment_every=1000000", *extra)
-        wall = time.monotonic() - started
-        scores = {"hppg": evaluate("--run-dir", str(base / "hppg"), "--episodes", episodes),
-                  "true-reward": evaluate("--run-dir", str(baseline_dir), "--episodes", episodes)}
-        scores["random"] = evaluate("--random", "--episodes", episodes)
-    mean = {name: s["mean_return"] for name, s in scores.items()}
-    gain = mean["true-reward"] - mean["random"]
-    ratio = (mean["hppg"] - mean["random"]) / gain if abs(gain) > 1e-9 else float("nan")
-    report("label_efficiency", ratio, 0.8, return_hppg=mean["hppg"], return_true_reward=mean["true-reward"],
-           return_random=mean["random"], std={n: s["std_return"] for n, s in scores.items()},
-           env_steps={"hppg": hppg["env_steps"], "true-reward": true_reward["env_steps"]},
-           baseline_run=args.baseline_run, labels_stored=hppg["labels_stored"], episodes=int(episodes), train_wall_seconds=round(wall, 1),
+        base.mkdir(parents=True, exist_ok=True)
+        random_file = base / "random.json"
+        if not random_file.is_file():
+            random_file.write_text(json.dumps(evaluate("--random", "--episodes", episodes, "--no-video")))
+        random_score = json.loads(random_file.read_text())
+        results = []
+        for seed in (int(s) for s in args.seeds.split(",")):
+            for arm in arms:
+                results.append(run_arm(arm, base, steps, seed, episodes, extra))
+                print(json.dumps({k: v for k, v in results[-1].items() if k != "curve"}), flush=True)
+        if args.keep:
+            (base / "arms.jsonl").write_text("".join(json.dumps(r) + "\n" for r in results))
+            plot(base / "return_vs_steps.png", results, random_score["mean_return"])
+    finish(results, random_score, labels, args, steps)
+
+
+def _mean(results: list[dict], name: str, key: str = "mean_return") -> float:
+    values = [r[key] for r in results if r["arm"] == name and r.get(key) is not None]
+    return sum(values) / len(values) if values else math.nan
+
+
+def finish(results: list[dict], random_score: dict, labels: list[int], args, steps: int) -> None:
+    low, high = random_score["mean_return"], _mean(results, "true-reward")
+    names = sorted({r["arm"] for r in results}, key=[r["arm"] for r in results].index)
+    table = {name: {"mean_return": round(_mean(results, name), 3),
+                    "crafter_score": round(_mean(results, name, "crafter_score"), 3),
+                    "labels_stored": round(_mean(results, name, "labels_stored")),
+                    "normalised": round((_mean(results, name) - low) / (high - low), 3) if high != low else None}
+             for name in names}
+    top = max(labels)
+    headline = table.get(f"oracle-{top}-disagreement", {}).get("normalised")
+    dis_vs_random = {n: table[f"oracle-{n}-disagreement"]["mean_return"] >= table[f"oracle-{n}-random"]["mean_return"]
+                     for n in labels if f"oracle-{n}-disagreement" in table and f"oracle-{n}-random" in table}
+    report("label_efficiency", headline if headline is not None else math.nan, 0.8,
+           disagreement_ge_random=dis_vs_random, random_return=low, random_crafter_score=random_score.get("crafter_score"),
+           table=table, env_steps=steps, seeds=args.seeds, episodes=int(args.episodes or (5 if args.quick else 20)),
            overrides=args.overrides, quick=args.quick)
 
 

@@ -20,6 +20,7 @@ reaches its steady state before the warm-up RSS is taken.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import shutil
@@ -103,12 +104,18 @@ def main() -> int:
     stop = threading.Event()
     published = [0] * args.actors
 
+    # clips made before the clock starts: encoding WebM in this process (which also runs the router) would
+    # load the machine that the latencies are measured on
+    pools = [[crafter_like_segment(np.random.default_rng(i), actors[i].node_id, k) for k in range(4)]
+             for i in range(args.actors)]
+
     def actor_loop(i: int) -> None:
-        rng = np.random.default_rng(i)
         pub = actors[i].publisher(actors[i].keys.segments(actors[i].node_id), reliable=False)
         period = args.actors / args.segments_per_s
         while not stop.is_set():
-            pub.put(crafter_like_segment(rng, actors[i].node_id, published[i]))
+            template = pools[i][published[i] % len(pools[i])]
+            pub.put(dataclasses.replace(template, segment_id=f"{actors[i].node_id}-{published[i]}",
+                                        start_step=published[i] * 100))
             published[i] += 1
             stop.wait(period)
 

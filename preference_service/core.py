@@ -317,7 +317,7 @@ class PreferenceCore:
             now = self.clock()
             pair = self.store.pair(msg.pair_id)
             mu = CHOICE_MU[msg.choice]
-            with self.store.transaction():
+            with self.store.transaction(durable=True):   # the ack below waits for the fsync
                 self.store.insert_label(LabelRow(msg.label_id, msg.pair_id, msg.lease_id, msg.labeller,
                                                  msg.choice, mu, float(msg.time_taken_s), now))
                 self.store.use_lease_and_count(msg.lease_id, msg.pair_id)
@@ -427,7 +427,7 @@ class PreferenceCore:
                 raise LabelImportError(f"{path}:{number}: bad label line: {exc}") from None
             records.append(rec)
         counts = Counter()
-        with self._lock, self.store.transaction():
+        with self._lock, self.store.transaction(durable=True):
             for rec in records:
                 if self.store.label(rec["label_id"]) is not None:
                     counts["duplicate"] += 1

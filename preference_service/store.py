@@ -3,8 +3,13 @@
 Tables: ``segments`` (metadata; frames live in clip files, see :mod:`clips`), ``pairs``, ``leases``,
 ``labels`` (append-only, primary key = the client's label id, so a retried label is a no-op) and
 ``prefs`` (the sequence-numbered preferences published to the reward service; ``incomparable``
-labels never get one). Every write is one transaction; the caller acks a label only after
-:meth:`Store.commit_label` returned, and ``synchronous=FULL`` makes that commit survive kill -9.
+labels never get one). Every write is one transaction. A label's transaction is durable
+(``synchronous=FULL``: fsync of the WAL before COMMIT returns), and the caller acks the label only after it, so an
+acked label survives kill -9 and power loss. The other writes (segments, pairs, leases) commit with
+``synchronous=NORMAL``: no fsync, so a lease costs no disk flush on the ``pairs/next`` path. They survive kill -9
+(the WAL is written at COMMIT) and each durable commit fsyncs the WAL up to itself, so after a power loss the
+database still holds every row an acked label refers to; what may be lost is only pairing work done since, which
+is redone.
 
 The store is not thread-safe by itself: :class:`preference_service.core.PreferenceCore` serialises
 all calls under one lock.
@@ -149,7 +154,8 @@ class Store:
         # autocommit mode: every transaction is an explicit BEGIN IMMEDIATE ... COMMIT below
         self.db = sqlite3.connect(str(self.path), isolation_level=None, check_same_thread=False, timeout=30.0)
         self.db.execute("PRAGMA journal_mode=WAL")
-        self.db.execute("PRAGMA synchronous=FULL")   # an acked label survives kill -9 and power loss
+        self.db.execute("PRAGMA synchronous=FULL")   # per transaction, see transaction(durable=...)
+        self._synchronous = "FULL"
         self.db.execute("PRAGMA foreign_keys=OFF")
         self.db.executescript(SCHEMA)
 
@@ -158,8 +164,13 @@ class Store:
 
     # ------------------------------------------------------------ transactions
 
-    def transaction(self):
-        """``with store.transaction():`` — BEGIN IMMEDIATE, COMMIT on success, ROLLBACK on error."""
+    def transaction(self, durable: bool = False):
+        """``with store.transaction():`` — BEGIN IMMEDIATE, COMMIT on success, ROLLBACK on error. ``durable``:
+        COMMIT returns only once the WAL is on disk (labels: acked after it); else no fsync (module docstring)."""
+        wanted = "FULL" if durable else "NORMAL"
+        if wanted != self._synchronous:   # a PRAGMA outside any transaction: it applies to the next COMMIT
+            self.db.execute(f"PRAGMA synchronous={wanted}")
+            self._synchronous = wanted
         return _Txn(self.db)
 
     # ------------------------------------------------------------ segments

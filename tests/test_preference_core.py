@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import sqlite3
 import threading
+import zlib
 
 import numpy as np
 import pytest
@@ -23,7 +24,7 @@ class FakeClock:
 
 def make_segment(seg_id: str, rewards=(0.0, 0.0, 1.0, 0.0), fill: int | None = None, actor: str = "actor-0"):
     length = len(rewards)
-    rng = np.random.default_rng(abs(hash(seg_id)) % 2**32)
+    rng = np.random.default_rng(zlib.crc32(seg_id.encode()))   # not hash(): the same frames in every process
     obs = rng.integers(0, 255, (length, 16, 16, 3), dtype=np.uint8) if fill is None else \
         np.full((length, 16, 16, 3), fill, np.uint8)
     view = np.repeat(np.repeat(obs, 2, axis=1), 2, axis=2)
@@ -359,3 +360,35 @@ def test_the_disk_bytes_bound_is_hard_even_when_labelled_segments_fill_most_of_i
     assert set(results) <= {"stored", "refused"} and core.counters["segments_evicted"] >= 10
     assert core.counters["segments_refused_disk_full"] == results.count("refused")
     assert len(core.prefs_since(0)) == 2
+
+
+def test_only_label_commits_wait_for_the_disk(tmp_path):
+    """A label's transaction commits under synchronous=FULL (fsync before the ack); leases and pairs under NORMAL,
+    so pairs/next never waits for a disk flush."""
+    core = make_core(tmp_path)
+    statements: list[str] = []
+    core.store.db.set_trace_callback(statements.append)
+    core.add_segment(make_segment("s1"))
+    core.add_segment(make_segment("s2", rewards=(0, 0, 0, 0)))
+
+    def synchronous_when(sql_prefix: str) -> str:
+        """The synchronous level last set before the transaction that ran ``sql_prefix``."""
+        level = "FULL"                            # the store opens with FULL
+        for sql in statements:
+            if sql.startswith("PRAGMA synchronous="):
+                level = sql.split("=")[1]
+            if sql.lstrip().upper().startswith(sql_prefix):
+                return level
+        raise AssertionError(f"no {sql_prefix} in {statements}")
+
+    offer = core.next_pair(PairRequest(labeller="ann"))
+    assert offer.status == "ok"
+    assert synchronous_when("INSERT INTO LEASES") == "NORMAL"
+    statements.clear()
+    ack, _ = core.submit_label(label_for(offer, "ann"))
+    assert ack.status == "stored"
+    assert synchronous_when("INSERT INTO LABELS") == "FULL"
+    core.store.db.set_trace_callback(None)
+    con = sqlite3.connect(str(core.store.path))   # and the label is in the file for another connection
+    assert con.execute("SELECT COUNT(*) FROM labels").fetchone()[0] == 1
+    con.close()
