@@ -20,7 +20,7 @@ success rates). One JSON line per arm as it ends, then the result line; ``--keep
 ``DIR/arms.jsonl`` and ``DIR/return_vs_steps.png`` (training return against env steps, every arm).
 
 An arm whose run and evaluation are already in ``--keep DIR`` is read, not run again, so a stopped run goes on
-where it stopped (``--arms`` picks arms by name). Full run: 102 400 env steps (100 learner iterations) per arm,
+where it stopped (``--arms`` picks arms by name; ``--summarise`` reports the arms done so far and runs nothing). Full run: 102 400 env steps (100 learner iterations) per arm,
 9 training arms, about 2 hours on 2 CPU cores. ``--quick``: 12k steps, 60 labels, no noisy arms, 5 episodes, a
 pipeline check where nothing has learned much.
 """
@@ -121,31 +121,59 @@ def plot(path: Path, results: list[dict], random_return: float) -> None:
     plt.close(fig)
 
 
-def main() -> None:
+TEACHERS = ("oracle", "noisy", "mistake", "equal", "skip", "myopic")   # preference_service/teachers.py
+
+
+def _ints(parser: argparse.ArgumentParser, text: str, setting: str) -> list[int]:
+    try:
+        values = [int(x) for x in text.split(",")]
+    except ValueError:
+        parser.error(f"{setting} must be comma-separated integers, got {text!r}")
+    return values
+
+
+def parse(argv: list[str] | None = None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--quick", action="store_true", help="12k env steps per arm, 60 labels, 5 eval episodes")
     parser.add_argument("--steps", type=int, default=None, help="env steps per arm (default 102400; quick 12000)")
     parser.add_argument("--labels", default=None, help="label budgets, comma-separated (default 250,500,1000)")
     parser.add_argument("--noisy", default=None, help="noisy teachers at the largest budget (default mistake,equal)")
     parser.add_argument("--seeds", default="0", help="run seeds, comma-separated (each arm runs once per seed)")
-    parser.add_argument("--arms", default="", help="run only these arms (comma-separated names)")
+    parser.add_argument("--arms", default="", help="run only these arms (comma-separated names; true-reward always)")
     parser.add_argument("--episodes", type=int, default=None, help="eval episodes per policy (default 20; quick 5)")
     parser.add_argument("--keep", metavar="DIR", help="keep every run under DIR (and resume from it)")
+    parser.add_argument("--summarise", action="store_true",
+                        help="run nothing: the table, plot and result line from the arms done in --keep DIR")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE",
                         help="passed to every arm's launch.py all, e.g. --set learner.device=cuda")
-    args = parser.parse_args()
-    steps = args.steps or (12_000 if args.quick else 102_400)
-    labels = [int(x) for x in (args.labels or ("60" if args.quick else "250,500,1000")).split(",")]
-    noisy = [x for x in (args.noisy if args.noisy is not None else ("" if args.quick else "mistake,equal")).split(",")
-             if x]
-    episodes = str(args.episodes or (5 if args.quick else 20))
-    arms = plan(labels, noisy)
+    args = parser.parse_args(argv)
+    args.steps = args.steps or (12_000 if args.quick else 102_400)
+    args.labels = _ints(parser, args.labels or ("60" if args.quick else "250,500,1000"), "--labels")
+    args.seeds = _ints(parser, args.seeds, "--seeds")
+    args.noisy = [x for x in (args.noisy if args.noisy is not None else ("" if args.quick else "mistake,equal"))
+                  .split(",") if x]
+    args.episodes = args.episodes or (5 if args.quick else 20)
+    for setting, bad in (("--steps must be >= 1024", args.steps < 1024), ("--episodes must be >= 1", args.episodes < 1),
+                         ("--labels must each be >= 1", min(args.labels) < 1)):
+        if bad:
+            parser.error(setting)
+    if set(args.noisy) - set(TEACHERS):
+        parser.error(f"--noisy must name teachers among {','.join(TEACHERS)}, got {','.join(args.noisy)}")
+    arms = plan(args.labels, args.noisy)
     if args.arms:
         wanted = set(args.arms.split(","))
-        unknown = wanted - {a.name for a in arms}
-        if unknown:
-            raise SystemExit(f"--arms: unknown {sorted(unknown)}; arms are {[a.name for a in arms]}")
+        if wanted - {a.name for a in arms}:
+            parser.error(f"--arms must name arms among {','.join(a.name for a in arms)}")
         arms = [a for a in arms if a.name in wanted or a.name == "true-reward"]
+    if args.summarise and not args.keep:
+        parser.error("--summarise must come with --keep DIR")
+    args.plan = arms
+    return args
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = parse(argv)
+    episodes = str(args.episodes)
     extra = [f"--set={o}" for o in args.overrides]
     with tempfile.TemporaryDirectory() as tmp:
         base = Path(args.keep) if args.keep else Path(tmp)
@@ -155,14 +183,17 @@ def main() -> None:
             random_file.write_text(json.dumps(evaluate("--random", "--episodes", episodes, "--no-video")))
         random_score = json.loads(random_file.read_text())
         results = []
-        for seed in (int(s) for s in args.seeds.split(",")):
-            for arm in arms:
-                results.append(run_arm(arm, base, steps, seed, episodes, extra))
+        for seed in args.seeds:
+            for arm in args.plan:
+                done = base / f"{arm.name}-s{seed}" / "arm.json"
+                if args.summarise and not done.is_file():
+                    continue
+                results.append(run_arm(arm, base, args.steps, seed, episodes, extra))
                 print(json.dumps({k: v for k, v in results[-1].items() if k != "curve"}), flush=True)
         if args.keep:
             (base / "arms.jsonl").write_text("".join(json.dumps(r) + "\n" for r in results))
             plot(base / "return_vs_steps.png", results, random_score["mean_return"])
-    finish(results, random_score, labels, args, steps)
+    finish(results, random_score, args)
 
 
 def _mean(results: list[dict], name: str, key: str = "mean_return") -> float:
@@ -170,7 +201,9 @@ def _mean(results: list[dict], name: str, key: str = "mean_return") -> float:
     return sum(values) / len(values) if values else math.nan
 
 
-def finish(results: list[dict], random_score: dict, labels: list[int], args, steps: int) -> None:
+def summarise(results: list[dict], random_score: dict, labels: list[int]) -> dict:
+    """The result line's fields: per arm its means over seeds and its normalised ratio (arm − random) ÷
+    (true-reward − random); the headline ratio (oracle, largest budget, disagreement); disagreement ≥ random."""
     low, high = random_score["mean_return"], _mean(results, "true-reward")
     names = sorted({r["arm"] for r in results}, key=[r["arm"] for r in results].index)
     table = {name: {"mean_return": round(_mean(results, name), 3),
@@ -182,10 +215,14 @@ def finish(results: list[dict], random_score: dict, labels: list[int], args, ste
     headline = table.get(f"oracle-{top}-disagreement", {}).get("normalised")
     dis_vs_random = {n: table[f"oracle-{n}-disagreement"]["mean_return"] >= table[f"oracle-{n}-random"]["mean_return"]
                      for n in labels if f"oracle-{n}-disagreement" in table and f"oracle-{n}-random" in table}
-    report("label_efficiency", headline if headline is not None else math.nan, 0.8,
-           disagreement_ge_random=dis_vs_random, random_return=low, random_crafter_score=random_score.get("crafter_score"),
-           table=table, env_steps=steps, seeds=args.seeds, episodes=int(args.episodes or (5 if args.quick else 20)),
-           overrides=args.overrides, quick=args.quick)
+    return {"ratio": headline if headline is not None else math.nan, "disagreement_ge_random": dis_vs_random,
+            "random_return": low, "random_crafter_score": random_score.get("crafter_score"), "table": table}
+
+
+def finish(results: list[dict], random_score: dict, args) -> None:
+    fields = summarise(results, random_score, args.labels)
+    report("label_efficiency", fields.pop("ratio"), 0.8, **fields, env_steps=args.steps, seeds=args.seeds,
+           episodes=args.episodes, overrides=args.overrides, quick=args.quick)
 
 
 if __name__ == "__main__":

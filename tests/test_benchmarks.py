@@ -156,3 +156,51 @@ def test_bad_fleet_settings_fail_at_start_naming_the_setting(argv, setting, caps
     with pytest.raises(SystemExit) as exit_info:
         fleet.main(argv)
     assert exit_info.value.code == 2 and f"{setting} must be" in capsys.readouterr().err
+
+
+def test_label_efficiency_plans_the_claims_arms_first_and_spreads_each_budget_over_the_run():
+    import label_efficiency as le
+    arms = le.plan([250, 500, 1000], ["mistake", "equal"])
+    assert [a.name for a in arms] == ["true-reward", "oracle-1000-disagreement", "oracle-1000-random",
+                                      "oracle-500-disagreement", "oracle-250-disagreement",
+                                      "mistake-1000-disagreement", "equal-1000-disagreement",
+                                      "oracle-500-random", "oracle-250-random"]
+    argv = arms[4].overrides(100_000)
+    assert "label.max_labels=250" in argv and "preference.selection=disagreement" in argv
+    assert "actor.segment_every=600" in argv            # 1.5 × 100k / 250: about 167 segments, up to 333 pairs
+    assert "learner.reward=env" in arms[0].overrides(100_000) and "none" in arms[0].overrides(100_000)
+
+
+def test_label_efficiency_normalises_each_arm_between_random_and_true_reward():
+    import label_efficiency as le
+    results = [{"arm": "true-reward", "mean_return": 5.0, "crafter_score": 4.0, "labels_stored": 0},
+               {"arm": "oracle-100-disagreement", "mean_return": 4.0, "crafter_score": 3.0, "labels_stored": 100},
+               {"arm": "oracle-100-disagreement", "mean_return": 3.0, "crafter_score": 2.0, "labels_stored": 98},
+               {"arm": "oracle-100-random", "mean_return": 3.6, "crafter_score": 2.5, "labels_stored": 100}]
+    got = le.summarise(results, {"mean_return": 1.0, "crafter_score": 0.5}, [100])
+    assert got["table"]["oracle-100-disagreement"] == {"mean_return": 3.5, "crafter_score": 2.5, "labels_stored": 99,
+                                                       "normalised": 0.625}    # (3.5 − 1) / (5 − 1), seeds averaged
+    assert got["ratio"] == 0.625 and got["disagreement_ge_random"] == {100: False}
+    assert got["table"]["true-reward"]["normalised"] == 1.0
+
+
+def test_label_efficiency_curve_weights_each_iteration_by_its_episodes(tmp_path):
+    import json
+    import label_efficiency as le
+    (tmp_path / "metrics").mkdir()
+    rows = [{"env_steps": 1000, "episodes": 1, "episode_return_mean": 1.0},
+            {"env_steps": 2000, "episodes": 3, "episode_return_mean": 3.0},
+            {"env_steps": 3000},                                                    # no episode ended
+            {"env_steps": 4000, "episodes": 2, "episode_return_mean": 5.0}]
+    (tmp_path / "metrics" / "learner.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    assert le.training_curve(tmp_path, bins=2) == [(2000, 2.5), (4000, 5.0)]
+
+
+@pytest.mark.parametrize("argv, setting", [(["--labels", "0"], "--labels"), (["--labels", "many"], "--labels"),
+                                           (["--noisy", "grumpy"], "--noisy"), (["--arms", "oracle-7-random"], "--arms"),
+                                           (["--steps", "10"], "--steps"), (["--summarise"], "--summarise")])
+def test_bad_label_efficiency_settings_fail_at_start_naming_the_setting(argv, setting, capsys):
+    import label_efficiency
+    with pytest.raises(SystemExit) as exit_info:
+        label_efficiency.main(argv)
+    assert exit_info.value.code == 2 and f"{setting} must" in capsys.readouterr().err
