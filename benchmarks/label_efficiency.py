@@ -180,7 +180,8 @@ def main(argv: list[str] | None = None) -> None:
         base.mkdir(parents=True, exist_ok=True)
         random_file = base / "random.json"
         if not random_file.is_file():
-            random_file.write_text(json.dumps(evaluate("--random", "--episodes", episodes, "--no-video")))
+            random_file.write_text(json.dumps(evaluate("--random", "--episodes", episodes, "--no-video", "--out",
+                                                       str(base / "random-eval"))))
         random_score = json.loads(random_file.read_text())
         results = []
         for seed in args.seeds:
