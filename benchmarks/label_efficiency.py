@@ -27,6 +27,7 @@ pipeline check where nothing has learned much.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import tempfile
@@ -121,6 +122,7 @@ def plot(path: Path, results: list[dict], random_return: float) -> None:
     plt.close(fig)
 
 
+TAG_SECTIONS = ("reward", "preference", "label")   # what a --tag variant may change: not the true-reward arm
 TEACHERS = ("oracle", "noisy", "mistake", "equal", "skip", "myopic")   # preference_service/teachers.py
 
 
@@ -143,9 +145,12 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--episodes", type=int, default=None, help="eval episodes per policy (default 20; quick 5)")
     parser.add_argument("--keep", metavar="DIR", help="keep every run under DIR (and resume from it)")
     parser.add_argument("--summarise", action="store_true",
-                        help="run nothing: the table, plot and result line from the arms done in --keep DIR")
+                        help="run nothing: the table, plot and result line from every arm done in --keep DIR")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE",
                         help="passed to every arm's launch.py all, e.g. --set learner.device=cuda")
+    parser.add_argument("--tag", default="",
+                        help="a variant of the labelled arms: they run as <arm>+TAG with --set's reward.*, "
+                             "preference.* and label.* settings, beside the untagged arms; true-reward is shared")
     args = parser.parse_args(argv)
     args.steps = args.steps or (12_000 if args.quick else 102_400)
     args.labels = _ints(parser, args.labels or ("60" if args.quick else "250,500,1000"), "--labels")
@@ -165,6 +170,10 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
         if wanted - {a.name for a in arms}:
             parser.error(f"--arms must name arms among {','.join(a.name for a in arms)}")
         arms = [a for a in arms if a.name in wanted or a.name == "true-reward"]
+    if args.tag:
+        if not all(o.split(".", 1)[0] in TAG_SECTIONS for o in args.overrides):
+            parser.error(f"--set must only name {'/'.join(TAG_SECTIONS)} settings with --tag (true-reward is shared)")
+        arms = [a if not a.teacher else dataclasses.replace(a, name=f"{a.name}+{args.tag}") for a in arms]
     if args.summarise and not args.keep:
         parser.error("--summarise must come with --keep DIR")
     args.plan = arms
@@ -184,12 +193,12 @@ def main(argv: list[str] | None = None) -> None:
                                                        str(base / "random-eval"))))
         random_score = json.loads(random_file.read_text())
         results = []
-        for seed in args.seeds:
+        if args.summarise:   # every arm done in DIR, tagged variants included, in the order they finished
+            results = [json.loads(p.read_text()) for p in sorted(base.glob("*/arm.json"), key=lambda p: p.stat().st_mtime)]
+        for seed in [] if args.summarise else args.seeds:
             for arm in args.plan:
-                done = base / f"{arm.name}-s{seed}" / "arm.json"
-                if args.summarise and not done.is_file():
-                    continue
-                results.append(run_arm(arm, base, args.steps, seed, episodes, extra))
+                shared = args.tag and not arm.teacher      # a --tag variant's --set is not the true-reward arm's
+                results.append(run_arm(arm, base, args.steps, seed, episodes, [] if shared else extra))
                 print(json.dumps({k: v for k, v in results[-1].items() if k != "curve"}), flush=True)
         if args.keep:
             (base / "arms.jsonl").write_text("".join(json.dumps(r) + "\n" for r in results))
@@ -202,7 +211,7 @@ def _mean(results: list[dict], name: str, key: str = "mean_return") -> float:
     return sum(values) / len(values) if values else math.nan
 
 
-def summarise(results: list[dict], random_score: dict, labels: list[int]) -> dict:
+def summarise(results: list[dict], random_score: dict, labels: list[int], tag: str = "") -> dict:
     """The result line's fields: per arm its means over seeds and its normalised ratio (arm − random) ÷
     (true-reward − random); the headline ratio (oracle, largest budget, disagreement); disagreement ≥ random."""
     low, high = random_score["mean_return"], _mean(results, "true-reward")
@@ -212,18 +221,19 @@ def summarise(results: list[dict], random_score: dict, labels: list[int]) -> dic
                     "labels_stored": round(_mean(results, name, "labels_stored")),
                     "normalised": round((_mean(results, name) - low) / (high - low), 3) if high != low else None}
              for name in names}
-    top = max(labels)
-    headline = table.get(f"oracle-{top}-disagreement", {}).get("normalised")
-    dis_vs_random = {n: table[f"oracle-{n}-disagreement"]["mean_return"] >= table[f"oracle-{n}-random"]["mean_return"]
-                     for n in labels if f"oracle-{n}-disagreement" in table and f"oracle-{n}-random" in table}
+    top, suffix = max(labels), f"+{tag}" if tag else ""
+    headline = table.get(f"oracle-{top}-disagreement{suffix}", {}).get("normalised")
+    dis_vs_random = {n: table[f"oracle-{n}-disagreement{suffix}"]["mean_return"] >=
+                     table[f"oracle-{n}-random{suffix}"]["mean_return"] for n in labels
+                     if f"oracle-{n}-disagreement{suffix}" in table and f"oracle-{n}-random{suffix}" in table}
     return {"ratio": headline if headline is not None else math.nan, "disagreement_ge_random": dis_vs_random,
             "random_return": low, "random_crafter_score": random_score.get("crafter_score"), "table": table}
 
 
 def finish(results: list[dict], random_score: dict, args) -> None:
-    fields = summarise(results, random_score, args.labels)
+    fields = summarise(results, random_score, args.labels, args.tag)
     report("label_efficiency", fields.pop("ratio"), 0.8, **fields, env_steps=args.steps, seeds=args.seeds,
-           episodes=args.episodes, overrides=args.overrides, quick=args.quick)
+           episodes=args.episodes, overrides=args.overrides, tag=args.tag, quick=args.quick)
 
 
 if __name__ == "__main__":

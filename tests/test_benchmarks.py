@@ -198,9 +198,18 @@ def test_label_efficiency_curve_weights_each_iteration_by_its_episodes(tmp_path)
 
 @pytest.mark.parametrize("argv, setting", [(["--labels", "0"], "--labels"), (["--labels", "many"], "--labels"),
                                            (["--noisy", "grumpy"], "--noisy"), (["--arms", "oracle-7-random"], "--arms"),
-                                           (["--steps", "10"], "--steps"), (["--summarise"], "--summarise")])
+                                           (["--steps", "10"], "--steps"), (["--summarise"], "--summarise"),
+                                           (["--tag", "x", "--set", "learner.lr=1e-4"], "--set")])
 def test_bad_label_efficiency_settings_fail_at_start_naming_the_setting(argv, setting, capsys):
     import label_efficiency
     with pytest.raises(SystemExit) as exit_info:
         label_efficiency.main(argv)
     assert exit_info.value.code == 2 and f"{setting} must" in capsys.readouterr().err
+
+
+def test_label_efficiency_tag_names_a_variant_of_the_labelled_arms_and_shares_true_reward():
+    import label_efficiency as le
+    args = le.parse(["--arms", "oracle-1000-disagreement", "--tag", "small", "--set", "reward.ensemble_size=2"])
+    assert [a.name for a in args.plan] == ["true-reward", "oracle-1000-disagreement+small"]
+    results = [{"arm": "true-reward", "mean_return": 3.0}, {"arm": "oracle-1000-disagreement+small", "mean_return": 2.5}]
+    assert le.summarise(results, {"mean_return": 1.0}, [1000], "small")["ratio"] == 0.75

@@ -106,7 +106,7 @@ class VPTNet(nn.Module):
         return self.recurrent_layer.blocks[0].r.maxlen
 
     def forward(self, frames_bthwc: torch.Tensor, first_bt: torch.Tensor, state):
-        x = self.img_process(frames_bthwc.to(torch.float32) / 255.0)
+        x = self.img_process(frames_bthwc)   # uint8 frames: the ImpalaCNN scales them to [0, 1]
         if self.pre_lstm_ln is not None:
             x = self.pre_lstm_ln(x)
         x, state = self.recurrent_layer(x, first_bt, state)

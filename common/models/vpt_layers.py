@@ -95,7 +95,7 @@ class CnnDownStack(nn.Module):
 
 
 class ImpalaCNN(nn.Module):
-    """(B,T,H,W,C) float -> (B,T,outsize); the conv output is flattened in C,H,W order."""
+    """(B,T,H,W,C) frames in 0..255 -> (B,T,outsize); the conv output is flattened in C,H,W order."""
 
     def __init__(self, img_shape: tuple[int, int, int], chans: tuple[int, ...], outsize: int, nblock: int,
                  init_norm_kwargs: dict, dense_init_norm_kwargs: dict, first_conv_norm: bool = False,
@@ -117,11 +117,16 @@ class ImpalaCNN(nn.Module):
         self.dense = FanInInitReLULayer(c * h * w, outsize, layer_type="linear", init_scale=1.4,
                                         **_conv_norm_kwargs(dense_init_norm_kwargs))
 
-    def forward(self, x_bthwc: torch.Tensor) -> torch.Tensor:
-        b, t = x_bthwc.shape[:2]
-        x = x_bthwc.reshape(b * t, *x_bthwc.shape[2:]).permute(0, 3, 1, 2)
-        if self.space_to_depth > 1:
-            x = F.pixel_unshuffle(x, self.space_to_depth)
+    def forward(self, frames_bthwc: torch.Tensor) -> torch.Tensor:
+        """Frames in 0..255 (uint8, or float) [B,T,H,W,C] -> [B,T,outsize]; the input is scaled to [0, 1] here."""
+        b, t, h, w, c = frames_bthwc.shape
+        f = self.space_to_depth
+        # NCHW in channels-last memory (what the convs run fastest on); with f > 1 each f×f block's pixels become
+        # channels c·f² + dy·f + dx (F.pixel_unshuffle's order). Rearranged while still uint8, then converted:
+        # half the cost of pixel_unshuffle on floats (1024 Crafter frames, one thread).
+        x = frames_bthwc.reshape(b * t, h // f, f, w // f, f, c).permute(0, 5, 2, 4, 1, 3)
+        x = x.reshape(b * t, c * f * f, h // f, w // f).contiguous(memory_format=torch.channels_last)
+        x = x / 255.0 if x.is_floating_point() else x.to(torch.float32).div_(255.0)   # never in place on the input
         for stack in self.stacks:
             x = stack(x)
         return self.dense(x.reshape(b, t, -1))
