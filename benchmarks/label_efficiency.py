@@ -211,14 +211,18 @@ def _mean(results: list[dict], name: str, key: str = "mean_return") -> float:
     return sum(values) / len(values) if values else math.nan
 
 
+def _round(x: float, digits: int | None):
+    return None if math.isnan(x) else round(x, digits)
+
+
 def summarise(results: list[dict], random_score: dict, labels: list[int], tag: str = "") -> dict:
     """The result line's fields: per arm its means over seeds and its normalised ratio (arm − random) ÷
     (true-reward − random); the headline ratio (oracle, largest budget, disagreement); disagreement ≥ random."""
     low, high = random_score["mean_return"], _mean(results, "true-reward")
     names = sorted({r["arm"] for r in results}, key=[r["arm"] for r in results].index)
-    table = {name: {"mean_return": round(_mean(results, name), 3),
-                    "crafter_score": round(_mean(results, name, "crafter_score"), 3),
-                    "labels_stored": round(_mean(results, name, "labels_stored")),
+    table = {name: {"mean_return": _round(_mean(results, name), 3),
+                    "crafter_score": _round(_mean(results, name, "crafter_score"), 3),
+                    "labels_stored": _round(_mean(results, name, "labels_stored"), None),
                     "normalised": round((_mean(results, name) - low) / (high - low), 3) if high != low else None}
              for name in names}
     top, suffix = max(labels), f"+{tag}" if tag else ""
