@@ -84,6 +84,15 @@ def training_curve(run_dir: Path, bins: int = 20) -> list[tuple[int, float]]:
     return curve
 
 
+def reward_training(run_dir: Path) -> dict:
+    """How far the reward model trained: its steps, and the last validation accuracy on held-out labels."""
+    path = run_dir / "metrics" / "reward.jsonl"
+    rows = [json.loads(line) for line in path.read_text().splitlines()] if path.is_file() else []
+    evals = [r for r in rows if r.get("kind") == "eval"]
+    return {"reward_train_steps": max((r.get("step", 0) for r in rows), default=0),
+            "reward_val_acc": round(evals[-1]["val_acc"], 3) if evals else None}
+
+
 def run_arm(arm: Arm, base: Path, steps: int, seed: int, episodes: str, extra: list[str]) -> dict:
     run_dir = base / f"{arm.name}-s{seed}"
     result_file = run_dir / "arm.json"
@@ -98,7 +107,8 @@ def run_arm(arm: Arm, base: Path, steps: int, seed: int, episodes: str, extra: l
               "selection": arm.selection, "labels_stored": summary["labels_stored"],
               "env_steps": summary["env_steps"], "mean_return": score["mean_return"],
               "std_return": score["std_return"], "crafter_score": score.get("crafter_score"),
-              "train_wall_seconds": round(time.monotonic() - started, 1), "curve": training_curve(run_dir)}
+              "train_wall_seconds": round(time.monotonic() - started, 1), **reward_training(run_dir),
+              "curve": training_curve(run_dir)}
     result_file.write_text(json.dumps(result))
     return result
 
@@ -194,7 +204,8 @@ def main(argv: list[str] | None = None) -> None:
         random_score = json.loads(random_file.read_text())
         results = []
         if args.summarise:   # every arm done in DIR, tagged variants included, in the order they finished
-            results = [json.loads(p.read_text()) for p in sorted(base.glob("*/arm.json"), key=lambda p: p.stat().st_mtime)]
+            done = sorted(base.glob("*/arm.json"), key=lambda p: p.stat().st_mtime)
+            results = [{**reward_training(p.parent), **json.loads(p.read_text())} for p in done]
         for seed in [] if args.summarise else args.seeds:
             for arm in args.plan:
                 shared = args.tag and not arm.teacher      # a --tag variant's --set is not the true-reward arm's
@@ -223,6 +234,7 @@ def summarise(results: list[dict], random_score: dict, labels: list[int], tag: s
     table = {name: {"mean_return": _round(_mean(results, name), 3),
                     "crafter_score": _round(_mean(results, name, "crafter_score"), 3),
                     "labels_stored": _round(_mean(results, name, "labels_stored"), None),
+                    "reward_train_steps": _round(_mean(results, name, "reward_train_steps"), None),
                     "normalised": round((_mean(results, name) - low) / (high - low), 3) if high != low else None}
              for name in names}
     top, suffix = max(labels), f"+{tag}" if tag else ""
