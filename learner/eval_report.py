@@ -21,12 +21,17 @@ def newest_reward_scorer(run_dir: str | Path, cfg: Config):
     path = run_dir / "reward" / "checkpoint.pt"
     if not path.is_file():
         return None
+    import dataclasses
+    import json
+
     import torch
-    from reward_service.trainer import RewardTrainer, net_kwargs
+    from reward_service.trainer import RewardTrainer
     saved = run_dir / "config.reward.toml"
     reward_cfg = _load(saved, cfg) if saved.is_file() else cfg
-    trainer = RewardTrainer(reward_cfg.reward, net_kwargs(reward_cfg.reward, reward_cfg.env.size))
-    trainer.load_state_dict(torch.load(path, map_location="cpu", weights_only=True))
+    state = torch.load(path, map_location="cpu", weights_only=True)
+    # the net as the checkpoint records it, whatever the config's defaults are now
+    trainer = RewardTrainer(dataclasses.replace(reward_cfg.reward, arch=state["arch"]), json.loads(state["arch_kwargs"]))
+    trainer.load_state_dict(state)
     return trainer.scorer()
 
 
