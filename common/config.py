@@ -286,7 +286,8 @@ class RewardConfig:
 
 @dataclass
 class PreferenceConfig:
-    selection: str = "random"    # pair selection: random | disagreement
+    selection: str = "disagreement"  # pair selection: disagreement (of the reward ensemble; random until its first
+                                     # weights) | random. docs/label-efficiency.md: random pairs let r̂ drift
     lease_s: float = 120.0       # a leased pair goes back to the pool if no label arrives within this
     max_segments: int = 5000     # disk bound: the oldest never-paired segments are evicted beyond this many
     max_disk_mb: float = 2048.0  # hard cap on clip files: oldest never-paired evicted, then new ones refused
