@@ -85,12 +85,16 @@ def training_curve(run_dir: Path, bins: int = 20) -> list[tuple[int, float]]:
 
 
 def reward_training(run_dir: Path) -> dict:
-    """How far the reward model trained: its steps, and the last validation accuracy on held-out labels."""
+    """How far the reward model trained (its steps, the last validation accuracy on held-out labels) and how well
+    its final version tracks the task: the correlation of predicted and true episode returns in the evaluation."""
     path = run_dir / "metrics" / "reward.jsonl"
     rows = [json.loads(line) for line in path.read_text().splitlines()] if path.is_file() else []
     evals = [r for r in rows if r.get("kind") == "eval"]
+    judged = sorted(run_dir.glob("eval/*/eval.json"))   # launch.py eval: r̂ against the true return per episode
+    corr = json.loads(judged[-1].read_text()).get("reward_correlation_returns") if judged else None
     return {"reward_train_steps": max((r.get("step", 0) for r in rows), default=0),
-            "reward_val_acc": round(evals[-1]["val_acc"], 3) if evals else None}
+            "reward_val_acc": round(evals[-1]["val_acc"], 3) if evals else None,
+            "r_hat_return_corr": round(corr, 3) if corr is not None else None}
 
 
 def run_arm(arm: Arm, base: Path, steps: int, seed: int, episodes: str, extra: list[str]) -> dict:
@@ -235,6 +239,7 @@ def summarise(results: list[dict], random_score: dict, labels: list[int], tag: s
                     "crafter_score": _round(_mean(results, name, "crafter_score"), 3),
                     "labels_stored": _round(_mean(results, name, "labels_stored"), None),
                     "reward_train_steps": _round(_mean(results, name, "reward_train_steps"), None),
+                    "r_hat_return_corr": _round(_mean(results, name, "r_hat_return_corr"), 3),
                     "normalised": round((_mean(results, name) - low) / (high - low), 3) if high != low else None}
              for name in names}
     top, suffix = max(labels), f"+{tag}" if tag else ""

@@ -179,7 +179,7 @@ def test_label_efficiency_normalises_each_arm_between_random_and_true_reward():
                {"arm": "oracle-100-random", "mean_return": 3.6, "crafter_score": 2.5, "labels_stored": 100}]
     got = le.summarise(results, {"mean_return": 1.0, "crafter_score": 0.5}, [100])
     assert got["table"]["oracle-100-disagreement"] == {"mean_return": 3.5, "crafter_score": 2.5, "labels_stored": 99,
-                                                       "reward_train_steps": None,
+                                                       "reward_train_steps": None, "r_hat_return_corr": None,
                                                        "normalised": 0.625}    # (3.5 − 1) / (5 − 1), seeds averaged
     assert got["ratio"] == 0.625 and got["disagreement_ge_random"] == {100: False}
     assert got["table"]["true-reward"]["normalised"] == 1.0
