@@ -230,8 +230,7 @@ class LearnerConfig:
 @dataclass
 class RewardConfig:
     arch: str = "small"          # reward network: small (for the env's resolution) | thesis (§3.3.3, 256×256)
-    arch_kwargs: str = ""        # JSON object over the net's settings, e.g. {"channels": [32, 64, 64, 64]} (small:
-                                 # over reward_service/trainer.SMALL_NET_PRESET, channels 8,16,16,16, hidden 64)
+    arch_kwargs: str = ""        # JSON object overriding the network's defaults, e.g. {"channels": [32, 64, 64, 64]}
     ensemble_size: int = 3       # members, each on its own bootstrap resample (Christiano et al.: 3)
     random_response: float = 0.1  # ε: chance the labeller answers at random, in the Bradley–Terry model
     val_fraction: float = 0.15   # share of preferences held out for validation (by sequence number)

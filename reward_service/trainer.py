@@ -26,18 +26,9 @@ from reward_service.normalise import RewardNormaliser
 from reward_service.scoring import RewardScorer, export_weights
 
 
-# The small net's size on Crafter: the label-efficiency runs (docs/label-efficiency.md) found the class defaults'
-# net (16,32,32,32 channels, 128 hidden) starved on 2 cores, trained ~500 steps for 1000 labels; this one trains
-# twice the steps in the same run and reached a normalised ratio of 0.63 against 0.42.
-SMALL_NET_PRESET = {"channels": [8, 16, 16, 16], "hidden": 64}
-
-
 def net_kwargs(cfg: RewardConfig, frame_size: int | None = None) -> dict:
-    """The network kwargs: ``reward.arch_kwargs`` JSON over the small net's preset (``SMALL_NET_PRESET``), with
-    its input size defaulting to the env's. The weights blob records them all, so it rebuilds without a config."""
+    """The network kwargs: ``reward.arch_kwargs`` JSON, with the small net's input size defaulting to the env's."""
     kwargs = json.loads(cfg.arch_kwargs) if cfg.arch_kwargs else {}
-    if cfg.arch == "small":
-        kwargs = {**SMALL_NET_PRESET, **kwargs}
     if cfg.arch == "small" and frame_size and "input_hw" not in kwargs:
         kwargs["input_hw"] = int(frame_size)
     return kwargs

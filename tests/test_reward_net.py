@@ -62,14 +62,3 @@ def test_build_reward_net_by_name_and_bad_names():
 def test_bad_frames_rejected():
     with pytest.raises(ValueError, match=r"\[N,H,W,3\]"):
         SmallRewardNet(input_hw=16)(torch.zeros(2, 3, 16, 16, dtype=torch.uint8))
-
-
-def test_the_reward_service_builds_the_narrow_crafter_preset_and_settings_override_it():
-    from common.config import RewardConfig
-    from reward_service.trainer import SMALL_NET_PRESET, net_kwargs
-    assert net_kwargs(RewardConfig(), 64) == {"channels": [8, 16, 16, 16], "hidden": 64, "input_hw": 64}
-    net = build_reward_net("small", **net_kwargs(RewardConfig(), 64))
-    assert [m.out_channels for m in net.features if isinstance(m, nn.Conv2d)] == SMALL_NET_PRESET["channels"]
-    wider = RewardConfig(arch_kwargs='{"channels": [32, 64, 64, 64]}')
-    assert net_kwargs(wider, 64) == {"channels": [32, 64, 64, 64], "hidden": 64, "input_hw": 64}
-    assert net_kwargs(RewardConfig(arch="thesis", arch_kwargs='{"input_hw": 64}'), 64) == {"input_hw": 64}

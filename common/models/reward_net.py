@@ -7,9 +7,8 @@ Two architectures, chosen by ``reward.arch``:
   Linear(64 → 1).  Frames of any size are resized to 256×256 inside the model.
 * ``small`` (the default) — a network suited to 64×64 Crafter frames: four stride-2 3×3 convolutions
   (64 → 32 → 16 → 8 → 4; no BatchNorm, so a frame's reward never depends on the rest of its batch and train /
-  eval behave alike), then an MLP head with dropout.  At this class's defaults (16,32,32,32) one CPU thread scores
-  ~3.7k frames/s per member (the thesis' net at 256×256: ~200) and trains ~1.3k frames/s; the reward service
-  builds it narrower (``reward_service.trainer.SMALL_NET_PRESET``); size it with ``reward.arch_kwargs``.
+  eval behave alike), then an MLP head with dropout.  On one CPU thread it scores ~3.7k frames/s per member
+  (the thesis' net at 256×256: ~200) and trains ~1.3k frames/s; widen it with ``reward.arch_kwargs``.
 
 Both are ordinary ``nn.Module``s; callers must put them in ``eval()`` mode for inference (the thesis never did,
 so its rewards were stochastic — vpt-notes §3.7 bug 5).  Every network is rebuilt from ``(arch, kwargs)``
