@@ -139,3 +139,18 @@ def test_eval_with_a_damaged_reward_checkpoint_fails_naming_it(tmp_path):
                            "--episodes", "1"], capture_output=True, text=True, timeout=300, cwd=ROOT)
     assert done.returncode == 2 and "cannot load the reward model" in done.stderr
     assert str(tmp_path / "reward" / "checkpoint.pt") in done.stderr
+
+
+def test_the_reward_model_is_rebuilt_as_its_checkpoint_records_it_not_as_todays_config(tmp_path):
+    """A run's reward net may differ from the config eval runs under (other settings, older defaults)."""
+    import numpy as np
+    from learner.eval_report import newest_reward_scorer
+    from reward_service.trainer import RewardTrainer, net_kwargs
+    trained = Config()
+    trained.reward.ensemble_size, trained.reward.arch_kwargs = 2, json.dumps({"channels": [4, 8], "hidden": 16})
+    trainer = RewardTrainer(trained.reward, net_kwargs(trained.reward, trained.env.size))
+    (tmp_path / "reward").mkdir()
+    torch.save(trainer.state_dict(), tmp_path / "reward" / "checkpoint.pt")
+    scorer = newest_reward_scorer(tmp_path, Config())          # no config.reward.toml; defaults ask for another net
+    frames = np.zeros((3, 64, 64, 3), np.uint8)
+    assert scorer is not None and scorer.score(frames).shape == (3,)
