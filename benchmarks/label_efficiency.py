@@ -136,7 +136,6 @@ def plot(path: Path, results: list[dict], random_return: float) -> None:
     plt.close(fig)
 
 
-TAG_SECTIONS = ("reward", "preference", "label")   # what a --tag variant may change: not the true-reward arm
 TEACHERS = ("oracle", "noisy", "mistake", "equal", "skip", "myopic")   # preference_service/teachers.py
 
 
@@ -163,8 +162,8 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE",
                         help="passed to every arm's launch.py all, e.g. --set learner.device=cuda")
     parser.add_argument("--tag", default="",
-                        help="a variant of the labelled arms: they run as <arm>+TAG with --set's reward.*, "
-                             "preference.* and label.* settings, beside the untagged arms; true-reward is shared")
+                        help="a variant of the labelled arms: they run as <arm>+TAG with the --set settings, beside "
+                             "the untagged arms; the true-reward arm stays the plain one (the defaults' PPG)")
     args = parser.parse_args(argv)
     args.steps = args.steps or (12_000 if args.quick else 102_400)
     args.labels = _ints(parser, args.labels or ("60" if args.quick else "250,500,1000"), "--labels")
@@ -185,8 +184,6 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
             parser.error(f"--arms must name arms among {','.join(a.name for a in arms)}")
         arms = [a for a in arms if a.name in wanted or a.name == "true-reward"]
     if args.tag:
-        if not all(o.split(".", 1)[0] in TAG_SECTIONS for o in args.overrides):
-            parser.error(f"--set must only name {'/'.join(TAG_SECTIONS)} settings with --tag (true-reward is shared)")
         arms = [a if not a.teacher else dataclasses.replace(a, name=f"{a.name}+{args.tag}") for a in arms]
     if args.summarise and not args.keep:
         parser.error("--summarise must come with --keep DIR")
@@ -212,7 +209,7 @@ def main(argv: list[str] | None = None) -> None:
             results = [{**reward_training(p.parent), **json.loads(p.read_text())} for p in done]
         for seed in [] if args.summarise else args.seeds:
             for arm in args.plan:
-                shared = args.tag and not arm.teacher      # a --tag variant's --set is not the true-reward arm's
+                shared = args.tag and not arm.teacher      # a variant is judged against the defaults' PPG
                 results.append(run_arm(arm, base, args.steps, seed, episodes, [] if shared else extra))
                 print(json.dumps({k: v for k, v in results[-1].items() if k != "curve"}), flush=True)
         if args.keep:

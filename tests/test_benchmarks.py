@@ -199,8 +199,7 @@ def test_label_efficiency_curve_weights_each_iteration_by_its_episodes(tmp_path)
 
 @pytest.mark.parametrize("argv, setting", [(["--labels", "0"], "--labels"), (["--labels", "many"], "--labels"),
                                            (["--noisy", "grumpy"], "--noisy"), (["--arms", "oracle-7-random"], "--arms"),
-                                           (["--steps", "10"], "--steps"), (["--summarise"], "--summarise"),
-                                           (["--tag", "x", "--set", "learner.lr=1e-4"], "--set")])
+                                           (["--steps", "10"], "--steps"), (["--summarise"], "--summarise")])
 def test_bad_label_efficiency_settings_fail_at_start_naming_the_setting(argv, setting, capsys):
     import label_efficiency
     with pytest.raises(SystemExit) as exit_info:
