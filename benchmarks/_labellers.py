@@ -23,9 +23,16 @@ from common.wire import LabelAck, LabelSubmit, PairOffer, PairRequest  # noqa: E
 
 
 def labeller(node: Node, name: str, delay: float, stop: threading.Event, out: dict) -> None:
+    try:
+        ask_and_answer(node, name, delay, stop, out)
+    except Exception as exc:          # reported in the JSON line: a labeller that died must not look idle
+        out["errors"].append(f"{name}: {type(exc).__name__}: {exc}")
+
+
+def ask_and_answer(node: Node, name: str, delay: float, stop: threading.Event, out: dict) -> None:
     while not stop.is_set():
         started = time.perf_counter()
-        offers = node.query(node.keys.pairs_next(), PairRequest(labeller=name, want_clips=True), PairOffer, 10.0)
+        offers = node.query(node.keys.pairs_next(name), PairRequest(labeller=name, want_clips=True), PairOffer, 10.0)
         latency_ms = (time.perf_counter() - started) * 1000
         offer = offers[0] if offers else None
         if offer is None or offer.status != "ok":
@@ -39,7 +46,7 @@ def labeller(node: Node, name: str, delay: float, stop: threading.Event, out: di
         choice = "left" if left > right else "right" if right > left else "equal"
         label = LabelSubmit(label_id=uuid.uuid4().hex, pair_id=offer.pair_id, lease_id=offer.lease_id, choice=choice,
                             labeller=name, time_taken_s=delay)
-        acks = node.query(node.keys.labels(), label, LabelAck, 10.0)
+        acks = node.query(node.keys.labels(name), label, LabelAck, 10.0)
         if acks and acks[0].status in ("stored", "duplicate"):
             out["acked"] += 1
 
@@ -57,7 +64,7 @@ def main() -> int:
     cfg.transport.connect, cfg.run.name = [args.connect], args.run_name
     node = Node(cfg, "label", f"many-{args.first}", handle_signals=False)
     stop = threading.Event()
-    results = [{"latency_ms": [], "acked": 0, "no_pair": 0} for _ in range(args.count)]
+    results = [{"latency_ms": [], "acked": 0, "no_pair": 0, "errors": []} for _ in range(args.count)]
     threads = [threading.Thread(target=labeller, args=(node, f"many-lab{args.first + i}", args.delay, stop,
                                                         results[i]), daemon=True) for i in range(args.count)]
     for t in threads:
@@ -69,7 +76,8 @@ def main() -> int:
         t.join(timeout=15)
     node.close()
     print(json.dumps({"latency_ms": [x for r in results for x in r["latency_ms"]],
-                      "acked": sum(r["acked"] for r in results), "no_pair": sum(r["no_pair"] for r in results)}),
+                      "acked": sum(r["acked"] for r in results), "no_pair": sum(r["no_pair"] for r in results),
+                      "errors": [e for r in results for e in r["errors"]][:5]}),
           flush=True)
     return 0
 

@@ -188,6 +188,7 @@ def main() -> int:
                       "max_ms": round(float(latencies.max()), 1) if latencies.size else None,
                       "asks_with_pair": int(latencies.size),
                       "asks_without_pair": sum(r.get("no_pair", 0) for r in reports), "delay_s": args.delay,
+                      "labeller_errors": [e for r in reports for e in r.get("errors", [])][:5],
                       **details})
     for line in (*lines, {"bench": "label_load", "result": "double_leases", "value": double, "target": 0,
                   "met": double == 0, **details},
