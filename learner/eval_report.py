@@ -30,7 +30,7 @@ def newest_reward_scorer(run_dir: str | Path, cfg: Config):
     reward_cfg = _load(saved, cfg) if saved.is_file() else cfg
     state = torch.load(path, map_location="cpu", weights_only=True)
     # the net and ensemble as the checkpoint records them, whatever the config's defaults are now
-    members = len({key.split(".")[1] for key in state["ensemble"] if key.startswith("members.")})
+    members = int(state.get("ensemble_size", reward_cfg.reward.ensemble_size))   # older checkpoints: the config's
     trainer = RewardTrainer(dataclasses.replace(reward_cfg.reward, arch=state["arch"], ensemble_size=members),
                             json.loads(state["arch_kwargs"]))
     trainer.load_state_dict(state)

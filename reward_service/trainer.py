@@ -248,8 +248,7 @@ class RewardTrainer:
                              "prefs_trained": self.prefs_trained, "budget": self.budget,
                              "steps_at_publish": self.steps_at_publish, "pretrained": self.pretrained},
                 "published_val_loss": [[int(k), float(v)] for k, v in self.published_val_loss.items()],
-                "arch": self.ensemble.arch,
-                "arch_kwargs": json.dumps(self.ensemble.arch_kwargs, sort_keys=True)}
+                **self.ensemble.describe()}   # arch, arch_kwargs, ensemble_size: the net this checkpoint holds
 
     def load_state_dict(self, state: dict) -> None:
         if state["arch"] != self.ensemble.arch or json.loads(state["arch_kwargs"]) != self.ensemble.arch_kwargs:
