@@ -117,8 +117,9 @@ class PolicyConfig:
 
 @dataclass
 class ActorConfig:
-    num_actors: int = 2          # actor processes `launch.py all` starts
-    envs_per_actor: int = 8      # environments stepped in lockstep by one actor (one batched policy call a step)
+    num_actors: int = 1          # actor processes `launch.py all` starts (one batched process per 16 envs is the
+                                 # cheapest per env step; add actors where cores outnumber the learner's threads)
+    envs_per_actor: int = 16     # environments stepped in lockstep by one actor (one batched policy call a step)
     chunk_len: int = 64          # steps per trajectory chunk sent to the learner
     segment_len: int = 25        # steps per clip offered for labelling
     segment_every: int = 400     # mean steps between segment starts per env, at random gaps: the label budget
@@ -151,7 +152,7 @@ class LearnerConfig:
     critic_lr: float = 3e-4      # disjoint critic's Adam lr
     # the disjoint critic's size: policy.* settings (JSON) that differ from the policy's; "{}" = the same model.
     # Predicting the value needs less width than acting (vpt_small only; arch=vpt's critic is the .model's).
-    critic_policy: str = '{"hidsize": 128, "cnn_outsize": 128, "heads": 2}'
+    critic_policy: str = '{"hidsize": 128, "cnn_outsize": 128, "heads": 2, "impala_chans": [4, 8, 8]}'
     aux_lr: float = 3e-4         # aux-phase Adam lr (its own optimiser, as official PPG)
     weight_decay: float = 0.0    # Adam weight decay (VPT RL used 0.04)
     gamma: float = 0.99          # discount γ (table 3.2)
@@ -164,7 +165,7 @@ class LearnerConfig:
     kl_prior_coef: float = 0.0   # λ of λ·KL(π_prior ‖ π) (VPT fine-tuning: 0.2; 0 = no prior, from scratch)
     kl_prior_decay: float = 0.9995  # λ multiplied by this after every iteration (VPT: 0.9995)
     beta_clone: float = 1.0      # β_clone of the aux phase's KL(π_before_aux ‖ π) (PPG: 1)
-    policy_epochs: int = 2       # E_π (table 3.2: 1)
+    policy_epochs: int = 1       # E_π (table 3.2 and official PPG: 1; the aux phase re-uses the batch)
     value_epochs: int = 1        # E_V
     aux_epochs: int = 1          # E_aux (table 3.2: 5; an aux phase costs E_aux × (policy + critic) passes per batch)
     aux_every: int = 4           # N_π: policy iterations per aux phase (table 3.2 "wake cycles pr. auxiliary": 2)
