@@ -169,6 +169,7 @@ class LearnerConfig:
     value_epochs: int = 1        # E_V
     aux_epochs: int = 1          # E_aux (table 3.2: 5; an aux phase costs E_aux × (policy + critic) passes per batch)
     aux_every: int = 4           # N_π: policy iterations per aux phase (table 3.2 "wake cycles pr. auxiliary": 2)
+    aux_fraction: float = 1.0    # share of B's chunks (drawn at random, whole minibatches) an aux phase trains on
     max_grad_norm: float = 5.0   # gradient-norm clip (table 3.2)
     normalize_advantages: bool = True  # advantages to mean 0 / std 1 over each batch
     normalize_rewards: bool = True     # divide rewards by the running std of discounted returns (official PPG)
@@ -194,6 +195,8 @@ class LearnerConfig:
             raise ConfigError(f"learner.publish_dtype: expected float32|bfloat16, got {self.publish_dtype!r}")
         if self.reward not in ("model", "env"):
             raise ConfigError(f"learner.reward: expected model|env, got {self.reward!r}")
+        if not 0.0 < self.aux_fraction <= 1.0:
+            raise ConfigError(f"learner.aux_fraction must be in (0, 1], got {self.aux_fraction}")
         if self.clip_centre not in ("proximal", "behaviour"):
             raise ConfigError(f"learner.clip_centre: expected proximal|behaviour, got {self.clip_centre!r}")
         for name in ("batch_chunks", "minibatch_chunks", "policy_epochs", "aux_every", "checkpoint_every",

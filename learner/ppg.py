@@ -291,13 +291,15 @@ class PPGLearner:
 
     def aux_phase(self) -> dict[str, float]:
         """Algorithm 3.1 lines 28–32: snapshot π_before_aux on all of B, then E_aux epochs of L_joint
-        (eq. 2.3) on the policy and ½·MSE (eq. 2.2) on the critic; B is emptied afterwards.
+        (eq. 2.3) on the policy and ½·MSE (eq. 2.2) on the critic; B is emptied afterwards. With
+        ``learner.aux_fraction`` < 1 both run on that share of B's chunks (``_aux_sample``), which sets the phase's
+        price: it costs a policy phase per batch trained on.
 
         The critic's aux value loss is unclipped: its V_old is from before the policy phases that followed,
         so clipping around it would hold the critic back (official PPG also uses plain MSE here).
         """
         cfg, stats = self.cfg, collections.defaultdict(list)
-        data = self.buffer.all()
+        data = self._aux_sample(self.buffer.all())
         before = self._snapshot_logp(data)                       # line 28: π_θold(·|s_t) for all s_t in B
         for head, lp in before.items():
             data.tensors[f"before_aux/{head}"] = lp
@@ -323,6 +325,15 @@ class PPGLearner:
         self.buffer.clear()
         self.counters.aux_phases += 1
         return {k: float(np.mean(v)) for k, v in stats.items()}
+
+    def _aux_sample(self, data: ChunkBatch) -> ChunkBatch:
+        """``learner.aux_fraction`` of B's chunks, drawn at random in whole minibatches (the shared generator: every
+        data-parallel rank draws the same ones); all of B at 1."""
+        if self.cfg.aux_fraction >= 1.0:
+            return data
+        size = self.cfg.minibatch_chunks
+        n_keep = min(data.n_chunks, size * max(1, math.ceil(self.cfg.aux_fraction * data.n_chunks / size)))
+        return data.select(torch.randperm(data.n_chunks, generator=self.generator)[:n_keep].sort().values)
 
     def finish_iteration(self) -> int:
         """Close an iteration: the policy now holds a new version; returns it."""

@@ -245,6 +245,22 @@ def test_stop_request_interrupts_between_optimiser_steps():
     assert learner.counters.aux_phases == 0
 
 
+@pytest.mark.parametrize("fraction, chunks_trained", [(1.0, 6), (0.5, 4), (0.1, 2)])
+def test_aux_phase_trains_on_its_fraction_of_the_buffer_in_whole_minibatches(fraction, chunks_trained):
+    learner, _ = make_learner(aux_every=1, aux_epochs=1, aux_fraction=fraction)
+    chunks, _ = rollout(learner)                               # 6 chunks, minibatches of 2
+    learner.policy_phase(learner.prepare(chunks, [c.env_reward_t for c in chunks]))
+    sample = learner._aux_sample(learner.buffer.all())
+    assert sample.n_chunks == chunks_trained
+    obs = learner.buffer.all().tensors["obs"]
+    picked = [int(torch.nonzero((obs == o).flatten(1).all(1))[0]) for o in sample.tensors["obs"]]
+    assert picked == sorted(set(picked))                       # distinct chunks of B, in B's order
+    steps = learner.counters.optimizer_steps
+    learner.aux_phase()
+    assert learner.counters.optimizer_steps - steps == 2 * chunks_trained // 2   # a policy and a critic step each
+    assert len(learner.buffer) == 0
+
+
 def test_minibatches_are_whole_chunks_covering_the_batch_once():
     parts = minibatch_indices(7, 3, torch.Generator().manual_seed(0))
     assert [len(p) for p in parts] == [3, 3, 1]
