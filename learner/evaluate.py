@@ -83,7 +83,7 @@ def main(argv: list[str]) -> int:
         ep = rollout(env, agent, args.seed + k, cfg.env.max_episode_steps, on_view=writer.write if writer else None)
         if writer:
             writer.close()
-        pred_t = scorer.score(ep.obs_thwc) if scorer is not None else None
+        pred_t = scorer.score_episode(ep.obs_thwc) if scorer is not None else None
         entry = episode_entry(k, ep, video, pred_t)
         if pred_t is not None:
             predicted.append(pred_t)

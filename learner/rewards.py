@@ -66,7 +66,7 @@ class ChunkRewards:
     def __init__(self, mode: str):
         self.mode = mode
         self.scorer = None                 # reward_service.scoring.RewardScorer, swapped whole by set_scorer
-        self.frames_scored = 0             # frames through the reward model (arrival + re-scoring)
+        self.frames_scored = 0             # steps scored by the reward model (arrival + re-scoring)
 
     @property
     def version(self) -> int:
@@ -90,10 +90,12 @@ class ChunkRewards:
     def _score(self, scorer, chunks: list[Chunk]) -> None:
         if not chunks:
             return
-        scores = scorer.score(np.concatenate([c.obs_thwc for c in chunks]))   # r̂(o_t) of each step's obs
-        self.frames_scored += len(scores)
-        for chunk, reward_t in zip(chunks, scores.reshape(len(chunks), -1)):
+        # each chunk's frames o_0 … o_T (its next_obs last) and where o_{t+1} starts an episode: r̂ in the model's form
+        sequences = [(np.concatenate([c.obs_thwc, c.next_obs_hwc[None]]),
+                      np.append(np.asarray(c.first_t[1:], bool), bool(c.next_first))) for c in chunks]
+        for chunk, reward_t in zip(chunks, scorer.score_steps(sequences)):
             chunk.reward_t, chunk.reward_version = reward_t, scorer.version
+            self.frames_scored += len(reward_t)
 
     def score_on_arrival(self, chunks: list[Chunk]) -> None:
         """Drain thread: score newly accepted chunks with the scorer held now (nothing to do without one)."""

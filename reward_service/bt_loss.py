@@ -1,6 +1,7 @@
 """The Bradley–Terry preference loss of the thesis (eq. 3.9–3.11), numerically stable, with random response.
 
-Eq. 3.10/3.11 give P̂(σ1 ≻ σ2) = exp R1 / (exp R1 + exp R2) with R = Σ_t r̂(o_t) over a segment.  Written as a
+Eq. 3.10/3.11 give P̂(σ1 ≻ σ2) = exp R1 / (exp R1 + exp R2) with R = Σ_t r̂(o_t) over a segment
+(or φ(last) − φ(first) with ``reward.form=potential``: :mod:`reward_service.reward_form`).  Written as a
 softmax of segment sums it overflows for long segments (the thesis' code did exactly that, vpt-notes §3.4), so we
 use log P̂(σ1 ≻ σ2) = R1 − logsumexp(R1, R2) = logsigmoid(R1 − R2).
 
@@ -45,9 +46,3 @@ def bradley_terry_loss(return_a: torch.Tensor, return_b: torch.Tensor, mu_a: tor
     log_p_a, log_p_b = preference_log_probs(return_a, return_b, random_response)
     return -(mu_a * log_p_a + (1.0 - mu_a) * log_p_b)
 
-
-def segment_returns(rewards_n: torch.Tensor, segment_index_n: torch.Tensor, n_segments: int) -> torch.Tensor:
-    """R = Σ_t r̂(o_t) per segment: sums per-frame rewards [N] into [n_segments] by each frame's segment index
-    (segments of any lengths packed back to back)."""
-    return torch.zeros(n_segments, dtype=rewards_n.dtype, device=rewards_n.device).index_add_(
-        0, segment_index_n, rewards_n)

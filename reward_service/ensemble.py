@@ -17,6 +17,7 @@ import torch
 from torch import nn
 
 from common.models.reward_net import build_reward_net
+from reward_service.reward_form import check_form
 
 
 def is_validation(seed: int, seq: int, val_fraction: float) -> bool:
@@ -30,13 +31,14 @@ def bootstrap_counts(seed: int, seq: int, n_members: int) -> np.ndarray:
 
 
 class RewardEnsemble(nn.Module):
-    """``n_members`` independent reward networks of one architecture; all rebuildable from (arch, kwargs, M)."""
+    """``n_members`` independent reward networks of one architecture; all rebuildable from (arch, kwargs, M,
+    form). ``form`` says how outputs become returns and step rewards (:mod:`reward_service.reward_form`)."""
 
-    def __init__(self, arch: str, arch_kwargs: dict, n_members: int, seed: int = 0):
+    def __init__(self, arch: str, arch_kwargs: dict, n_members: int, seed: int = 0, form: str = "frame"):
         super().__init__()
         if n_members < 1:
             raise ValueError(f"reward.ensemble_size must be >= 1, got {n_members}")
-        self.arch, self.arch_kwargs = arch, dict(arch_kwargs)
+        self.arch, self.arch_kwargs, self.form = arch, dict(arch_kwargs), check_form(form)
         members = []
         with torch.random.fork_rng(devices=[]):  # distinct, reproducible initialisations; caller's RNG untouched
             for m in range(n_members):
@@ -60,7 +62,7 @@ class RewardEnsemble(nn.Module):
     def describe(self) -> dict[str, str]:
         """Metadata (str -> str) that rebuilds this ensemble with no config."""
         return {"arch": self.arch, "arch_kwargs": json.dumps(self.arch_kwargs, sort_keys=True),
-                "ensemble_size": str(self.n_members)}
+                "ensemble_size": str(self.n_members), "form": self.form}
 
 
 class AdaptiveL2:

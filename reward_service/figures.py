@@ -21,7 +21,7 @@ def plot_reward_over_episode(scorer, agent_frames_thwc: np.ndarray, path: str | 
     panels = [(agent_label, agent_frames_thwc)]
     if demo_frames_thwc is not None and len(demo_frames_thwc):
         panels.insert(0, ("expert demonstration", demo_frames_thwc))
-    rewards = [scorer.score(frames) for _, frames in panels]
+    rewards = [scorer.score_episode(frames) for _, frames in panels]
     lo = min(float(r.min()) for r in rewards)
     hi = max(float(r.max()) for r in rewards)
     pad = 0.05 * (hi - lo + 1e-6)

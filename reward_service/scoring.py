@@ -4,8 +4,10 @@ The blob is safetensors bytes: tensors ``member<m>.<param>`` plus str -> str met
 with no config — ``arch``, ``arch_kwargs`` (JSON), ``ensemble_size``, ``norm`` (JSON normalisation stats),
 ``version``, ``pref_seq`` (the last preference sequence number the weights have seen), ``random_response``.
 
-``RewardScorer.score(frames_nhwc)`` returns the normalised ensemble reward per frame, always in eval mode and
-without gradients (the thesis scored in train mode, so Dropout and BatchNorm made its rewards random).
+``RewardScorer.score_steps(sequences)`` returns the normalised ensemble reward of each step, in the ensemble's
+``form`` (metadata ``form``; blobs without it are ``frame``): f(o_t), or φ(o_{t+1}) − φ(o_t) for ``potential``
+(:mod:`reward_service.reward_form`). Scoring is always in eval mode and without gradients (the thesis scored in
+train mode, so Dropout and BatchNorm made its rewards random).
 """
 from __future__ import annotations
 
@@ -18,6 +20,7 @@ from common.weights_blob import WeightsBlobError, pack_state, unpack_state
 from common.models.reward_net import build_reward_net
 from reward_service.ensemble import RewardEnsemble
 from reward_service.normalise import RewardNormaliser
+from reward_service.reward_form import FORMS, segment_returns, step_rewards
 
 WEIGHTS_FORMAT = "hppg-reward/1"
 
@@ -62,13 +65,16 @@ class RewardScorer:
             arch_kwargs = json.loads(meta["arch_kwargs"])
             version, pref_seq = int(meta["version"]), int(meta["pref_seq"])
             normaliser = RewardNormaliser.from_json(meta["norm"], n_members)
+            form = meta.get("form", "frame")
+            if form not in FORMS:
+                raise ValueError(f"reward form {form!r}")
         except (KeyError, ValueError, TypeError) as exc:
             raise RewardWeightsError(f"reward weights: bad metadata: {exc!r}") from None
         if not isinstance(arch_kwargs, dict) or not 1 <= n_members <= 64:
             raise RewardWeightsError(f"reward weights: bad arch_kwargs / ensemble_size {n_members}")
         try:
             _check_sizes(meta["arch"], arch_kwargs, n_members, tensors)
-            ensemble = RewardEnsemble(meta["arch"], arch_kwargs, n_members)
+            ensemble = RewardEnsemble(meta["arch"], arch_kwargs, n_members, form=form)
             for m, member in enumerate(ensemble.members):
                 prefix = f"member{m}."
                 member.load_state_dict({k[len(prefix):]: v for k, v in tensors.items() if k.startswith(prefix)},
@@ -96,6 +102,37 @@ class RewardScorer:
             chunk = torch.from_numpy(frames_nhwc[start:start + self.batch_size]).to(self.device)
             out[:, start:start + len(chunk)] = self.ensemble.member_rewards(chunk).float().cpu().numpy()
         return out
+
+    @property
+    def form(self) -> str:
+        return self.ensemble.form
+
+    def member_segment_returns(self, segments: list[np.ndarray]) -> np.ndarray:
+        """Raw returns R of every member for each segment -> float64 [M, S] (one batched pass over all frames)."""
+        rewards_mn = torch.from_numpy(self.member_rewards(np.concatenate(segments)).astype(np.float64))
+        return segment_returns(rewards_mn, [len(s) for s in segments], self.form).numpy()
+
+    @torch.inference_mode()
+    def score_steps(self, sequences: list[tuple[np.ndarray, np.ndarray]]) -> list[np.ndarray]:
+        """Normalised ensemble reward of each step -> one float32 [T] per sequence.
+
+        Each sequence is (frames o_0 … o_T uint8 [T+1,H,W,3], cut_t bool [T]: o_{t+1} starts a new episode); all
+        frames go through the networks in batches together. The frame form scores o_0 … o_{T-1}.
+        """
+        rewards_mn = torch.from_numpy(self.member_rewards(np.concatenate([frames for frames, _ in sequences])))
+        out, start = [], 0
+        for frames, cut_t in sequences:
+            part_mt1 = rewards_mn[:, start:start + len(frames)]
+            start += len(frames)
+            steps_mt = step_rewards(part_mt1, torch.from_numpy(np.asarray(cut_t, bool)), self.form)
+            out.append(self.normaliser.apply(steps_mt).float().numpy())
+        return out
+
+    def score_episode(self, obs_thwc: np.ndarray) -> np.ndarray:
+        """Normalised reward of each step of one episode's T observations -> [T]; the last step, whose next frame
+        is not kept, scores as if nothing changed after it."""
+        frames = np.concatenate([obs_thwc, obs_thwc[-1:]])
+        return self.score_steps([(frames, np.zeros(len(obs_thwc), bool))])[0]
 
     @torch.inference_mode()
     def score(self, frames_nhwc: np.ndarray) -> np.ndarray:

@@ -1,7 +1,7 @@
 """Active pair selection by ensemble disagreement (Christiano et al. 2017, §2.2.4).
 
 For each candidate pair (σ1, σ2) every member m predicts P_m(σ1 ≻ σ2) = sigmoid(R1_m − R2_m) (eq. 3.10, from the
-member's raw rewards, the scale it was trained on); pairs whose members disagree most — the largest variance of
+member's raw returns, the scale it was trained on); pairs whose members disagree most — the largest variance of
 P_m across members — are the most informative to label.  The preference service draws 10× more candidates than
 it needs and serves the top of this ranking (``preference.selection = disagreement``).
 """
@@ -27,10 +27,7 @@ def pair_disagreement(scorer, candidates: list[tuple[np.ndarray, np.ndarray]]) -
                 raise ValueError(f"candidate {k}: segments must be uint8 [L,H,W,3], got "
                                  f"{getattr(seg, 'dtype', type(seg))} {getattr(seg, 'shape', '')}")
             segments.append(seg)
-    lengths = np.array([len(s) for s in segments])
-    rewards_mn = scorer.member_rewards(np.concatenate(segments)).astype(np.float64)
-    seg_index = np.repeat(np.arange(len(segments)), lengths)
-    returns_ms = np.stack([np.bincount(seg_index, weights=r_n, minlength=len(segments)) for r_n in rewards_mn])
+    returns_ms = scorer.member_segment_returns(segments)   # R in the ensemble's form (reward_service.reward_form)
     diff_mk = returns_ms[:, 0::2] - returns_ms[:, 1::2]
     p_mk = 0.5 * (1.0 + np.tanh(0.5 * diff_mk))  # sigmoid, without overflow for large |diff|
     return p_mk.var(axis=0)

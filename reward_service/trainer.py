@@ -19,7 +19,8 @@ import numpy as np
 import torch
 
 from common.config import RewardConfig
-from reward_service.bt_loss import bradley_terry_loss, preference_prob, segment_returns
+from reward_service.bt_loss import bradley_terry_loss, preference_prob
+from reward_service.reward_form import segment_returns, step_rewards
 from reward_service.buffer import PairBatch, PreferenceBuffer, PreferenceSample
 from reward_service.ensemble import AdaptiveL2, RewardEnsemble
 from reward_service.normalise import RewardNormaliser
@@ -42,7 +43,8 @@ class RewardTrainer:
     def __init__(self, cfg: RewardConfig, arch_kwargs: dict | None = None, seed: int = 0):
         self.cfg, self.seed = cfg, seed
         self.device = torch.device(cfg.device)
-        self.ensemble = RewardEnsemble(cfg.arch, arch_kwargs or {}, cfg.ensemble_size, seed).to(self.device)
+        self.ensemble = RewardEnsemble(cfg.arch, arch_kwargs or {}, cfg.ensemble_size, seed,
+                                       cfg.form).to(self.device)
         self.optimizer = torch.optim.Adam(self.ensemble.parameters(), lr=cfg.lr)
         self.l2 = AdaptiveL2(cfg.ensemble_size, cfg.l2_init, cfg.l2_ratio_low, cfg.l2_ratio_high,
                              enabled=cfg.l2_adapt)
@@ -77,10 +79,9 @@ class RewardTrainer:
     def _member_pair_losses(self, batch: PairBatch) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Per-member returns and Bradley–Terry losses: (R_a [M,B], R_b [M,B], loss [M,B])."""
         frames = torch.from_numpy(batch.frames_nhwc).to(self.device)
-        seg_index = torch.from_numpy(batch.segment_index_n).to(self.device)
+        lengths = np.bincount(batch.segment_index_n, minlength=2 * batch.n_pairs).tolist()   # packed in order
         mu_b = torch.from_numpy(batch.mu_b).to(self.device)
-        rewards_mn = self.ensemble.member_rewards(frames)
-        returns = torch.stack([segment_returns(r_n, seg_index, 2 * batch.n_pairs) for r_n in rewards_mn])
+        returns = segment_returns(self.ensemble.member_rewards(frames), lengths, self.ensemble.form)
         ret_a, ret_b = returns[:, 0::2], returns[:, 1::2]
         return ret_a, ret_b, bradley_terry_loss(ret_a, ret_b, mu_b, self.cfg.random_response)
 
@@ -196,6 +197,17 @@ class RewardTrainer:
         segments = self.buffer.recent_segments(self.cfg.norm_segments)
         if not segments:
             return
+        if self.ensemble.form == "potential":   # step rewards: consecutive frames of whole segments
+            lengths = np.array([len(seg) for seg in segments])
+            n_kept = max(1, int(np.searchsorted(np.cumsum(lengths), self.cfg.norm_max_frames, side="right")))
+            frames, lengths = np.concatenate(segments[:n_kept]), lengths[:n_kept]
+            cut_t = np.zeros(len(frames) - 1, bool)
+            cut_t[np.cumsum(lengths)[:-1] - 1] = True            # o_{t+1} starts the next segment
+            rewards_mt = step_rewards(torch.from_numpy(self.scorer().member_rewards(frames)),
+                                      torch.from_numpy(cut_t), "potential")[:, ~cut_t]
+            if rewards_mt.shape[1] >= 2:
+                self.normaliser.fit(rewards_mt.numpy())
+            return
         frames = np.concatenate(segments)
         if len(frames) > self.cfg.norm_max_frames:
             frames = frames[np.sort(self.rng.choice(len(frames), self.cfg.norm_max_frames, replace=False))]
@@ -251,9 +263,12 @@ class RewardTrainer:
                 **self.ensemble.describe()}   # arch, arch_kwargs, ensemble_size: the net this checkpoint holds
 
     def load_state_dict(self, state: dict) -> None:
-        if state["arch"] != self.ensemble.arch or json.loads(state["arch_kwargs"]) != self.ensemble.arch_kwargs:
-            raise CheckpointMismatch(f"checkpoint is for reward net {state['arch']} {state['arch_kwargs']}, config asks for "
-                             f"{self.ensemble.arch} {self.ensemble.arch_kwargs}")
+        form = state.get("form", "frame")   # checkpoints before reward.form held frame-form nets
+        if state["arch"] != self.ensemble.arch or json.loads(state["arch_kwargs"]) != self.ensemble.arch_kwargs \
+                or form != self.ensemble.form:
+            raise CheckpointMismatch(f"checkpoint is for reward net {state['arch']} {state['arch_kwargs']} ({form} "
+                                     f"form), config asks for {self.ensemble.arch} {self.ensemble.arch_kwargs} "
+                                     f"({self.ensemble.form} form)")
         self.ensemble.load_state_dict(state["ensemble"])
         self.optimizer.load_state_dict(state["optimizer"])
         self.l2.strength = [float(v) for v in state["l2"]]

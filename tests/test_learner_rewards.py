@@ -22,12 +22,32 @@ def _chunks(n: int, rng, T: int = 4) -> list[Chunk]:
                   next_first=False, policy_state=[], env_reward_t=np.full(T, 7.0, np.float32)) for i in range(n)]
 
 
-def _scorer(version: int, seed: int, frames: np.ndarray, kwargs: dict = TINY) -> RewardScorer:
-    ensemble = RewardEnsemble("small", kwargs, 3, seed=seed)
+def _scorer(version: int, seed: int, frames: np.ndarray, kwargs: dict = TINY, form: str = "frame") -> RewardScorer:
+    ensemble = RewardEnsemble("small", kwargs, 3, seed=seed, form=form)
     normaliser = RewardNormaliser(3)
     with torch.no_grad():
         normaliser.fit(ensemble.eval().member_rewards(torch.from_numpy(frames)).numpy())
     return RewardScorer(ensemble, normaliser, version=version)
+
+
+def test_potential_form_rewards_each_step_by_the_change_to_its_next_frame_and_not_across_episodes():
+    rng = np.random.default_rng(3)
+    chunks = _chunks(2, rng)
+    chunks[0].first_t[2] = True                                  # o_2 starts an episode: step 1 crosses it
+    chunks[1].next_first = True                                  # the frame after chunk 1 is a reset frame
+    for c in chunks:
+        c.next_obs_hwc = rng.integers(0, 256, (16, 16, 3), np.uint8)
+    scorer = _scorer(1, 0, np.concatenate([c.obs_thwc for c in chunks]), form="potential")
+    source = ChunkRewards("model")
+    source.set_scorer(scorer)
+    got = source.rewards(chunks)
+    zero = scorer.normaliser.apply(torch.zeros(3, 1, dtype=torch.float32)).item()   # "nothing changed"
+    for chunk, reward_t, cut in zip(chunks, got, ([1], [3])):
+        raw_mt = torch.from_numpy(scorer.member_rewards(np.concatenate([chunk.obs_thwc, chunk.next_obs_hwc[None]])))
+        want = scorer.normaliser.apply(raw_mt[:, 1:] - raw_mt[:, :-1]).numpy()   # φ(o_{t+1}) − φ(o_t)
+        want[cut] = zero
+        np.testing.assert_allclose(reward_t, want, atol=1e-5)
+    assert source.frames_scored == 8
 
 
 def test_chunks_scored_on_arrival_are_not_scored_again_until_newer_weights():

@@ -4,7 +4,8 @@ import math
 import pytest
 import torch
 
-from reward_service.bt_loss import bradley_terry_loss, preference_log_probs, preference_prob, segment_returns
+from reward_service.bt_loss import bradley_terry_loss, preference_log_probs, preference_prob
+from reward_service.reward_form import segment_returns, step_rewards
 
 
 def t(*values):
@@ -67,7 +68,26 @@ def test_random_response_out_of_range_rejected():
         bradley_terry_loss(t(1.0), t(0.0), t(1.0), random_response=1.0)
 
 
-def test_segment_returns_sum_frames_of_each_segment():
-    rewards = torch.tensor([1.0, 2.0, 3.0, 10.0, 20.0, 0.5])
-    index = torch.tensor([0, 0, 0, 1, 1, 2])
-    assert segment_returns(rewards, index, 3).tolist() == [6.0, 30.0, 0.5]
+def test_segment_returns_per_form():
+    rewards_mn = torch.tensor([[1.0, 2.0, 3.0, 10.0, 20.0, 0.5],
+                               [0.0, 0.0, 1.0, -1.0, 1.0, 4.0]])    # two members; segments of 3, 2, 1 frames
+    assert segment_returns(rewards_mn, [3, 2, 1], "frame").tolist() == [[6.0, 30.0, 0.5], [1.0, 0.0, 4.0]]
+    # potential: what changed from the first frame to the last (a one-frame segment: nothing)
+    assert segment_returns(rewards_mn, [3, 2, 1], "potential").tolist() == [[2.0, 10.0, 0.0], [1.0, 2.0, 0.0]]
+    with pytest.raises(ValueError, match="lengths"):
+        segment_returns(rewards_mn, [3, 2], "frame")
+    with pytest.raises(ValueError, match="form"):
+        segment_returns(rewards_mn, [3, 2, 1], "delta")
+
+
+def test_potential_step_rewards_telescope_to_the_segment_return_and_stop_at_episode_ends():
+    phi_mt1 = torch.tensor([[0.0, 1.0, 1.0, 3.0, -2.0]])          # o_0 … o_4: four steps
+    no_cut = torch.zeros(4, dtype=torch.bool)
+    steps = step_rewards(phi_mt1, no_cut, "potential")
+    assert steps.tolist() == [[1.0, 0.0, 2.0, -5.0]]
+    assert steps.sum() == segment_returns(phi_mt1, [5], "potential").sum()     # Σ_t φ(o_{t+1}) − φ(o_t) telescopes
+    cut = torch.tensor([False, False, True, False])                  # o_3 is a reset frame: no reward for step 2
+    assert step_rewards(phi_mt1, cut, "potential").tolist() == [[1.0, 0.0, 0.0, -5.0]]
+    assert step_rewards(phi_mt1, cut, "frame").tolist() == [[0.0, 1.0, 1.0, 3.0]]   # f(o_t), t < T
+    with pytest.raises(ValueError, match="frames"):
+        step_rewards(phi_mt1, torch.zeros(3, dtype=torch.bool), "potential")

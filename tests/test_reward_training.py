@@ -11,7 +11,8 @@ import torch
 from common.config import RewardConfig
 from reward_service.buffer import PreferenceBuffer, PreferenceSample, PreferenceSequencer, SkippedSeq
 from reward_service.ensemble import AdaptiveL2, bootstrap_counts, is_validation
-from reward_service.synthetic import known_reward_preferences
+from reward_service.synthetic import gained_item_preferences, known_reward_preferences
+from reward_service.scoring import RewardScorer
 from reward_service.trainer import RewardTrainer, net_kwargs
 
 TINY = {"input_hw": 16, "channels": [8, 16], "hidden": 32, "dropout": 0.0}
@@ -52,6 +53,29 @@ def test_ensemble_learns_known_reward_to_90_percent_held_out():
     pred_a_better = returns[0::2] > returns[1::2]
     decided = batch.mu_b != 0.5
     assert (pred_a_better == (batch.mu_b > 0.5))[decided].mean() >= 0.9
+
+
+def test_potential_form_learns_what_changed_in_a_clip_where_the_frame_form_cannot():
+    accuracy = {}
+    for form in ("frame", "potential"):
+        cfg = tiny_cfg(form=form)
+        trainer = RewardTrainer(cfg, net_kwargs(cfg), seed=0)
+        for sample in gained_item_preferences(320, segment_len=4, side=16, seed=1):
+            trainer.add(sample)
+        trainer.train_some(300)
+        accuracy[form] = trainer.evaluate()["val_acc"]
+        blob_scorer = RewardScorer.from_weights(trainer.export_weights())
+        assert blob_scorer.form == form                             # the form travels with the weights
+    assert accuracy["potential"] >= 0.9 and accuracy["frame"] < 0.8, accuracy
+    # the scorer's step rewards: φ(o_{t+1}) − φ(o_t), normalised; nothing across an episode start
+    sample = gained_item_preferences(1, segment_len=4, side=16, seed=5)[0]
+    frames = sample.obs_a_thwc
+    raw_mt = torch.from_numpy(blob_scorer.member_rewards(frames))
+    cut = np.array([False, True, False])
+    got = blob_scorer.score_steps([(frames, cut)])[0]
+    want = blob_scorer.normaliser.apply(raw_mt[:, 1:] - raw_mt[:, :-1]).numpy()
+    assert np.allclose(got[[0, 2]], want[[0, 2]], atol=1e-5) and got[1] == blob_scorer.normaliser.apply(
+        torch.zeros(len(raw_mt), 1, dtype=raw_mt.dtype)).item()
 
 
 def test_training_steps_are_earned_by_preferences():
@@ -203,6 +227,9 @@ def test_checkpoint_round_trip_resumes_exactly():
     other = tiny_cfg(arch_kwargs=json.dumps({**TINY, "hidden": 16}))
     with pytest.raises(ValueError, match="checkpoint is for reward net"):
         RewardTrainer(other, net_kwargs(other)).load_state_dict(state)
+    potential = tiny_cfg(eval_every=10, form="potential")
+    with pytest.raises(ValueError, match="potential form"):
+        RewardTrainer(potential, net_kwargs(potential)).load_state_dict(state)
 
 
 def test_bad_reward_settings_fail_naming_the_setting():

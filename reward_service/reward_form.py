@@ -1,0 +1,58 @@
+"""How a reward network's per-frame output becomes a segment's return and a step's reward (``reward.form``).
+
+- ``frame`` (the thesis, eq. 3.10): the net scores states, r̂_t = f(o_t), and a segment's return is
+  R = Σ_t f(o_t) over its frames.
+- ``potential``: the net scores a potential φ, and a step's reward is its change, r̂_t = φ(o_{t+1}) − φ(o_t)
+  (the form of potential-based shaping, Ng et al. 1999). A segment's return telescopes to
+  R = φ(o_last) − φ(o_first): it measures what changed within the clip. A teacher who prefers the clip in which
+  something happened (Crafter's reward is +1 per achievement unlocked in the step, ±0.1 per health point) is
+  then fit by a state feature (items held, health shown) instead of guessing from one frame whether the event
+  fell inside the clip. Across an episode boundary (o_{t+1} a reset frame) the step's reward is 0.
+
+Both work on raw member outputs [M, N] (torch); the normaliser and the Bradley–Terry loss then see returns and
+step rewards in the same units, whatever the form.
+"""
+from __future__ import annotations
+
+import torch
+
+FORMS = ("frame", "potential")
+
+
+def check_form(form: str) -> str:
+    if form not in FORMS:
+        raise ValueError(f"reward form: expected {'|'.join(FORMS)}, got {form!r}")
+    return form
+
+
+def segment_returns(rewards_mn: torch.Tensor, lengths: list[int], form: str) -> torch.Tensor:
+    """R per segment -> [M, S] from member outputs [M, N] on segments packed back to back (``lengths`` sum to N).
+
+    frame: Σ of the segment's outputs; potential: its last output minus its first (0 for a one-frame segment).
+    """
+    check_form(form)
+    if sum(lengths) != rewards_mn.shape[-1] or min(lengths, default=1) < 1:
+        raise ValueError(f"segment lengths {lengths} do not pack {rewards_mn.shape[-1]} frames")
+    lengths_s = torch.as_tensor(lengths, device=rewards_mn.device)
+    if form == "frame":
+        index_n = torch.repeat_interleave(torch.arange(len(lengths), device=rewards_mn.device), lengths_s)
+        out = torch.zeros(rewards_mn.shape[0], len(lengths), dtype=rewards_mn.dtype, device=rewards_mn.device)
+        return out.index_add_(1, index_n, rewards_mn)
+    last_s = torch.cumsum(lengths_s, 0) - 1
+    first_s = last_s - lengths_s + 1
+    return rewards_mn[:, last_s] - rewards_mn[:, first_s]
+
+
+def step_rewards(rewards_mt1: torch.Tensor, cut_t: torch.Tensor, form: str) -> torch.Tensor:
+    """Per-step rewards [M, T] of T steps from outputs [M, T+1] on their frames o_0 … o_T (o_T: the frame after
+    the last step); ``cut_t[t]`` True where o_{t+1} starts a new episode.
+
+    frame: f(o_t) for t < T; potential: φ(o_{t+1}) − φ(o_t), 0 where cut.
+    """
+    check_form(form)
+    if rewards_mt1.shape[-1] != cut_t.shape[-1] + 1:
+        raise ValueError(f"step_rewards: {rewards_mt1.shape[-1]} frames for {cut_t.shape[-1]} steps")
+    if form == "frame":
+        return rewards_mt1[:, :-1]
+    delta_mt = rewards_mt1[:, 1:] - rewards_mt1[:, :-1]
+    return delta_mt.masked_fill(cut_t.to(delta_mt.device, torch.bool)[None], 0.0)
