@@ -12,6 +12,7 @@ import hashlib
 import os
 import time
 from dataclasses import dataclass, field
+from typing import Callable
 
 import numpy as np
 import torch
@@ -19,6 +20,10 @@ import torch
 from common.models import policy_api
 from common.video import encode_webm
 from common.wire import Segment, TrajChunk
+
+
+class RolloutInterrupted(Exception):
+    """``collect_chunk`` stopped mid-round because a stop was requested."""
 
 
 @dataclass
@@ -84,13 +89,18 @@ class RolloutCore:
         self._id_salt = os.urandom(8).hex()     # per process: a restarted actor's segment ids never repeat
         self._state = policy.initial_state(n)
         self.seconds = {"inference": 0.0, "env_step": 0.0, "segments": 0.0}   # where collect_chunk's time went
+        self.stop_requested: Callable[[], bool] = lambda: False   # checked before every batched step
 
     def set_policy_version(self, version: int) -> None:
         self.policy_version = version
 
     @torch.no_grad()
     def collect_chunk(self) -> tuple[list[TrajChunk], list[SegmentFrames]]:
-        """Step every env ``chunk_len`` times; one chunk per env, plus any segments that completed."""
+        """Step every env ``chunk_len`` times; one chunk per env, plus any segments that completed.
+
+        Raises :class:`RolloutInterrupted` as soon as ``stop_requested()`` (a round of many envs is long: a stop
+        must not wait for it); the interrupted round's steps are dropped, so no chunk is sent half-filled, and the
+        core is done (its envs and policy state are mid-round)."""
         n, T = len(self.envs), self.chunk_len
         state_arrays = policy_api.state_to_arrays(self._state)
         obs_nthwc = np.zeros((n, T, *self._obs[0].shape), np.uint8)
@@ -102,6 +112,8 @@ class RolloutCore:
         finished: list[list[tuple[float, int]]] = [[] for _ in range(n)]
         segments: list[SegmentFrames] = []
         for t in range(T):
+            if self.stop_requested():
+                raise RolloutInterrupted(f"stop requested at step {t} of {T}")
             obs_bhwc = np.stack(self._obs)
             obs_nthwc[:, t], first_nt[:, t] = obs_bhwc, self._first
             started = time.perf_counter()

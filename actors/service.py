@@ -17,7 +17,7 @@ import time
 
 import torch
 
-from actors.core import RolloutCore, SegmentFrames
+from actors.core import RolloutCore, RolloutInterrupted, SegmentFrames
 from common.config import build_arg_parser, parse_config, save_resolved
 from common.envs import make_env
 from common.models.factory import make_policy
@@ -114,9 +114,13 @@ def main(argv: list[str]) -> int:
 
         credit = ChunkCredit(share(), cfg.actor.chunks_ahead)
         learner = LearnerWatch(node)
+        core.stop_requested = node.stop.is_set
         while not node.stop.is_set():
             core.record_segments = seg_pub.has_subscribers()   # no preference service: no viewing frames rendered
-            chunks, segments = core.collect_chunk()
+            try:
+                chunks, segments = core.collect_chunk()
+            except RolloutInterrupted:
+                break
             started = time.perf_counter()
             for chunk in chunks:
                 traj_pub.put(chunk)

@@ -2,8 +2,9 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
-from actors.core import RolloutCore
+from actors.core import RolloutCore, RolloutInterrupted
 from common.config import Config
 from common.envs import make_env
 from common.models.factory import make_policy
@@ -29,3 +30,19 @@ def test_segments_start_anywhere_in_an_episode_at_the_configured_mean_rate():
     offsets = {s % 32 for s in starts}
     assert len(offsets) > 10, sorted(offsets)            # old rule: every start a multiple of 32
     assert np.mean([s > 0 for s in starts]) > 0.8         # not only at episode starts
+
+
+def test_a_stop_request_ends_a_round_at_the_next_step_and_sends_nothing_half_filled():
+    cfg = Config()
+    cfg.policy.hidsize, cfg.policy.cnn_outsize, cfg.policy.heads, cfg.policy.memory_len = 32, 32, 2, 8
+    cfg.policy.impala_chans, cfg.policy.space_to_depth = [4, 4, 4], 2
+    envs = [make_env(cfg.env, seed=i) for i in range(2)]
+    policy = make_policy(cfg.policy, envs[0].action_space).eval()
+    core = RolloutCore(envs, policy, "actor-0", chunk_len=16, segment_len=8, segment_every=32, seed=3)
+    chunks, _ = core.collect_chunk()
+    assert len(chunks) == 2 and core.env_steps == 32
+    asks = []
+    core.stop_requested = lambda: asks.append(1) or len(asks) > 5     # asked once per batched step
+    with pytest.raises(RolloutInterrupted, match="step 5 of 16"):
+        core.collect_chunk()
+    assert core.env_steps == 32 and core.chunks_made == 1              # the cut round counts and sends nothing
