@@ -236,7 +236,8 @@ class RewardConfig:
     arch: str = "small"          # reward network: small (for the env's resolution) | thesis (§3.3.3, 256×256)
     arch_kwargs: str = ""        # JSON object overriding the network's defaults, e.g. {"channels": [32, 64, 64, 64]}
     form: str = "frame"          # frame: r̂_t = f(o_t), R = Σ_t f (eq. 3.10) | potential: r̂_t = φ(o_{t+1}) − φ(o_t),
-                                 # R = φ(last) − φ(first): what changed in the clip (reward_service/reward_form.py)
+                                 # R = φ(last) − φ(first): what changed in the clip | potential-state: R as
+                                 # potential, r̂_t = φ(o_{t+1}) (reward_service/reward_form.py)
     ensemble_size: int = 3       # members, each on its own bootstrap resample (Christiano et al.: 3)
     random_response: float = 0.1  # ε: chance the labeller answers at random, in the Bradley–Terry model
     val_fraction: float = 0.15   # share of preferences held out for validation (by sequence number)
@@ -273,8 +274,8 @@ class RewardConfig:
     def validate(self) -> None:
         if self.arch not in ("small", "thesis"):
             raise ConfigError(f"reward.arch: expected small|thesis, got {self.arch!r}")
-        if self.form not in ("frame", "potential"):
-            raise ConfigError(f"reward.form: expected frame|potential, got {self.form!r}")
+        if self.form not in ("frame", "potential", "potential-state"):
+            raise ConfigError(f"reward.form: expected frame|potential|potential-state, got {self.form!r}")
         for name in ("ensemble_size", "buffer_size", "batch_size", "eval_every", "publish_every", "score_batch"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"reward.{name} must be >= 1, got {getattr(self, name)}")

@@ -8,6 +8,13 @@
   something happened (Crafter's reward is +1 per achievement unlocked in the step, ±0.1 per health point) is
   then fit by a state feature (items held, health shown) instead of guessing from one frame whether the event
   fell inside the clip. Across an episode boundary (o_{t+1} a reset frame) the step's reward is 0.
+  As an RL reward a potential difference says little: a discounted return of Δφ is −φ(o_0) plus
+  (1 − γ)·Σ_t γ^t φ(o_t), the frame form's objective at a hundredth of its size beside the noise of every Δφ, and an
+  episode's end stops the decline of what runs down by itself (food, drink, energy). On Crafter it learned
+  less than random actions (docs/label-efficiency.md).
+- ``potential-state``: fit as ``potential``, but the step's reward is the potential of the state it reached,
+  r̂_t = φ(o_{t+1}) (φ(o_t) where o_{t+1} is a reset frame): the labels are read for what changed in a clip, and
+  the policy is paid, like the frame form, for every step spent in a state the teacher's preferences value.
 
 Both work on raw member outputs [M, N] (torch); the normaliser and the Bradley–Terry loss then see returns and
 step rewards in the same units, whatever the form.
@@ -16,7 +23,7 @@ from __future__ import annotations
 
 import torch
 
-FORMS = ("frame", "potential")
+FORMS = ("frame", "potential", "potential-state")
 
 
 def check_form(form: str) -> str:
@@ -28,7 +35,7 @@ def check_form(form: str) -> str:
 def segment_returns(rewards_mn: torch.Tensor, lengths: list[int], form: str) -> torch.Tensor:
     """R per segment -> [M, S] from member outputs [M, N] on segments packed back to back (``lengths`` sum to N).
 
-    frame: Σ of the segment's outputs; potential: its last output minus its first (0 for a one-frame segment).
+    frame: Σ of the segment's outputs; potential(-state): its last output minus its first (0 for one frame).
     """
     check_form(form)
     if sum(lengths) != rewards_mn.shape[-1] or min(lengths, default=1) < 1:
@@ -47,12 +54,16 @@ def step_rewards(rewards_mt1: torch.Tensor, cut_t: torch.Tensor, form: str) -> t
     """Per-step rewards [M, T] of T steps from outputs [M, T+1] on their frames o_0 … o_T (o_T: the frame after
     the last step); ``cut_t[t]`` True where o_{t+1} starts a new episode.
 
-    frame: f(o_t) for t < T; potential: φ(o_{t+1}) − φ(o_t), 0 where cut.
+    frame: f(o_t) for t < T; potential: φ(o_{t+1}) − φ(o_t), 0 where cut; potential-state: φ(o_{t+1}), φ(o_t)
+    where cut.
     """
     check_form(form)
     if rewards_mt1.shape[-1] != cut_t.shape[-1] + 1:
         raise ValueError(f"step_rewards: {rewards_mt1.shape[-1]} frames for {cut_t.shape[-1]} steps")
     if form == "frame":
         return rewards_mt1[:, :-1]
+    cut_1t = cut_t.to(rewards_mt1.device, torch.bool)[None]
+    if form == "potential-state":
+        return torch.where(cut_1t, rewards_mt1[:, :-1], rewards_mt1[:, 1:])
     delta_mt = rewards_mt1[:, 1:] - rewards_mt1[:, :-1]
-    return delta_mt.masked_fill(cut_t.to(delta_mt.device, torch.bool)[None], 0.0)
+    return delta_mt.masked_fill(cut_1t, 0.0)

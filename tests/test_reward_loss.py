@@ -89,5 +89,8 @@ def test_potential_step_rewards_telescope_to_the_segment_return_and_stop_at_epis
     cut = torch.tensor([False, False, True, False])                  # o_3 is a reset frame: no reward for step 2
     assert step_rewards(phi_mt1, cut, "potential").tolist() == [[1.0, 0.0, 0.0, -5.0]]
     assert step_rewards(phi_mt1, cut, "frame").tolist() == [[0.0, 1.0, 1.0, 3.0]]   # f(o_t), t < T
+    # potential-state: φ of the state reached; at the cut the episode's own last frame, not the reset frame
+    assert step_rewards(phi_mt1, cut, "potential-state").tolist() == [[1.0, 1.0, 1.0, -2.0]]
+    assert segment_returns(phi_mt1, [5], "potential-state").tolist() == [[-2.0]]
     with pytest.raises(ValueError, match="frames"):
         step_rewards(phi_mt1, torch.zeros(3, dtype=torch.bool), "potential")
