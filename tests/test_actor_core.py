@@ -10,15 +10,20 @@ from common.envs import make_env
 from common.models.factory import make_policy
 
 
-def test_segments_start_anywhere_in_an_episode_at_the_configured_mean_rate():
-    """Segment starts are drawn at random gaps: over 512 steps of 2 envs with segment_every=32 they are not
-    tied to multiples of 32 after a reset, and they come at about one per 32 steps per env."""
+def _core(chunk_len: int) -> RolloutCore:
+    """Two real Crafter envs and a tiny policy."""
     cfg = Config()
     cfg.policy.hidsize, cfg.policy.cnn_outsize, cfg.policy.heads, cfg.policy.memory_len = 32, 32, 2, 8
     cfg.policy.impala_chans, cfg.policy.space_to_depth = [4, 4, 4], 2
     envs = [make_env(cfg.env, seed=i) for i in range(2)]
     policy = make_policy(cfg.policy, envs[0].action_space).eval()
-    core = RolloutCore(envs, policy, "actor-0", chunk_len=64, segment_len=8, segment_every=32, seed=3)
+    return RolloutCore(envs, policy, "actor-0", chunk_len=chunk_len, segment_len=8, segment_every=32, seed=3)
+
+
+def test_segments_start_anywhere_in_an_episode_at_the_configured_mean_rate():
+    """Segment starts are drawn at random gaps: over 512 steps of 2 envs with segment_every=32 they are not
+    tied to multiples of 32 after a reset, and they come at about one per 32 steps per env."""
+    core = _core(chunk_len=64)
     starts = []
     for _ in range(8):
         _, segments = core.collect_chunk()
@@ -33,12 +38,7 @@ def test_segments_start_anywhere_in_an_episode_at_the_configured_mean_rate():
 
 
 def test_a_stop_request_ends_a_round_at_the_next_step_and_sends_nothing_half_filled():
-    cfg = Config()
-    cfg.policy.hidsize, cfg.policy.cnn_outsize, cfg.policy.heads, cfg.policy.memory_len = 32, 32, 2, 8
-    cfg.policy.impala_chans, cfg.policy.space_to_depth = [4, 4, 4], 2
-    envs = [make_env(cfg.env, seed=i) for i in range(2)]
-    policy = make_policy(cfg.policy, envs[0].action_space).eval()
-    core = RolloutCore(envs, policy, "actor-0", chunk_len=16, segment_len=8, segment_every=32, seed=3)
+    core = _core(chunk_len=16)
     chunks, _ = core.collect_chunk()
     assert len(chunks) == 2 and core.env_steps == 32
     asks = []
