@@ -47,6 +47,7 @@ def main(rank: int, world: int, address: str, out: str) -> None:
             pass
         else:
             raise SystemExit("rank > 0 was not released")
+    dist.barrier()                 # nothing in flight on either rank before the sockets close (else gloo may abort)
     dist.destroy_process_group()
 
 
