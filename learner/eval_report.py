@@ -31,7 +31,8 @@ def newest_reward_scorer(run_dir: str | Path, cfg: Config):
     state = torch.load(path, map_location="cpu", weights_only=True)
     # the net and ensemble as the checkpoint records them, whatever the config's defaults are now
     members = int(state.get("ensemble_size", reward_cfg.reward.ensemble_size))   # older checkpoints: the config's
-    trainer = RewardTrainer(dataclasses.replace(reward_cfg.reward, arch=state["arch"], ensemble_size=members),
+    trainer = RewardTrainer(dataclasses.replace(reward_cfg.reward, arch=state["arch"], ensemble_size=members,
+                                                form=state.get("form", "frame")),
                             json.loads(state["arch_kwargs"]))
     trainer.load_state_dict(state)
     return trainer.scorer()

@@ -1,7 +1,7 @@
 """Reward weights as a self-describing blob, and the scorer every consumer (learner, preference service) uses.
 
 The blob is safetensors bytes: tensors ``member<m>.<param>`` plus str -> str metadata that rebuilds the ensemble
-with no config — ``arch``, ``arch_kwargs`` (JSON), ``ensemble_size``, ``norm`` (JSON normalisation stats),
+with no config — ``arch``, ``arch_kwargs`` (JSON), ``ensemble_size``, ``form``, ``norm`` (JSON normalisation stats),
 ``version``, ``pref_seq`` (the last preference sequence number the weights have seen), ``random_response``.
 
 ``RewardScorer.score_steps(sequences)`` returns the normalised ensemble reward of each step, in the ensemble's
@@ -20,7 +20,7 @@ from common.weights_blob import WeightsBlobError, pack_state, unpack_state
 from common.models.reward_net import build_reward_net
 from reward_service.ensemble import RewardEnsemble
 from reward_service.normalise import RewardNormaliser
-from reward_service.reward_form import FORMS, segment_returns, step_rewards
+from reward_service.reward_form import check_form, segment_returns, step_rewards
 
 WEIGHTS_FORMAT = "hppg-reward/1"
 
@@ -65,9 +65,7 @@ class RewardScorer:
             arch_kwargs = json.loads(meta["arch_kwargs"])
             version, pref_seq = int(meta["version"]), int(meta["pref_seq"])
             normaliser = RewardNormaliser.from_json(meta["norm"], n_members)
-            form = meta.get("form", "frame")
-            if form not in FORMS:
-                raise ValueError(f"reward form {form!r}")
+            form = check_form(meta.get("form", "frame"))
         except (KeyError, ValueError, TypeError) as exc:
             raise RewardWeightsError(f"reward weights: bad metadata: {exc!r}") from None
         if not isinstance(arch_kwargs, dict) or not 1 <= n_members <= 64:

@@ -260,7 +260,7 @@ class RewardTrainer:
                              "prefs_trained": self.prefs_trained, "budget": self.budget,
                              "steps_at_publish": self.steps_at_publish, "pretrained": self.pretrained},
                 "published_val_loss": [[int(k), float(v)] for k, v in self.published_val_loss.items()],
-                **self.ensemble.describe()}   # arch, arch_kwargs, ensemble_size: the net this checkpoint holds
+                **self.ensemble.describe()}   # arch, arch_kwargs, ensemble_size, form: the net this checkpoint holds
 
     def load_state_dict(self, state: dict) -> None:
         form = state.get("form", "frame")   # checkpoints before reward.form held frame-form nets

@@ -86,6 +86,8 @@ def test_bad_blobs_are_rejected_with_clear_errors(trained):
         RewardScorer.from_weights(pack_state(tensors, {**meta, "arch": "resnet"}))
     with pytest.raises(RewardWeightsError, match="bad metadata"):
         RewardScorer.from_weights(pack_state(tensors, {k: v for k, v in meta.items() if k != "norm"}))
+    with pytest.raises(RewardWeightsError, match="reward form"):
+        RewardScorer.from_weights(pack_state(tensors, {**meta, "form": "delta"}))
     poisoned = dict(tensors)
     key = next(k for k in poisoned if k.endswith("weight"))
     poisoned[key] = torch.full_like(poisoned[key], float("nan"))
