@@ -17,6 +17,7 @@ from typing import Callable
 import numpy as np
 import torch
 
+from common.envs.pool import EnvWorkers, LocalEnvs
 from common.models import policy_api
 from common.video import encode_webm
 from common.wire import Segment, TrajChunk
@@ -64,7 +65,9 @@ class RolloutCore:
 
     def __init__(self, envs, policy, actor_id: str, chunk_len: int, segment_len: int, segment_every: int,
                  seed: int = 0, deterministic: bool = False):
-        self.envs, self.policy, self.actor_id = envs, policy, actor_id
+        """``envs``: a list of envs (stepped here) or a :mod:`common.envs.pool` pool (LocalEnvs, EnvWorkers)."""
+        self.envs = envs if isinstance(envs, (LocalEnvs, EnvWorkers)) else LocalEnvs(envs)
+        self.policy, self.actor_id = policy, actor_id
         self.chunk_len, self.segment_len, self.segment_every = chunk_len, segment_len, segment_every
         self.deterministic = deterministic
         self.record_segments = True   # the shell turns this off while nobody subscribes to segments
@@ -73,8 +76,8 @@ class RolloutCore:
         self.chunks_made = 0
         self.generator = torch.Generator().manual_seed(seed)
         self.episodes = EpisodeStats()
-        n = len(envs)
-        self._obs = [env.reset(seed=seed * 1000 + i)[0] for i, env in enumerate(envs)]
+        n = len(self.envs)
+        self._obs = self.envs.reset([seed * 1000 + i for i in range(n)])
         self._first = np.ones(n, bool)
         self._ep_return = np.zeros(n)
         self._ep_len = np.zeros(n, int)
@@ -88,7 +91,7 @@ class RolloutCore:
         self._segments_made = 0
         self._id_salt = os.urandom(8).hex()     # per process: a restarted actor's segment ids never repeat
         self._state = policy.initial_state(n)
-        self.seconds = {"inference": 0.0, "env_step": 0.0, "segments": 0.0}   # where collect_chunk's time went
+        self.seconds = {"inference": 0.0, "env_step": 0.0}   # where collect_chunk's time went
         self.stop_requested: Callable[[], bool] = lambda: False   # checked before every batched step
 
     def set_policy_version(self, version: int) -> None:
@@ -125,24 +128,23 @@ class RolloutCore:
             for head, a_b1 in action.items():
                 actions.setdefault(head, np.zeros((n, T), np.int64))[:, t] = a_b1[:, 0].numpy()
             self.seconds["inference"] += time.perf_counter() - started
-            for i, env in enumerate(self.envs):
-                env_action = int(action["action"][i, 0]) if set(action) == {"action"} else \
-                    {h: int(a[i, 0]) for h, a in action.items()}
-                started = time.perf_counter()
+            env_actions = [int(action["action"][i, 0]) if set(action) == {"action"} else
+                           {h: int(a[i, 0]) for h, a in action.items()} for i in range(n)]
+            for i in range(n):
                 self._maybe_start_segment(i)
+            started = time.perf_counter()
+            steps = self.envs.step(env_actions, [r is not None for r in self._recorders])
+            self.seconds["env_step"] += time.perf_counter() - started   # step, any reset, views for clips
+            for i, step in enumerate(steps):
                 recorder = self._recorders[i]
-                if recorder is not None:
-                    recorder.obs.append(self._obs[i])
-                    recorder.view.append(env.view())
-                stepped = time.perf_counter()
-                self.seconds["segments"] += stepped - started
-                obs, reward, terminated, truncated, info = env.step(env_action)
-                reward_nt[i, t] = reward
-                self._ep_return[i] += reward
+                reward_nt[i, t] = step.reward
+                self._ep_return[i] += step.reward
                 self._ep_len[i] += 1
                 self._ep_step[i] += 1
                 if recorder is not None:
-                    recorder.rewards.append(reward)
+                    recorder.obs.append(self._obs[i])
+                    recorder.view.append(step.view_hwc)
+                    recorder.rewards.append(step.reward)
                     if len(recorder.obs) == self.segment_len:
                         segments.append(self._finish_segment(i, recorder))
                         self._recorders[i] = None
@@ -150,17 +152,15 @@ class RolloutCore:
                 else:
                     self._steps_to_segment[i] -= 1
                 self._first[i] = False
-                if terminated or truncated:
+                if step.terminated or step.truncated:
                     finished[i].append((float(self._ep_return[i]), int(self._ep_len[i])))
-                    self._record_episode(i, info)
+                    self._record_episode(i, step.achievements)
                     self._ep_return[i], self._ep_len[i], self._ep_step[i] = 0.0, 0, 0
                     if self._recorders[i] is not None:   # segments never straddle an episode boundary
                         self._recorders[i] = None
                         self._draw_segment_gap(i)
-                    obs, _ = env.reset()
                     self._first[i] = True
-                self._obs[i] = obs
-                self.seconds["env_step"] += time.perf_counter() - stepped   # step, bookkeeping and any reset
+                self._obs[i] = step.obs_hwc
         self.env_steps += n * T
         heads = list(actions)
         chunks = []
@@ -194,9 +194,9 @@ class RolloutCore:
                              obs_thwc=np.stack(rec.obs).astype(np.uint8), view_thwc=np.stack(rec.view).astype(np.uint8),
                              env_reward_t=np.asarray(rec.rewards, np.float32))
 
-    def _record_episode(self, i: int, info: dict) -> None:
+    def _record_episode(self, i: int, achievements: dict | None) -> None:
         self.episodes.returns.append(float(self._ep_return[i]))
         self.episodes.lengths.append(int(self._ep_len[i]))
-        for name, count in (info.get("achievements") or {}).items():
+        for name, count in (achievements or {}).items():
             if count:
                 self.episodes.achievements[name] = self.episodes.achievements.get(name, 0) + 1

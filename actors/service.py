@@ -19,7 +19,7 @@ import torch
 
 from actors.core import RolloutCore, RolloutInterrupted, SegmentFrames
 from common.config import build_arg_parser, parse_config, save_resolved
-from common.envs import make_env
+from common.envs.pool import make_envs
 from common.models.factory import make_policy
 from actors.flow import ChunkCredit
 from common.transport import Node, WeightsFollower, alive_nodes
@@ -90,8 +90,9 @@ def main(argv: list[str]) -> int:
     save_resolved(cfg, cfg.run.run_dir, f"actor.{args.id}")
     torch.set_num_threads(1)
     seed = cfg.run.seed * 7919 + sum(map(ord, args.id))
-    envs = [make_env(cfg.env, seed=seed + i) for i in range(cfg.actor.envs_per_actor)]
-    policy = make_policy(cfg.policy, envs[0].action_space).eval()
+    # env workers are spawned before the Zenoh session opens (a fork after it hangs; spawn is safe either way)
+    envs = make_envs(cfg.env, [seed + i for i in range(cfg.actor.envs_per_actor)], cfg.actor.env_workers)
+    policy = make_policy(cfg.policy, envs.action_space).eval()
     core = RolloutCore(envs, policy, args.id, cfg.actor.chunk_len, cfg.actor.segment_len, cfg.actor.segment_every,
                        seed=seed, deterministic=cfg.actor.deterministic)
 
@@ -140,6 +141,7 @@ def main(argv: list[str]) -> int:
         if segment_sender is not None:
             segment_sender.close()
         node.close()
+        envs.close()
     return 0
 
 

@@ -6,29 +6,34 @@ import pytest
 
 from actors.core import RolloutCore, RolloutInterrupted
 from common.config import Config
-from common.envs import make_env
+from common.envs.pool import make_envs
 from common.models.factory import make_policy
 
 
-def _core(chunk_len: int) -> RolloutCore:
-    """Two real Crafter envs and a tiny policy."""
+def _core(chunk_len: int, workers: int = 0) -> RolloutCore:
+    """Two real Crafter envs (here, or in ``workers`` worker processes) and a tiny policy."""
     cfg = Config()
     cfg.policy.hidsize, cfg.policy.cnn_outsize, cfg.policy.heads, cfg.policy.memory_len = 32, 32, 2, 8
     cfg.policy.impala_chans, cfg.policy.space_to_depth = [4, 4, 4], 2
-    envs = [make_env(cfg.env, seed=i) for i in range(2)]
-    policy = make_policy(cfg.policy, envs[0].action_space).eval()
+    envs = make_envs(cfg.env, [0, 1], workers)
+    policy = make_policy(cfg.policy, envs.action_space).eval()
     return RolloutCore(envs, policy, "actor-0", chunk_len=chunk_len, segment_len=8, segment_every=32, seed=3)
 
 
-def test_segments_start_anywhere_in_an_episode_at_the_configured_mean_rate():
+@pytest.mark.parametrize("workers", [0, 2], ids=["envs_here", "env_workers"])
+def test_segments_start_anywhere_in_an_episode_at_the_configured_mean_rate(workers):
     """Segment starts are drawn at random gaps: over 512 steps of 2 envs with segment_every=32 they are not
-    tied to multiples of 32 after a reset, and they come at about one per 32 steps per env."""
-    core = _core(chunk_len=64)
+    tied to multiples of 32 after a reset, and they come at about one per 32 steps per env. Envs stepped in
+    worker processes give the same: their viewing frames come back with the steps."""
+    core = _core(chunk_len=64, workers=workers)
     starts = []
     for _ in range(8):
-        _, segments = core.collect_chunk()
+        chunks, segments = core.collect_chunk()
         starts += [s.start_step for s in segments]
-        assert all(s.obs_thwc.shape[0] == 8 for s in segments)
+        assert all(s.obs_thwc.shape[0] == 8 and s.view_thwc.shape == (8, 256, 256, 3) for s in segments)
+        assert [c.obs_thwc.shape for c in chunks] == [(64, 64, 64, 3)] * 2
+    assert core.episodes.returns and len(core.episodes.returns) == len(core.episodes.lengths)   # ends reset
+    core.envs.close()
     steps_per_env = 8 * 64
     # about steps/segment_every segments per env, less those cut by an episode end
     assert 0.5 * 2 * steps_per_env / 32 <= len(starts) <= 1.2 * 2 * steps_per_env / 32, len(starts)
