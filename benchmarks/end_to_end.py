@@ -1,14 +1,16 @@
 """Env steps trained per second by `launch.py all` on Crafter ÷ raw env stepping (target ≥ 0.5).
 
-In one run, one after the other: (1) `launch.py all` with a synthetic labeller, its trained-steps rate taken from the
-learner's metrics between its first and last iteration (start-up excluded); (2) the same number of actor
-processes stepping Crafter with random actions and nothing else, for the same wall time.
+In one run, one after the other: (1) `launch.py all` with a synthetic labeller (the default actor layout unless
+``--actors`` or ``--set`` change it), its trained-steps rate taken from the learner's metrics between its first and
+last iteration (start-up excluded); (2) the raw env ceiling: one process per core (``--raw-processes``) stepping
+Crafter with random actions and nothing else, for a third of that wall time (at most a minute).
 """
 from __future__ import annotations
 
 import argparse
 import json
 import multiprocessing as mp
+import os
 import tempfile
 import time
 from pathlib import Path
@@ -43,7 +45,8 @@ def raw_rate(processes: int, seconds: float) -> float:
 
 
 def hppg_rate(run_dir: Path, actors: int, steps: int, overrides: list[str]) -> tuple[float, dict]:
-    launch("all", "--run-dir", str(run_dir), "--labeller", "synthetic", "--num-actors", str(actors),
+    layout = ["--num-actors", str(actors)] if actors else []
+    launch("all", "--run-dir", str(run_dir), "--labeller", "synthetic", *layout,
            "--max-env-steps", str(steps), *(f"--set={o}" for o in overrides))
     lines = [json.loads(x) for x in (run_dir / "metrics" / "learner.jsonl").read_text().splitlines()]
     lines = [x for x in lines if "step" in x and "time" in x]
@@ -55,7 +58,9 @@ def hppg_rate(run_dir: Path, actors: int, steps: int, overrides: list[str]) -> t
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--quick", action="store_true", help="a shorter run")
-    parser.add_argument("--actors", type=int, default=2)
+    parser.add_argument("--actors", type=int, default=0, help="actor processes (default: actor.num_actors)")
+    parser.add_argument("--raw-processes", type=int, default=os.cpu_count() or 1,
+                        help="processes stepping random actions for the raw ceiling (default: one per core)")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE",
                         help="passed to launch.py all, e.g. --set learner.device=cuda")
     args = parser.parse_args()
@@ -64,9 +69,9 @@ def main() -> None:
         started = time.monotonic()
         trained, summary = hppg_rate(Path(tmp) / "run", args.actors, steps, args.overrides)
         wall = time.monotonic() - started
-    raw = raw_rate(args.actors, min(60.0, wall / 3))
+    raw = raw_rate(args.raw_processes, min(60.0, wall / 3))
     report("end_to_end", trained / raw, 0.5, trained_steps_per_s=round(trained, 1), raw_steps_per_s=round(raw, 1),
-           actors=args.actors, env_steps=summary["env_steps"], wall_seconds=round(wall, 1),
+           actors=args.actors or "default", raw_processes=args.raw_processes, env_steps=summary["env_steps"], wall_seconds=round(wall, 1),
            labels_stored=summary["labels_stored"], overrides=args.overrides, quick=args.quick)
 
 

@@ -122,7 +122,8 @@ class ActorConfig:
                                  # about 20 % less CPU per step: the choice where the run gets one core)
     envs_per_actor: int = 8      # environments stepped in lockstep by one actor (one batched policy call a step)
     env_workers: int = 0         # processes an actor's envs are shared among, stepping at once (0 = in the actor's
-                                 # own process; Crafter is pure Python, so one process steps its envs on one core)
+                                 # own process; at most one per env; Crafter is pure Python, so one process steps
+                                 # its envs on one core)
     chunk_len: int = 64          # steps per trajectory chunk sent to the learner
     segment_len: int = 25        # steps per clip offered for labelling
     segment_every: int = 400     # mean steps between segment starts per env, at random gaps: the label budget
@@ -142,9 +143,8 @@ class ActorConfig:
                 raise ConfigError(f"actor.{name} must be >= 1, got {getattr(self, name)}")
         if self.chunks_ahead < 0:
             raise ConfigError(f"actor.chunks_ahead must be >= 0, got {self.chunks_ahead}")
-        if not 0 <= self.env_workers <= self.envs_per_actor:
-            raise ConfigError(f"actor.env_workers must be in [0, actor.envs_per_actor={self.envs_per_actor}], "
-                              f"got {self.env_workers}")
+        if self.env_workers < 0:
+            raise ConfigError(f"actor.env_workers must be >= 0, got {self.env_workers}")
 
 
 @dataclass

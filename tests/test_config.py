@@ -46,7 +46,6 @@ def test_resolved_config_saved_and_reloadable(tmp_path):
     (["--set", "transport.mode=satellite"], "transport.mode"),
     (["--set", "actor.chunks_ahead=-1"], "actor.chunks_ahead"),
     (["--set", "actor.env_workers=-1"], "actor.env_workers"),
-    (["--set", "actor.env_workers=99"], "actor.env_workers"),
     (["--set", "reward.pretrain=perhaps"], "reward.pretrain"),
     (["--set", "policy.impala_blocks=0"], "policy.impala_blocks"),
     (["--set", "policy.space_to_depth=3"], "policy.space_to_depth"),
