@@ -117,6 +117,12 @@ def run_arm(arm: Arm, base: Path, steps: int, seed: int, episodes: str, extra: l
     return result
 
 
+def arms_done(base: Path) -> list[dict]:
+    """Every arm done in ``base`` (tagged variants included), in the order they finished."""
+    done = sorted(base.glob("*/arm.json"), key=lambda p: p.stat().st_mtime)
+    return [{**reward_training(p.parent), **json.loads(p.read_text())} for p in done]
+
+
 def plot(path: Path, results: list[dict], random_return: float) -> None:
     import matplotlib
     matplotlib.use("Agg")
@@ -203,18 +209,16 @@ def main(argv: list[str] | None = None) -> None:
             random_file.write_text(json.dumps(evaluate("--random", "--episodes", episodes, "--no-video", "--out",
                                                        str(base / "random-eval"))))
         random_score = json.loads(random_file.read_text())
-        results = []
-        if args.summarise:   # every arm done in DIR, tagged variants included, in the order they finished
-            done = sorted(base.glob("*/arm.json"), key=lambda p: p.stat().st_mtime)
-            results = [{**reward_training(p.parent), **json.loads(p.read_text())} for p in done]
+        results = arms_done(base) if args.summarise else []
         for seed in [] if args.summarise else args.seeds:
             for arm in args.plan:
                 shared = args.tag and not arm.teacher      # a variant is judged against the defaults' PPG
                 results.append(run_arm(arm, base, args.steps, seed, episodes, [] if shared else extra))
                 print(json.dumps({k: v for k, v in results[-1].items() if k != "curve"}), flush=True)
-        if args.keep:
-            (base / "arms.jsonl").write_text("".join(json.dumps(r) + "\n" for r in results))
-            plot(base / "return_vs_steps.png", results, random_score["mean_return"])
+        if args.keep:   # the file and the plot cover every arm done in DIR, from earlier invocations too
+            everything = arms_done(base)
+            (base / "arms.jsonl").write_text("".join(json.dumps(r) + "\n" for r in everything))
+            plot(base / "return_vs_steps.png", everything, random_score["mean_return"])
     finish(results, random_score, args)
 
 

@@ -197,6 +197,20 @@ def test_label_efficiency_curve_weights_each_iteration_by_its_episodes(tmp_path)
     assert le.training_curve(tmp_path, bins=2) == [(2000, 2.5), (4000, 5.0)]
 
 
+def test_label_efficiency_plots_every_arm_done_in_the_keep_dir_not_only_this_invocations(tmp_path):
+    """A second invocation (another --tag, or --arms) adds its arms to the table file and plot of the first."""
+    import json
+    import os
+    import label_efficiency as le
+    for age, name in ((200, "true-reward-s0"), (100, "oracle-1000-disagreement+lr-s0")):
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "arm.json").write_text(json.dumps({"arm": name[:-3], "seed": 0, "curve": [[1, 2.0]]}))
+        os.utime(tmp_path / name / "arm.json", (1e9 - age, 1e9 - age))
+    done = le.arms_done(tmp_path)
+    assert [r["arm"] for r in done] == ["true-reward", "oracle-1000-disagreement+lr"]   # in the order they ended
+    assert done[0]["reward_val_acc"] is None and done[0]["curve"] == [[1, 2.0]]       # no reward model there
+
+
 @pytest.mark.parametrize("argv, setting", [(["--labels", "0"], "--labels"), (["--labels", "many"], "--labels"),
                                            (["--noisy", "grumpy"], "--noisy"), (["--arms", "oracle-7-random"], "--arms"),
                                            (["--steps", "10"], "--steps"), (["--summarise"], "--summarise")])
