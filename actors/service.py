@@ -101,6 +101,7 @@ def main(argv: list[str]) -> int:
         "episodes": len(core.episodes.returns),
         "mean_return_last20": (sum(core.episodes.returns[-20:]) / len(core.episodes.returns[-20:])
                                if core.episodes.returns else 0.0),
+        "seconds/env_workers_cpu": envs.worker_cpu_seconds(),   # their CPU is not in seconds/process_cpu
         **{f"seconds/{part}": s for part, s in core.seconds.items()}})
     segment_sender: SegmentSender | None = None
     try:

@@ -6,12 +6,12 @@ Runs the system (by default with the synthetic labeller and the reward model in 
 
 - learner: ``prepare`` (critic and prior forward, GAE), ``policy_phase``, ``aux_phase``, ``reward_scoring`` (at
   take), ``score_on_arrival`` (drain thread), ``publish`` (weights), and ``waited_for_chunks_s``;
-- actors (summed): ``inference``, ``env_step`` (step and resets), ``segments`` (viewing frames), ``publish``,
-  ``load_weights``, and ``waited_for_weights_s``.
+- actors (summed): ``inference``, ``env_step`` (steps, resets and the viewing frames segments ask for; with
+  ``actor.env_workers`` the wait for the workers), ``publish``, ``load_weights``, and ``waited_for_weights_s``.
 
 Prints one JSON line: per part, seconds per 1k env steps and share of that process's wall time, and every
-service's process CPU seconds per 1k env steps (``seconds/process_cpu``: what each costs the host, whatever the
-contention).
+service's process CPU seconds per 1k env steps (``seconds/process_cpu``, an actor's with its env workers'
+``seconds/env_workers_cpu``: what each costs the host, whatever the contention).
 """
 from __future__ import annotations
 
@@ -23,7 +23,7 @@ from pathlib import Path
 from _common import launch
 
 LEARNER_PARTS = ("prepare", "policy_phase", "aux_phase", "reward_scoring", "score_on_arrival", "publish")
-ACTOR_PARTS = ("inference", "env_step", "segments", "publish", "load_weights")
+ACTOR_PARTS = ("inference", "env_step", "publish", "load_weights")
 
 
 def breakdown(summary: dict) -> dict:
@@ -43,8 +43,9 @@ def breakdown(summary: dict) -> dict:
         secs = sum(a.get(key, 0.0) for a in actors)
         result["actors"][part.removesuffix("_s")] = {"s_per_1k_steps": round(1000 * secs / steps, 3),
                                                      "share": round(secs / (wall * max(1, len(actors))), 3)}
-    result["process_cpu_s_per_1k_steps"] = {
-        name: round(1000 * c.get("seconds/process_cpu", 0.0) / steps, 3) for name, c in sorted(nodes.items())}
+    result["process_cpu_s_per_1k_steps"] = {   # an actor's env workers are part of what it costs
+        name: round(1000 * (c.get("seconds/process_cpu", 0.0) + c.get("seconds/env_workers_cpu", 0.0)) / steps, 3)
+        for name, c in sorted(nodes.items())}
     return result
 
 

@@ -131,7 +131,7 @@ def test_time_breakdown_reports_each_part_per_1k_steps_and_share_of_wall():
     summary = {"env_steps": 2000, "wall_seconds": 100.0, "nodes": {
         "learner/learner": {"seconds/policy_phase": 40.0, "waited_for_chunks_s": 10.0, "seconds/process_cpu": 60.0},
         "actor/actor-0": {"seconds/env_step": 30.0, "waited_for_weights_s": 20.0, "seconds/process_cpu": 35.0},
-        "actor/actor-1": {"seconds/env_step": 10.0, "seconds/process_cpu": 15.0}}}
+        "actor/actor-1": {"seconds/env_step": 10.0, "seconds/process_cpu": 5.0, "seconds/env_workers_cpu": 10.0}}}
     got = time_breakdown.breakdown(summary)
     assert got["learner"]["policy_phase"] == {"s_per_1k_steps": 20.0, "share": 0.4}
     assert got["learner"]["waited_for_chunks"] == {"s_per_1k_steps": 5.0, "share": 0.1}

@@ -30,6 +30,7 @@ def test_workers_step_every_env_render_views_where_asked_and_reset_where_an_epis
         first_workers, first_local = workers.reset([50, 51, 52]), local.reset([50, 51, 52])
         assert all((a == b).all() for a, b in zip(first_workers, first_local))
         assert not (first_workers[0] == first_workers[1]).all()         # each env has its own world
+        cpu_before = workers.worker_cpu_seconds()
         for t in range(22):
             steps = workers.step([NOOP] * 3, [False, True, False])
             assert len(steps) == 3
@@ -42,6 +43,7 @@ def test_workers_step_every_env_render_views_where_asked_and_reset_where_an_epis
                 assert all(isinstance(s.achievements, dict) and "collect_wood" in s.achievements for s in steps)
             else:
                 assert all(s.achievements is None for s in steps)
+        assert workers.worker_cpu_seconds() > cpu_before and local.worker_cpu_seconds() == 0.0   # reset + 66 steps
     finally:
         workers.close()
         local.close()

@@ -13,6 +13,7 @@ the actor and its own children only; nothing from the network is unpickled.
 from __future__ import annotations
 
 import multiprocessing as mp
+import os
 import signal
 import traceback
 from dataclasses import dataclass
@@ -64,6 +65,9 @@ class LocalEnvs:
     def close(self) -> None:
         for env in self.envs:
             env.close()
+
+    def worker_cpu_seconds(self) -> float:
+        return 0.0     # no workers: the envs' CPU is the actor process's own
 
 
 class EnvWorkerError(RuntimeError):
@@ -156,6 +160,18 @@ class EnvWorkers:
         if status != "ok":
             raise EnvWorkerError(f"env worker {k} failed:\n{payload}")
         return payload
+
+    def worker_cpu_seconds(self) -> float:
+        """CPU seconds the live workers used so far (user + system, from /proc; 0 where it cannot be read)."""
+        total = 0
+        for proc in self._procs:
+            try:
+                with open(f"/proc/{proc.pid}/stat") as f:
+                    fields = f.read().rsplit(") ", 1)[1].split()
+                total += int(fields[11]) + int(fields[12])    # utime, stime (stat fields 14 and 15)
+            except (OSError, IndexError, ValueError):
+                pass
+        return total / os.sysconf("SC_CLK_TCK")
 
     def _exited(self, k: int) -> EnvWorkerError:
         self._procs[k].join(1.0)
