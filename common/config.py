@@ -176,7 +176,8 @@ class LearnerConfig:
     value_epochs: int = 1        # E_V
     aux_epochs: int = 1          # E_aux (table 3.2: 5; an aux phase costs E_aux × (policy + critic) passes per batch)
     aux_every: int = 4           # N_π: policy iterations per aux phase (table 3.2 "wake cycles pr. auxiliary": 2)
-    aux_fraction: float = 1.0    # share of B's chunks (drawn at random, whole minibatches) an aux phase trains on
+    aux_fraction: float = 0.25   # share of B's chunks (drawn at random, whole minibatches) an aux phase trains on
+                                 # (Crafter: a quarter, so the aux phase costs a quarter of a policy phase per batch)
     max_grad_norm: float = 5.0   # gradient-norm clip (table 3.2)
     normalize_advantages: bool = True  # advantages to mean 0 / std 1 over each batch
     normalize_rewards: bool = True     # divide rewards by the running std of discounted returns (official PPG)
