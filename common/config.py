@@ -154,8 +154,8 @@ class LearnerConfig:
     reward: str = "model"        # model (reward service) | env (true reward; baselines only)
     batch_chunks: int = 16       # chunks per policy-phase iteration (one new policy version each)
     minibatch_chunks: int = 4    # whole chunks per minibatch (never flattened steps)
-    lr: float = 1e-3             # policy Adam lr (from scratch, where E_π = 1 makes 4 steps per batch; fine-tuning
-                                 # VPT: 2e-5, deploy/vpt-finetune.toml)
+    lr: float = 3e-4             # policy Adam lr (from scratch; fine-tuning VPT: 2e-5, deploy/vpt-finetune.toml;
+                                 # 1e-3 learned faster early but its entropy fell sooner, docs/architecture.md)
     critic_lr: float = 3e-4      # disjoint critic's Adam lr
     # the disjoint critic's size: policy.* settings (JSON) that differ from the policy's; "{}" = the same model.
     # Predicting the value needs less width than acting (vpt_small only; arch=vpt's critic is the .model's).
