@@ -79,11 +79,10 @@ def _serve(conn, env_cfg: EnvConfig, seeds: list[int]) -> None:
     ("close",) or the actor's end of the pipe closes."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)      # the actor stops its workers; a group signal must not
     signal.signal(signal.SIGTERM, signal.SIG_IGN)     # kill them under a round in progress
-    from common.envs import make_env
-    envs = []
+    envs = None
     try:
-        envs = [make_env(env_cfg, seed=seed) for seed in seeds]
-        conn.send(("ok", envs[0].action_space))
+        envs = make_envs(env_cfg, seeds, workers=0)     # the worker's share, stepped as an actor would step it
+        conn.send(("ok", envs.action_space))
         while True:
             try:
                 msg = conn.recv()
@@ -91,19 +90,15 @@ def _serve(conn, env_cfg: EnvConfig, seeds: list[int]) -> None:
                 break
             if msg[0] == "close":
                 break
-            if msg[0] == "reset":
-                reply = [env.reset(seed=s)[0] for env, s in zip(envs, msg[1], strict=True)]
-            else:
-                reply = [step_env(env, a, v) for env, a, v in zip(envs, msg[1], msg[2], strict=True)]
-            conn.send(("ok", reply))
+            conn.send(("ok", envs.reset(msg[1]) if msg[0] == "reset" else envs.step(msg[1], msg[2])))
     except Exception:
         try:
             conn.send(("error", traceback.format_exc()))
         except (BrokenPipeError, OSError):
             pass
     finally:
-        for env in envs:
-            env.close()
+        if envs is not None:
+            envs.close()
 
 
 class EnvWorkers:
