@@ -153,7 +153,8 @@ class LearnerConfig:
     max_policy_lag: int = 4      # chunks older than this many policy versions are dropped and counted
     reward: str = "model"        # model (reward service) | env (true reward; baselines only)
     batch_chunks: int = 16       # chunks per policy-phase iteration (one new policy version each)
-    minibatch_chunks: int = 4    # whole chunks per minibatch (never flattened steps)
+    minibatch_chunks: int = 2    # whole chunks per minibatch (never flattened steps); with E_π = 2, 16 policy steps
+                                 # per batch, as SB3 PPO's 4 epochs of 4 (docs/architecture.md "Presets")
     lr: float = 3e-4             # policy Adam lr (from scratch; fine-tuning VPT: 2e-5, deploy/vpt-finetune.toml;
                                  # 1e-3 learned faster early but its entropy fell sooner, docs/architecture.md)
     critic_lr: float = 3e-4      # disjoint critic's Adam lr
@@ -172,7 +173,8 @@ class LearnerConfig:
     kl_prior_coef: float = 0.0   # λ of λ·KL(π_prior ‖ π) (VPT fine-tuning: 0.2; 0 = no prior, from scratch)
     kl_prior_decay: float = 0.9995  # λ multiplied by this after every iteration (VPT: 0.9995)
     beta_clone: float = 1.0      # β_clone of the aux phase's KL(π_before_aux ‖ π) (PPG: 1)
-    policy_epochs: int = 1       # E_π (table 3.2 and official PPG: 1; the aux phase re-uses the batch)
+    policy_epochs: int = 2       # E_π (table 3.2 and official PPG: 1, deploy/vpt-finetune.toml; on Crafter 2 learned
+                                 # more per CPU-second: docs/architecture.md "Presets")
     value_epochs: int = 1        # E_V
     aux_epochs: int = 1          # E_aux (table 3.2: 5; an aux phase costs E_aux × (policy + critic) passes per batch)
     aux_every: int = 4           # N_π: policy iterations per aux phase (table 3.2 "wake cycles pr. auxiliary": 2)
