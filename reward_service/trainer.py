@@ -225,11 +225,15 @@ class RewardTrainer:
 
     def should_publish(self) -> bool:
         """Publish when the model beats the published one on the same validation pairs (checked at each
-        evaluation), or ``publish_every`` steps passed."""
+        evaluation), or ``publish_every`` steps passed. A published model with none of its validation pairs left
+        to judge it by (the first one goes out before any pair is held out) is replaced at the first evaluation
+        that has validation pairs: otherwise the policy would train on a model of a handful of labels for
+        ``publish_every`` steps, which on a shared CPU is most of a run."""
         if self.step == 0 or self.step == self.steps_at_publish:
             return False
         ev = self.last_eval
-        if ev.get("step") == self.step and "gate_loss" in ev and ev["gate_loss"] < ev["gate_published_loss"]:
+        if ev.get("step") == self.step and "val_loss" in ev and (
+                "gate_loss" not in ev or ev["gate_loss"] < ev["gate_published_loss"]):
             return True
         return self.step - self.steps_at_publish >= self.cfg.publish_every or self.version == 0
 

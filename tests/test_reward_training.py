@@ -247,6 +247,40 @@ def test_bad_reward_settings_fail_naming_the_setting():
         RewardTrainer(bad_arch, net_kwargs(bad_arch))
 
 
+def test_a_model_published_before_any_validation_pair_is_replaced_at_the_first_validation():
+    """The first weights go out after min_prefs labels, before any pair is held out; with no pairs to judge
+    them by, the gate must not leave them published until publish_every steps have passed."""
+    cfg = tiny_cfg(val_fraction=0.5, eval_max_pairs=8, eval_every=10_000, publish_every=10_000, steps_per_pref=0)
+    trainer = RewardTrainer(cfg, net_kwargs(cfg), seed=0)
+    samples = known_reward_preferences(120, segment_len=4, side=16, seed=4)
+    train_only = [s for s in samples if not is_validation(trainer.seed, s.seq, cfg.val_fraction)]
+    for sample in train_only[:6]:
+        trainer.add(sample)
+    trainer.budget = 2
+    trainer.train_some(2)
+    assert "val_loss" not in trainer.evaluate() and trainer.should_publish()   # version 0 goes out unjudged
+    trainer.export_weights()
+    assert trainer.version == 1 and trainer.published_val_loss == {}
+    trainer.budget = 3
+    trainer.train_some(3)
+    trainer.evaluate()
+    assert not trainer.should_publish()                         # still no validation pair: nothing to go by
+    added = {s.seq for s in train_only[:6]}
+    for sample in samples:
+        if sample.seq not in added:
+            trainer.add(sample)
+    trainer.budget = 3
+    trainer.train_some(3)
+    ev = trainer.evaluate()
+    assert "val_loss" in ev and "gate_loss" not in ev and trainer.should_publish()
+    trainer.export_weights()
+    assert trainer.version == 2 and len(trainer.published_val_loss) == 8
+    trainer.budget = 1
+    trainer.train_some(1)
+    trainer.evaluate()
+    assert "gate_loss" in trainer.last_eval                     # from now on the gate judges on those pairs
+
+
 def test_publishing_gate_compares_on_the_published_models_own_validation_pairs():
     """The newest-pairs validation window moves: hard new pairs make its loss higher although the model got
     better on the pairs it was judged on. The gate must compare like with like and publish the better model."""
