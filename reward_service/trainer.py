@@ -6,7 +6,8 @@ The shell feeds preferences in sequence order with :meth:`RewardTrainer.add`; ea
 adapts each member's L2 strength, and refits the reward normalisation on recent segments.  :meth:`should_publish`
 says when the weights are worth publishing (validation improved, or ``publish_every`` steps passed; "improved" is
 judged on one fixed set — the validation pairs the published model was scored on, with its per-pair losses kept
-— because the newest-pairs window moves and its losses are not comparable from one evaluation to the next), and
+— because the newest-pairs window moves and its losses are not comparable from one evaluation to the next; a
+published model with none of those pairs left is replaced at the first evaluation that has validation pairs), and
 :meth:`export_weights` stamps a new version.  :meth:`state_dict` / :meth:`load_state_dict` checkpoint everything
 needed to resume (ensemble, optimiser, L2 strengths, normaliser, counters, last sequence number).
 """
