@@ -91,8 +91,8 @@ class PolicyConfig:
     impala_width: int = 1       # vpt_small: multiplier on impala_chans (VPT 1x uses 4)
     impala_chans: list[int] = field(default_factory=lambda: [8, 16, 16])  # vpt_small: ImpalaCNN stack widths (2.5× cheaper to train than 16,32,32 on a CPU)
     impala_blocks: int = 1      # vpt_small: residual blocks per ImpalaCNN stack (VPT: 2; each costs 2 convs)
-    cnn_outsize: int = 256      # vpt_small: ImpalaCNN output features (VPT: 256)
-    hidsize: int = 256          # vpt_small: transformer width (VPT 1x: 1024)
+    cnn_outsize: int = 128      # vpt_small: ImpalaCNN output features (VPT: 256)
+    hidsize: int = 128          # vpt_small: transformer width (VPT 1x: 1024; 256 learned no more on Crafter)
     n_blocks: int = 1           # vpt_small: recurrent transformer blocks (VPT: 4)
     heads: int = 4              # vpt_small: attention heads (hidsize / heads = head dim)
     memory_len: int = 32        # vpt_small: frames each step attends to, itself included (VPT: 128)
@@ -160,7 +160,7 @@ class LearnerConfig:
     critic_lr: float = 3e-4      # disjoint critic's Adam lr
     # the disjoint critic's size: policy.* settings (JSON) that differ from the policy's; "{}" = the same model.
     # Predicting the value needs less width than acting (vpt_small only; arch=vpt's critic is the .model's).
-    critic_policy: str = '{"hidsize": 128, "cnn_outsize": 128, "heads": 2, "impala_chans": [4, 8, 8]}'
+    critic_policy: str = '{"heads": 2, "impala_chans": [4, 8, 8]}'
     aux_lr: float = 3e-4         # aux-phase Adam lr (its own optimiser, as official PPG)
     weight_decay: float = 0.0    # Adam weight decay (VPT RL used 0.04)
     gamma: float = 0.99          # discount γ (table 3.2)

@@ -98,5 +98,5 @@ def test_critic_policy_sizes_the_disjoint_critic_only():
     cfg = _load("--set", 'learner.critic_policy={"hidsize": 64, "heads": 2, "impala_chans": [4, 8, 8]}')
     critic = critic_policy_config(cfg)
     assert (critic.hidsize, critic.heads, critic.impala_chans) == (64, 2, [4, 8, 8])
-    assert critic.memory_len == cfg.policy.memory_len and cfg.policy.hidsize == 256   # the policy is untouched
+    assert critic.memory_len == cfg.policy.memory_len and cfg.policy.hidsize == 128   # the policy is untouched
     assert critic_policy_config(_load("--set", "learner.critic_policy={}")) == cfg.policy   # {}: the policy's own
