@@ -152,6 +152,8 @@ class LearnerConfig:
     max_env_steps: int = 0       # stop once this many env steps were trained on (0 = run until stopped)
     max_policy_lag: int = 4      # chunks older than this many policy versions are dropped and counted
     reward: str = "model"        # model (reward service) | env (true reward; baselines only)
+    reward_disagreement_coef: float = 0.0  # κ: r̂ = mean − κ·std of the reward members' z-scores, paying less where
+                                           # the ensemble disagrees (against reward hacking; 0 = the plain mean)
     batch_chunks: int = 16       # chunks per policy-phase iteration (one new policy version each)
     minibatch_chunks: int = 2    # whole chunks per minibatch (never flattened steps); with E_π = 2, 16 policy steps
                                  # per batch, as SB3 PPO's 4 epochs of 4 (docs/architecture.md "Presets")
@@ -214,7 +216,7 @@ class LearnerConfig:
             if getattr(self, name) < 1:
                 raise ConfigError(f"learner.{name} must be >= 1, got {getattr(self, name)}")
         for name in ("value_epochs", "aux_epochs", "wait_for_labels", "max_policy_lag", "max_env_steps",
-                     "checkpoint_every_s"):
+                     "checkpoint_every_s", "reward_disagreement_coef"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"learner.{name} must be >= 0, got {getattr(self, name)}")
         if not 0.0 <= self.gamma <= 1.0 or not 0.0 <= self.gae_lambda <= 1.0:

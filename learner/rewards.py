@@ -63,8 +63,9 @@ class SeedGate:
 class ChunkRewards:
     """Pure core: score chunks with a swappable scorer; re-score what an older scorer scored."""
 
-    def __init__(self, mode: str):
+    def __init__(self, mode: str, disagreement_coef: float = 0.0):
         self.mode = mode
+        self.disagreement_coef = disagreement_coef   # learner.reward_disagreement_coef (RewardNormaliser.apply)
         self.scorer = None                 # reward_service.scoring.RewardScorer, swapped whole by set_scorer
         self.frames_scored = 0             # steps scored by the reward model (arrival + re-scoring)
 
@@ -93,7 +94,7 @@ class ChunkRewards:
         # each chunk's frames o_0 … o_T (its next_obs last) and where o_{t+1} starts an episode: r̂ in the model's form
         sequences = [(np.concatenate([c.obs_thwc, c.next_obs_hwc[None]]),
                       np.append(np.asarray(c.first_t[1:], bool), bool(c.next_first))) for c in chunks]
-        for chunk, reward_t in zip(chunks, scorer.score_steps(sequences)):
+        for chunk, reward_t in zip(chunks, scorer.score_steps(sequences, self.disagreement_coef)):
             chunk.reward_t, chunk.reward_version = reward_t, scorer.version
             self.frames_scored += len(reward_t)
 
@@ -118,8 +119,8 @@ class ChunkRewards:
 class RewardSource(ChunkRewards):
     """The shell: follows ``weights/reward`` (``reward=model``) and swaps in a scorer per new version."""
 
-    def __init__(self, node: Node, mode: str, device: str):
-        super().__init__(mode)
+    def __init__(self, node: Node, mode: str, device: str, disagreement_coef: float = 0.0):
+        super().__init__(mode, disagreement_coef)
         self.node, self.device = node, device
         self._follower = WeightsFollower(node, "reward") if mode == "model" else None
         self._last_query = -float("inf")

@@ -45,12 +45,19 @@ class RewardNormaliser:
     def _mean_z(self, r_mn):
         return ((r_mn - self.mean_m[:, None]) / self.std_m[:, None]).mean(axis=0)
 
-    def apply(self, member_rewards_mn: torch.Tensor) -> torch.Tensor:
-        """Normalised ensemble reward [N] from raw member rewards [M, N] (torch, any device)."""
+    def apply(self, member_rewards_mn: torch.Tensor, disagreement_coef: float = 0.0) -> torch.Tensor:
+        """Normalised ensemble reward [N] from raw member rewards [M, N] (torch, any device).
+
+        ``disagreement_coef`` κ > 0 pays less where the members disagree: r = target_std · (mean_m z_m −
+        κ·std_m z_m) / std_ens, a pessimistic reward that makes states the labels did not pin down (where a policy
+        would exploit the model) worth less. κ = 0 is the plain mean."""
         mean = torch.as_tensor(self.mean_m, dtype=member_rewards_mn.dtype, device=member_rewards_mn.device)
         std = torch.as_tensor(self.std_m, dtype=member_rewards_mn.dtype, device=member_rewards_mn.device)
         z_mn = (member_rewards_mn - mean[:, None]) / std[:, None]
-        return z_mn.mean(dim=0) * (self.target_std / self.std_ens)
+        ens_n = z_mn.mean(dim=0)
+        if disagreement_coef > 0:
+            ens_n = ens_n - disagreement_coef * z_mn.std(dim=0, unbiased=False)
+        return ens_n * (self.target_std / self.std_ens)
 
     def to_json(self) -> str:
         return json.dumps({"mean": self.mean_m.tolist(), "std": self.std_m.tolist(), "std_ens": self.std_ens,

@@ -111,8 +111,10 @@ class RewardScorer:
         return segment_returns(rewards_mn, [len(s) for s in segments], self.form).numpy()
 
     @torch.inference_mode()
-    def score_steps(self, sequences: list[tuple[np.ndarray, np.ndarray]]) -> list[np.ndarray]:
-        """Normalised ensemble reward of each step -> one float32 [T] per sequence.
+    def score_steps(self, sequences: list[tuple[np.ndarray, np.ndarray]],
+                    disagreement_coef: float = 0.0) -> list[np.ndarray]:
+        """Normalised ensemble reward of each step -> one float32 [T] per sequence (``disagreement_coef``:
+        RewardNormaliser.apply's penalty on the members' disagreement).
 
         Each sequence is (frames o_0 … o_T uint8 [T+1,H,W,3], cut_t bool [T]: o_{t+1} starts a new episode); all
         frames go through the networks in batches together. The frame form scores o_0 … o_{T-1}.
@@ -123,7 +125,7 @@ class RewardScorer:
             part_mt1 = rewards_mn[:, start:start + len(frames)]
             start += len(frames)
             steps_mt = step_rewards(part_mt1, torch.from_numpy(np.asarray(cut_t, bool)), self.form)
-            out.append(self.normaliser.apply(steps_mt).float().numpy())
+            out.append(self.normaliser.apply(steps_mt, disagreement_coef).float().numpy())
         return out
 
     def score_episode(self, obs_thwc: np.ndarray) -> np.ndarray:

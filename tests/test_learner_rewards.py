@@ -134,3 +134,26 @@ def test_seed_gate_waits_for_a_model_trained_on_k_newer_labels_also_after_a_rest
     assert gate.target(13) == 16 and not gate.passes(15) and gate.passes(17) and gate.mark == 17
     fresh = SeedGate(2)                      # no reward model yet: K labels from the start
     assert not fresh.passes(0) and not fresh.passes(1) and fresh.passes(2)
+
+
+def test_the_disagreement_penalty_pays_less_where_the_members_disagree():
+    normaliser = RewardNormaliser(3)                       # identity statistics: z_m = r_m, std_ens = 1
+    rewards_mn = torch.tensor([[1.0, 3.0], [1.0, 0.0], [1.0, 0.0]])   # frame 0: members agree; frame 1: they do not
+    assert normaliser.apply(rewards_mn).tolist() == [1.0, 1.0]       # the same mean
+    std_1 = float(np.std([3.0, 0.0, 0.0]))                           # √2 (population std over the members)
+    np.testing.assert_allclose(normaliser.apply(rewards_mn, 0.5).numpy(), [1.0, 1.0 - 0.5 * std_1], rtol=1e-6)
+    # through the learner's scoring: κ lowers every step's reward by κ·(its members' std) in the same units
+    rng = np.random.default_rng(4)
+    chunks = _chunks(2, rng)
+    scorer = _scorer(1, 0, np.concatenate([c.obs_thwc for c in chunks]))
+    plain, penalised = ChunkRewards("model"), ChunkRewards("model", disagreement_coef=1.0)
+    for source in (plain, penalised):
+        source.set_scorer(scorer)
+    same_chunks = _chunks(2, np.random.default_rng(4))                # the same frames, scored apart
+    for chunk, r_plain, r_pess in zip(chunks, plain.rewards(chunks), penalised.rewards(same_chunks)):
+        raw_mt = torch.from_numpy(scorer.member_rewards(chunk.obs_thwc))
+        z_mt = (raw_mt - torch.from_numpy(scorer.normaliser.mean_m).float()[:, None]) / \
+            torch.from_numpy(scorer.normaliser.std_m).float()[:, None]
+        want = r_plain - z_mt.std(0, unbiased=False).numpy() * (scorer.normaliser.target_std / scorer.normaliser.std_ens)
+        assert (r_pess < r_plain).all()
+        np.testing.assert_allclose(r_pess, want, atol=1e-5)
