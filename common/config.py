@@ -152,7 +152,7 @@ class LearnerConfig:
     max_env_steps: int = 0       # stop once this many env steps were trained on (0 = run until stopped)
     max_policy_lag: int = 4      # chunks older than this many policy versions are dropped and counted
     reward: str = "model"        # model (reward service) | env (true reward; baselines only)
-    reward_disagreement_coef: float = 0.0  # κ: r̂ = mean − κ·std of the reward members' z-scores, paying less where
+    reward_disagreement_coef: float = 0.0  # κ: r̂ = mean − κ·(std − its recent mean) of the members' z-scores: less where
                                            # the ensemble disagrees (against reward hacking; 0 = the plain mean)
     batch_chunks: int = 16       # chunks per policy-phase iteration (one new policy version each)
     minibatch_chunks: int = 2    # whole chunks per minibatch (never flattened steps); with E_π = 2, 16 policy steps

@@ -29,6 +29,7 @@ class RewardNormaliser:
         self.mean_m = np.zeros(n_members, np.float64)
         self.std_m = np.ones(n_members, np.float64)
         self.std_ens = 1.0
+        self.disagreement_mean = 0.0   # mean over the fit's frames of the members' std of z (the penalty's centre)
         self.target_std = float(target_std)
         self.n_fit = 0  # frames the statistics were computed on (0 = identity normalisation)
 
@@ -39,29 +40,34 @@ class RewardNormaliser:
             raise ValueError(f"normaliser fit expects [{len(self.mean_m)}, N>=2] rewards, got {r.shape}")
         self.mean_m = r.mean(axis=1)
         self.std_m = np.maximum(r.std(axis=1), _MIN_STD)
-        self.std_ens = max(float(self._mean_z(r).std()), _MIN_STD)
+        z_mn = self._z(r)
+        self.std_ens = max(float(z_mn.mean(axis=0).std()), _MIN_STD)
+        self.disagreement_mean = float(z_mn.std(axis=0).mean())
         self.n_fit = r.shape[1]
 
-    def _mean_z(self, r_mn):
-        return ((r_mn - self.mean_m[:, None]) / self.std_m[:, None]).mean(axis=0)
+    def _z(self, r_mn):
+        return (r_mn - self.mean_m[:, None]) / self.std_m[:, None]
 
     def apply(self, member_rewards_mn: torch.Tensor, disagreement_coef: float = 0.0) -> torch.Tensor:
         """Normalised ensemble reward [N] from raw member rewards [M, N] (torch, any device).
 
-        ``disagreement_coef`` κ > 0 pays less where the members disagree: r = target_std · (mean_m z_m −
-        κ·std_m z_m) / std_ens, a pessimistic reward that makes states the labels did not pin down (where a policy
-        would exploit the model) worth less. κ = 0 is the plain mean."""
+        ``disagreement_coef`` κ > 0 pays less where the members disagree more than usual: r = target_std ·
+        (mean_m z_m − κ·(std_m z_m − d̄)) / std_ens, d̄ the mean disagreement on the fit's frames. States the labels
+        did not pin down (where a policy would exploit the model) are worth less, while the recent frames keep mean
+        0: an uncentred penalty would make every step cost and pay a policy for ending its episodes. κ = 0 is the
+        plain mean."""
         mean = torch.as_tensor(self.mean_m, dtype=member_rewards_mn.dtype, device=member_rewards_mn.device)
         std = torch.as_tensor(self.std_m, dtype=member_rewards_mn.dtype, device=member_rewards_mn.device)
         z_mn = (member_rewards_mn - mean[:, None]) / std[:, None]
         ens_n = z_mn.mean(dim=0)
         if disagreement_coef > 0:
-            ens_n = ens_n - disagreement_coef * z_mn.std(dim=0, unbiased=False)
+            ens_n = ens_n - disagreement_coef * (z_mn.std(dim=0, unbiased=False) - self.disagreement_mean)
         return ens_n * (self.target_std / self.std_ens)
 
     def to_json(self) -> str:
         return json.dumps({"mean": self.mean_m.tolist(), "std": self.std_m.tolist(), "std_ens": self.std_ens,
-                           "target_std": self.target_std, "n_fit": self.n_fit})
+                           "disagreement_mean": self.disagreement_mean, "target_std": self.target_std,
+                           "n_fit": self.n_fit})
 
     @classmethod
     def from_json(cls, text: str, n_members: int) -> "RewardNormaliser":
@@ -76,8 +82,12 @@ class RewardNormaliser:
         if mean.shape != (n_members,) or std.shape != (n_members,):
             raise ValueError(f"normalisation stats for {n_members} members expected, got {mean.shape}/{std.shape}")
         std_ens = float(data["std_ens"])
-        values = [*mean, *std, std_ens]
+        disagreement_mean = float(data.get("disagreement_mean", 0.0))   # weights from before it was kept: 0
+        values = [*mean, *std, std_ens, disagreement_mean]
         if not all(math.isfinite(v) for v in values) or (std < _MIN_STD).any() or std_ens < _MIN_STD:
             raise ValueError(f"normalisation stats must be finite with positive stds (>= {_MIN_STD:g})")
+        if disagreement_mean < 0:
+            raise ValueError(f"normalisation disagreement_mean must be >= 0, got {disagreement_mean}")
         out.mean_m, out.std_m, out.std_ens, out.n_fit = mean, std, std_ens, int(data["n_fit"])
+        out.disagreement_mean = disagreement_mean
         return out

@@ -1,4 +1,5 @@
 """The learner's rewards: chunks scored on arrival, re-scored when newer weights arrive."""
+import json
 import time
 
 import numpy as np
@@ -136,24 +137,34 @@ def test_seed_gate_waits_for_a_model_trained_on_k_newer_labels_also_after_a_rest
     assert not fresh.passes(0) and not fresh.passes(1) and fresh.passes(2)
 
 
-def test_the_disagreement_penalty_pays_less_where_the_members_disagree():
-    normaliser = RewardNormaliser(3)                       # identity statistics: z_m = r_m, std_ens = 1
+def test_the_disagreement_penalty_pays_less_where_the_members_disagree_more_than_usual():
+    normaliser = RewardNormaliser(3)                       # identity statistics: z_m = r_m, std_ens = 1, d̄ = 0
     rewards_mn = torch.tensor([[1.0, 3.0], [1.0, 0.0], [1.0, 0.0]])   # frame 0: members agree; frame 1: they do not
     assert normaliser.apply(rewards_mn).tolist() == [1.0, 1.0]       # the same mean
     std_1 = float(np.std([3.0, 0.0, 0.0]))                           # √2 (population std over the members)
     np.testing.assert_allclose(normaliser.apply(rewards_mn, 0.5).numpy(), [1.0, 1.0 - 0.5 * std_1], rtol=1e-6)
-    # through the learner's scoring: κ lowers every step's reward by κ·(its members' std) in the same units
+    # through the learner's scoring, with statistics fit on these very frames: each step's reward moves by
+    # −κ·(its members' std − their mean std on the fit's frames), so those frames keep their mean
     rng = np.random.default_rng(4)
     chunks = _chunks(2, rng)
     scorer = _scorer(1, 0, np.concatenate([c.obs_thwc for c in chunks]))
+    stats = scorer.normaliser
+    assert stats.disagreement_mean > 0
     plain, penalised = ChunkRewards("model"), ChunkRewards("model", disagreement_coef=1.0)
     for source in (plain, penalised):
         source.set_scorer(scorer)
     same_chunks = _chunks(2, np.random.default_rng(4))                # the same frames, scored apart
-    for chunk, r_plain, r_pess in zip(chunks, plain.rewards(chunks), penalised.rewards(same_chunks)):
-        raw_mt = torch.from_numpy(scorer.member_rewards(chunk.obs_thwc))
-        z_mt = (raw_mt - torch.from_numpy(scorer.normaliser.mean_m).float()[:, None]) / \
-            torch.from_numpy(scorer.normaliser.std_m).float()[:, None]
-        want = r_plain - z_mt.std(0, unbiased=False).numpy() * (scorer.normaliser.target_std / scorer.normaliser.std_ens)
-        assert (r_pess < r_plain).all()
-        np.testing.assert_allclose(r_pess, want, atol=1e-5)
+    r_plain, r_pess = plain.rewards(chunks), penalised.rewards(same_chunks)
+    for chunk, plain_t, pess_t in zip(chunks, r_plain, r_pess):
+        raw_mt = torch.from_numpy(scorer.member_rewards(chunk.obs_thwc)).double()
+        z_mt = (raw_mt - torch.from_numpy(stats.mean_m)[:, None]) / torch.from_numpy(stats.std_m)[:, None]
+        spread_t = z_mt.std(0, unbiased=False).numpy()
+        want = plain_t - (spread_t - stats.disagreement_mean) * (stats.target_std / stats.std_ens)
+        np.testing.assert_allclose(pess_t, want, atol=1e-5)
+    assert np.concatenate(r_pess).mean() == pytest.approx(np.concatenate(r_plain).mean(), abs=1e-5)
+    # the centre travels with the weights; blobs from before it was kept read as 0
+    again = RewardNormaliser.from_json(stats.to_json(), 3)
+    assert again.disagreement_mean == pytest.approx(stats.disagreement_mean)
+    old = json.loads(stats.to_json())
+    del old["disagreement_mean"]
+    assert RewardNormaliser.from_json(json.dumps(old), 3).disagreement_mean == 0.0
