@@ -174,6 +174,8 @@ class LearnerConfig:
     entropy_coef: float = 0.01   # β_s entropy bonus (table 3.2)
     kl_prior_coef: float = 0.0   # λ of λ·KL(π_prior ‖ π) (VPT fine-tuning: 0.2; 0 = no prior, from scratch)
     kl_prior_decay: float = 0.9995  # λ multiplied by this after every iteration (VPT: 0.9995)
+    policy_value_coef: float = 0.0  # c of c·L_aux (eq. 2.4) added to every policy-phase step: the policy's value
+                                    # head trained with its features as PPO's shared loss does (0 = PPG: aux phase only)
     beta_clone: float = 1.0      # β_clone of the aux phase's KL(π_before_aux ‖ π) (PPG: 1)
     policy_epochs: int = 2       # E_π (table 3.2 and official PPG: 1, deploy/vpt-finetune.toml; on Crafter 2 learned
                                  # more per CPU-second: docs/architecture.md "Presets")
@@ -216,7 +218,7 @@ class LearnerConfig:
             if getattr(self, name) < 1:
                 raise ConfigError(f"learner.{name} must be >= 1, got {getattr(self, name)}")
         for name in ("value_epochs", "aux_epochs", "wait_for_labels", "max_policy_lag", "max_env_steps",
-                     "checkpoint_every_s", "reward_disagreement_coef"):
+                     "checkpoint_every_s", "reward_disagreement_coef", "policy_value_coef"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"learner.{name} must be >= 0, got {getattr(self, name)}")
         if not 0.0 <= self.gamma <= 1.0 or not 0.0 <= self.gae_lambda <= 1.0:

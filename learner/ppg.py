@@ -244,6 +244,11 @@ class PPGLearner:
                 ent = entropy(out.logp)
                 ent_loss = losses.entropy_bonus_loss(ent, cfg.entropy_coef)
                 loss = surrogate + ent_loss
+                if cfg.policy_value_coef > 0:   # the policy's own value head on every step too (PPO's shared loss)
+                    aux_value, (aux_target,) = _value_space(self.policy, out, mb.tensors["value_target"].to(self.device))
+                    value_part = losses.aux_value_loss(aux_value, aux_target)
+                    loss = loss + cfg.policy_value_coef * value_part
+                    stats["policy_value_loss"].append(float(value_part.detach()))
                 prior_logp = self._dev_group(mb, "prior_logp")
                 if prior_logp:
                     kl_prior = losses.kl_loss(prior_logp, out.logp, 1.0)

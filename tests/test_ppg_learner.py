@@ -149,6 +149,17 @@ def test_critic_is_disjoint_and_phases_touch_the_right_parameters(kind):
     assert metrics["aux_kl"] >= 0 and len(learner.buffer) == 0
 
 
+def test_policy_value_coef_trains_the_policys_value_head_in_the_policy_phase():
+    for coef, trained in ((0.0, False), (0.5, True)):
+        learner, policy = make_learner("vpt", policy_value_coef=coef)
+        chunks, _ = rollout(learner)
+        batch = learner.prepare(chunks, [c.env_reward_t for c in chunks])
+        before = trainable(policy, "value_head")
+        metrics = learner.policy_phase(batch)
+        assert (not same(trainable(policy, "value_head"), before)) == trained
+        assert ("policy_value_loss" in metrics) == trained
+
+
 @pytest.mark.parametrize("kind", POLICIES)
 def test_kl_to_prior_pulls_policy_back_to_prior(kind):
     # zero advantages and no entropy bonus: only λ·KL(π_prior ‖ π) drives the update, which must shrink it
