@@ -150,7 +150,8 @@ def test_reward_source_scores_with_the_newest_reward_weights(bus):
         assert _wait(lambda: source.version == version, 20, lambda: (time.sleep(0.2), source.refresh()))
         expected = RewardScorer.from_weights(blob).score(np.concatenate([c.obs_thwc for c in chunks]))
         got = np.concatenate(source.rewards(chunks))
-        np.testing.assert_allclose(got, expected, atol=1e-6)
+        # float32 convolutions differ in the last bits with the batch they run in (the learner scores o_0 … o_T)
+        np.testing.assert_allclose(got, expected, rtol=1e-5, atol=1e-5)
         assert not np.allclose(got, 7.0)                          # the env reward is never used in model mode
     assert [r.tolist() for r in RewardSource(learner_node, "env", "cpu").rewards(chunks)] == [[7.0] * 4] * 2
 
