@@ -55,6 +55,7 @@ def test_resolved_config_saved_and_reloadable(tmp_path):
     (["--set", "learner.aux_fraction=1.5"], "learner.aux_fraction"),
     (["--set", "reward.form=delta"], "reward.form"),
     (["--set", "learner.reward_disagreement_coef=-0.5"], "learner.reward_disagreement_coef"),
+    (["--set", "learner.policy_value_coef=-1"], "learner.policy_value_coef"),
     (["--set", "learner.critic_policy={\"hidsize\": 0}"], "learner.critic_policy"),
     (["--set", "learner.critic_policy={\"lr\": 1}"], "learner.critic_policy"),
     (["--set", "learner.critic_policy=[1]"], "learner.critic_policy"),

@@ -168,3 +168,7 @@ def test_the_disagreement_penalty_pays_less_where_the_members_disagree_more_than
     old = json.loads(stats.to_json())
     del old["disagreement_mean"]
     assert RewardNormaliser.from_json(json.dumps(old), 3).disagreement_mean == 0.0
+    for forged in (-1.0, float("nan")):                  # a received centre that would raise every reward: refused
+        bad = dict(old, disagreement_mean=forged)
+        with pytest.raises(ValueError, match="disagreement_mean|finite"):
+            RewardNormaliser.from_json(json.dumps(bad), 3)
