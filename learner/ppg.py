@@ -147,6 +147,9 @@ class PPGLearner:
             "reward": torch.from_numpy(np.stack(rewards_t)),
             "policy_version": torch.tensor([c.policy_version for c in chunks]),
         }
+        # acted by the weights the policy holds now (decided here, on the rank that prepares, for every rank)
+        tensors["acted_by_current"] = (tensors["policy_version"] == self.counters.policy_version) & \
+            torch.tensor(self.cfg.publish_dtype == "float32")   # bfloat16: actors acted with rounded weights
         for head in chunks[0].actions:
             tensors[f"action/{head}"] = torch.from_numpy(np.stack([c.actions[head] for c in chunks]).astype(np.int64))
         template = self.policy.initial_state(1)
@@ -227,10 +230,11 @@ class PPGLearner:
         by an older version start at ratio 1 like on-policy ones."""
         cfg, stats = self.cfg, collections.defaultdict(list)
         proximal = cfg.clip_centre == "proximal"
-        if proximal:   # π_old = the policy now, before this phase's first step (one forward over the batch)
-            logp_prox = action_logp(self._snapshot_logp(batch), batch.group("action"))
-            behaviour_dev = (logp_prox - batch.tensors["behaviour_logp"]).exp().sub(1).abs().max()
-            stats["behaviour_ratio_max_abs_dev"].append(float(behaviour_dev))
+        if proximal:   # π_old = the policy now, before this phase's first step
+            logp_prox, stale = self._proximal_logp(batch)
+            if len(stale):
+                behaviour_dev = (logp_prox[stale] - batch.tensors["behaviour_logp"][stale]).exp().sub(1).abs().max()
+                stats["behaviour_ratio_max_abs_dev"].append(float(behaviour_dev))
         self.policy.train()
         for epoch in range(cfg.policy_epochs):
             for idx in self._minibatches(batch.n_chunks):
@@ -399,6 +403,18 @@ class PPGLearner:
         if self.stop_requested():
             raise IterationInterrupted("stop requested during an iteration")
         return float(grad_norm)
+
+    def _proximal_logp(self, batch: ChunkBatch) -> tuple[torch.Tensor, torch.Tensor]:
+        """log π_old(a_t|s_t) [N,T] for the proximal clip centre (the policy as this phase starts), and the rows
+        that needed a forward pass. A chunk acted by the version the policy holds now, with the float32 weights
+        it holds, already carries that log-prob as its behaviour log-prob (actors on-policy,
+        ``actor.chunks_ahead=0``), so only chunks of older versions are run through the policy."""
+        logp_old = batch.tensors["behaviour_logp"].clone()
+        stale = torch.nonzero(~batch.tensors["acted_by_current"]).flatten()
+        if len(stale):
+            older = batch.select(stale)
+            logp_old[stale] = action_logp(self._snapshot_logp(older), older.group("action"))
+        return logp_old, stale
 
     @torch.no_grad()
     def _snapshot_logp(self, data: ChunkBatch) -> dict[str, torch.Tensor]:

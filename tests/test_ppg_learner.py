@@ -73,6 +73,32 @@ def test_lagged_chunks_start_at_ratio_one_only_with_the_proximal_centre(centre):
         assert metrics["ratio_max_abs_dev_first"] > 1e-3 and "behaviour_ratio_max_abs_dev" not in metrics
 
 
+@pytest.mark.parametrize("publish_dtype", ["float32", "bfloat16"])
+def test_proximal_centre_runs_the_policy_only_over_chunks_of_older_versions(publish_dtype):
+    """π_old of chunks acted by the weights the policy holds now is their behaviour log-prob (no forward pass);
+    chunks of an older version, or acted with bfloat16-rounded weights, get the policy's forward."""
+    learner, policy = make_learner("gru", publish_dtype=publish_dtype)
+    chunks, _ = rollout(learner, rounds=2)
+    batch = learner.prepare(chunks, [c.env_reward_t for c in chunks])
+    forwards = []
+    hook = policy.register_forward_hook(lambda module, args, out: forwards.append(args[0].shape[0]))
+    logp_old, stale = learner._proximal_logp(batch)
+    hook.remove()
+    with torch.no_grad():
+        out, _ = policy(batch.tensors["obs"], batch.tensors["first"], batch.states["policy"])
+    torch.testing.assert_close(logp_old, action_logp(out.logp, batch.group("action")), atol=1e-5, rtol=0)
+    if publish_dtype == "float32":
+        assert len(stale) == 0 and forwards == []
+        torch.testing.assert_close(logp_old, batch.tensors["behaviour_logp"], atol=0, rtol=0)
+    else:
+        assert len(stale) == batch.n_chunks and sum(forwards) == batch.n_chunks
+    learner.iteration(chunks, [c.env_reward_t for c in chunks])          # now every chunk is one version behind
+    lagged = learner.prepare(chunks, [c.env_reward_t for c in chunks])
+    logp_old, stale = learner._proximal_logp(lagged)
+    assert len(stale) == lagged.n_chunks
+    assert not torch.allclose(logp_old, lagged.tensors["behaviour_logp"], atol=1e-3)
+
+
 @pytest.mark.parametrize("kind", POLICIES)
 def test_batched_replay_equals_step_by_step(kind):
     learner, policy = make_learner(kind)
