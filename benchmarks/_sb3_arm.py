@@ -1,7 +1,8 @@
 """The stable-baselines3 arm of ``vs_sb3``: PPO on Crafter with the settings a user would pick, then evaluation.
 
 Run by ``benchmarks/vs_sb3.py`` as its own process (so it can be given its own CPU share). Writes
-``progress.jsonl`` ({"time", "steps"} after every rollout) and prints one JSON line with the evaluation.
+``progress.jsonl`` ({"time", "steps", "return_last100"} after every rollout; the mean training return of the
+last 100 episodes, once one has ended) and prints one JSON line with the evaluation.
 Needs the optional extra: ``pip install -e '.[peers]'``.
 """
 from __future__ import annotations
@@ -45,7 +46,11 @@ def main() -> None:
 
     class Progress(BaseCallback):
         def _on_rollout_end(self) -> None:
-            progress.write(json.dumps({"time": time.time(), "steps": int(self.num_timesteps)}) + "\n")
+            point = {"time": time.time(), "steps": int(self.num_timesteps)}
+            episodes = list(self.model.ep_info_buffer)   # SB3's Monitor: the last 100 episodes' returns
+            if episodes:
+                point["return_last100"] = round(sum(e["r"] for e in episodes) / len(episodes), 3)
+            progress.write(json.dumps(point) + "\n")
             progress.flush()
 
         def _on_step(self) -> bool:
