@@ -251,7 +251,9 @@ class RewardConfig:
     arch_kwargs: str = ""        # JSON object overriding the network's defaults, e.g. {"channels": [32, 64, 64, 64]}
     form: str = "frame"          # frame: r̂_t = f(o_t), R = Σ_t f (eq. 3.10) | potential: r̂_t = φ(o_{t+1}) − φ(o_t),
                                  # R = φ(last) − φ(first): what changed in the clip | potential-state: R as
-                                 # potential, r̂_t = φ(o_{t+1}) (reward_service/reward_form.py)
+                                 # potential, r̂_t = φ(o_{t+1}) | transition: r̂_t = g(o_t, o_{t+1}), the net
+                                 # sees both frames, R = Σ_t g: paid for events, not for holding their result
+                                 # (reward_service/reward_form.py)
     ensemble_size: int = 3       # members, each on its own bootstrap resample (Christiano et al.: 3)
     random_response: float = 0.1  # ε: chance the labeller answers at random, in the Bradley–Terry model
     val_fraction: float = 0.15   # share of preferences held out for validation (by sequence number)
@@ -288,8 +290,8 @@ class RewardConfig:
     def validate(self) -> None:
         if self.arch not in ("small", "thesis"):
             raise ConfigError(f"reward.arch: expected small|thesis, got {self.arch!r}")
-        if self.form not in ("frame", "potential", "potential-state"):
-            raise ConfigError(f"reward.form: expected frame|potential|potential-state, got {self.form!r}")
+        if self.form not in ("frame", "potential", "potential-state", "transition"):
+            raise ConfigError(f"reward.form: expected frame|potential|potential-state|transition, got {self.form!r}")
         for name in ("ensemble_size", "buffer_size", "batch_size", "eval_every", "publish_every", "score_batch"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"reward.{name} must be >= 1, got {getattr(self, name)}")

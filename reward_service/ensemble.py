@@ -17,7 +17,7 @@ import torch
 from torch import nn
 
 from common.models.reward_net import build_reward_net
-from reward_service.reward_form import check_form
+from reward_service.reward_form import check_form, input_channels, net_input
 
 
 def is_validation(seed: int, seq: int, val_fraction: float) -> bool:
@@ -39,6 +39,8 @@ class RewardEnsemble(nn.Module):
         if n_members < 1:
             raise ValueError(f"reward.ensemble_size must be >= 1, got {n_members}")
         self.arch, self.arch_kwargs, self.form = arch, dict(arch_kwargs), check_form(form)
+        if input_channels(form) != 3:   # two frames stacked; kept in arch_kwargs, so the blob rebuilds this net
+            self.arch_kwargs.setdefault("in_channels", input_channels(form))
         members = []
         with torch.random.fork_rng(devices=[]):  # distinct, reproducible initialisations; caller's RNG untouched
             for m in range(n_members):
@@ -50,9 +52,14 @@ class RewardEnsemble(nn.Module):
     def n_members(self) -> int:
         return len(self.members)
 
-    def member_rewards(self, frames_nhwc: torch.Tensor) -> torch.Tensor:
-        """Raw per-frame rewards of every member -> [M, N]."""
-        return torch.stack([member(frames_nhwc) for member in self.members])
+    def member_rewards(self, frames_nhwc: torch.Tensor, lengths: list[int] | None = None) -> torch.Tensor:
+        """Raw per-frame rewards of every member -> [M, N]; ``lengths`` cut the frames into runs of consecutive
+        frames (the transition form pairs each frame with the next one of its run; None = one run)."""
+        return self.member_outputs(net_input(frames_nhwc, lengths, self.form))
+
+    def member_outputs(self, inputs_nhwc: torch.Tensor) -> torch.Tensor:
+        """Every member's output on net inputs (frames, or :func:`net_input`'s pairs) -> [M, N]."""
+        return torch.stack([member(inputs_nhwc) for member in self.members])
 
     def l2_penalty(self, member: int) -> torch.Tensor:
         """Σ w² over the member's weight matrices/kernels (biases and norm scales are not decayed)."""

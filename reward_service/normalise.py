@@ -7,7 +7,10 @@ the most recent segments, average the members' z-scores, and rescale that mean t
     z_m = (r_m − mean_m) / std_m,   r = target_std · (Σ_m z_m / M) / std_ens
 
 where ``std_ens`` is the std of the averaged z-scores on the same frames.  On those frames the result has
-mean 0 and std ``target_std`` (Christiano et al. normalise to a fixed std).  The statistics travel with the
+mean 0 and std ``target_std`` (Christiano et al. normalise to a fixed std).  Rewards of events (``reward.form =
+transition``) are centred on the median instead (``fit(..., centre="median")``): most steps are ones in which
+nothing happens, and they then pay 0, as in the env's own reward, rather than a small negative amount on every
+step that would pay a policy for ending its episodes.  The statistics travel with the
 weights, so every consumer turns raw outputs into the same rewards.
 """
 from __future__ import annotations
@@ -33,12 +36,15 @@ class RewardNormaliser:
         self.target_std = float(target_std)
         self.n_fit = 0  # frames the statistics were computed on (0 = identity normalisation)
 
-    def fit(self, member_rewards_mn: np.ndarray | torch.Tensor) -> None:
-        """Set the statistics from raw member rewards [M, N] on recent frames."""
+    def fit(self, member_rewards_mn: np.ndarray | torch.Tensor, centre: str = "mean") -> None:
+        """Set the statistics from raw member rewards [M, N] on recent frames; ``centre``: mean | median (what
+        each member's z-score subtracts; kept as ``mean_m``)."""
         r = np.asarray(member_rewards_mn, np.float64)
         if r.ndim != 2 or r.shape[0] != len(self.mean_m) or r.shape[1] < 2:
             raise ValueError(f"normaliser fit expects [{len(self.mean_m)}, N>=2] rewards, got {r.shape}")
-        self.mean_m = r.mean(axis=1)
+        if centre not in ("mean", "median"):
+            raise ValueError(f"normaliser centre: expected mean|median, got {centre!r}")
+        self.mean_m = np.median(r, axis=1) if centre == "median" else r.mean(axis=1)
         self.std_m = np.maximum(r.std(axis=1), _MIN_STD)
         z_mn = self._z(r)
         self.std_ens = max(float(z_mn.mean(axis=0).std()), _MIN_STD)

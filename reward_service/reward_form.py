@@ -16,14 +16,24 @@
   r̂_t = φ(o_{t+1}) (φ(o_t) where o_{t+1} is a reset frame): the labels are read for what changed in a clip, and
   the policy is paid, like the frame form, for every step spent in a state the teacher's preferences value.
 
-Both work on raw member outputs [M, N] (torch); the normaliser and the Bradley–Terry loss then see returns and
+- ``transition``: the net scores each step from the frame and the next one, r̂_t = g(o_t, o_{t+1}) (the two
+  frames stacked as 6 channels, :func:`net_input`), and a segment's return is R = Σ_t g(o_t, o_{t+1}) over its
+  consecutive frames. An event (an item gained, a table placed, health lost) is what the net sees change, as the
+  teacher judges it, and the policy is paid for the step that made it, not for every later step spent holding
+  its result (what the frame form fits a teacher of events by: docs/label-efficiency.md). Across an episode
+  boundary the step's reward is 0; a run's last frame, with no next one, is paired with itself and its output
+  is never used.
+
+All forms work on raw member outputs [M, N] (torch); the normaliser and the Bradley–Terry loss then see returns and
 step rewards in the same units, whatever the form.
 """
 from __future__ import annotations
 
+import numpy as np
 import torch
 
-FORMS = ("frame", "potential", "potential-state")
+FORMS = ("frame", "potential", "potential-state", "transition")
+PAIRED_FORMS = ("transition",)   # the net sees (o_t, o_{t+1}): 6 input channels
 
 
 def check_form(form: str) -> str:
@@ -32,16 +42,44 @@ def check_form(form: str) -> str:
     return form
 
 
+def input_channels(form: str) -> int:
+    """Channels of the reward net's input in ``form``: an RGB frame, or two stacked (transition)."""
+    return 6 if check_form(form) in PAIRED_FORMS else 3
+
+
+def net_input(frames_nhwc, lengths: list[int] | None, form: str):
+    """What the nets score per frame index (numpy or torch, [N,H,W,C]): the frame itself, or for ``transition``
+    the frame and the next one of its run stacked on the channel axis -> [N,H,W,2C]; ``lengths`` cut the N frames
+    into runs (segments, sequences; None = one run), whose last frame is paired with itself."""
+    if check_form(form) not in PAIRED_FORMS:
+        return frames_nhwc
+    n = len(frames_nhwc)
+    lengths = [n] if lengths is None else [int(x) for x in lengths]
+    if sum(lengths) != n or min(lengths, default=1) < 1:
+        raise ValueError(f"run lengths {lengths} do not pack {n} frames")
+    next_n = np.arange(1, n + 1)
+    last = np.cumsum(lengths) - 1
+    next_n[last] = last
+    if isinstance(frames_nhwc, torch.Tensor):
+        return torch.cat([frames_nhwc, frames_nhwc[torch.as_tensor(next_n, device=frames_nhwc.device)]], -1)
+    return np.concatenate([frames_nhwc, frames_nhwc[next_n]], -1)
+
+
 def segment_returns(rewards_mn: torch.Tensor, lengths: list[int], form: str) -> torch.Tensor:
     """R per segment -> [M, S] from member outputs [M, N] on segments packed back to back (``lengths`` sum to N).
 
-    frame: Σ of the segment's outputs; potential(-state): its last output minus its first (0 for one frame).
+    frame: Σ of the segment's outputs; transition: Σ of all but its last (self-paired) frame's; potential(-state):
+    its last output minus its first (0 for one frame).
     """
     check_form(form)
     if sum(lengths) != rewards_mn.shape[-1] or min(lengths, default=1) < 1:
         raise ValueError(f"segment lengths {lengths} do not pack {rewards_mn.shape[-1]} frames")
     lengths_s = torch.as_tensor(lengths, device=rewards_mn.device)
-    if form == "frame":
+    if form == "transition":   # g(o_t, o_{t+1}) for every frame but the last of its segment
+        keep_n = torch.ones(rewards_mn.shape[-1], dtype=torch.bool, device=rewards_mn.device)
+        keep_n[torch.cumsum(lengths_s, 0) - 1] = False
+        rewards_mn = rewards_mn * keep_n
+    if form in ("frame", "transition"):
         index_n = torch.repeat_interleave(torch.arange(len(lengths), device=rewards_mn.device), lengths_s)
         out = torch.zeros(rewards_mn.shape[0], len(lengths), dtype=rewards_mn.dtype, device=rewards_mn.device)
         return out.index_add_(1, index_n, rewards_mn)
@@ -54,8 +92,8 @@ def step_rewards(rewards_mt1: torch.Tensor, cut_t: torch.Tensor, form: str) -> t
     """Per-step rewards [M, T] of T steps from outputs [M, T+1] on their frames o_0 … o_T (o_T: the frame after
     the last step); ``cut_t[t]`` True where o_{t+1} starts a new episode.
 
-    frame: f(o_t) for t < T; potential: φ(o_{t+1}) − φ(o_t), 0 where cut; potential-state: φ(o_{t+1}), φ(o_t)
-    where cut.
+    frame: f(o_t) for t < T; transition: g(o_t, o_{t+1}) (the outputs on :func:`net_input`'s pairs), 0 where cut;
+    potential: φ(o_{t+1}) − φ(o_t), 0 where cut; potential-state: φ(o_{t+1}), φ(o_t) where cut.
     """
     check_form(form)
     if rewards_mt1.shape[-1] != cut_t.shape[-1] + 1:
@@ -63,6 +101,8 @@ def step_rewards(rewards_mt1: torch.Tensor, cut_t: torch.Tensor, form: str) -> t
     if form == "frame":
         return rewards_mt1[:, :-1]
     cut_1t = cut_t.to(rewards_mt1.device, torch.bool)[None]
+    if form == "transition":
+        return rewards_mt1[:, :-1].masked_fill(cut_1t, 0.0)
     if form == "potential-state":
         return torch.where(cut_1t, rewards_mt1[:, :-1], rewards_mt1[:, 1:])
     delta_mt = rewards_mt1[:, 1:] - rewards_mt1[:, :-1]

@@ -5,8 +5,8 @@ with no config — ``arch``, ``arch_kwargs`` (JSON), ``ensemble_size``, ``form``
 ``version``, ``pref_seq`` (the last preference sequence number the weights have seen), ``random_response``.
 
 ``RewardScorer.score_steps(sequences)`` returns the normalised ensemble reward of each step, in the ensemble's
-``form`` (metadata ``form``; blobs without it are ``frame``): f(o_t), or φ(o_{t+1}) − φ(o_t) for ``potential``
-(:mod:`reward_service.reward_form`). Scoring is always in eval mode and without gradients (the thesis scored in
+``form`` (metadata ``form``; blobs without it are ``frame``): f(o_t), g(o_t, o_{t+1}) for ``transition``, or
+φ(o_{t+1}) − φ(o_t) for ``potential`` (:mod:`reward_service.reward_form`). Scoring is always in eval mode and without gradients (the thesis scored in
 train mode, so Dropout and BatchNorm made its rewards random).
 """
 from __future__ import annotations
@@ -20,7 +20,7 @@ from common.weights_blob import WeightsBlobError, pack_state, unpack_state
 from common.models.reward_net import build_reward_net
 from reward_service.ensemble import RewardEnsemble
 from reward_service.normalise import RewardNormaliser
-from reward_service.reward_form import check_form, segment_returns, step_rewards
+from reward_service.reward_form import PAIRED_FORMS, check_form, net_input, segment_returns, step_rewards
 
 WEIGHTS_FORMAT = "hppg-reward/1"
 
@@ -92,13 +92,14 @@ class RewardScorer:
         return self.ensemble.n_members
 
     @torch.inference_mode()
-    def member_rewards(self, frames_nhwc: np.ndarray) -> np.ndarray:
-        """Raw per-frame rewards of every member -> float32 [M, N] (what the Bradley–Terry model was fit on)."""
-        frames_nhwc = _check_frames(frames_nhwc)
-        out = np.empty((self.n_members, len(frames_nhwc)), np.float32)
-        for start in range(0, len(frames_nhwc), self.batch_size):
-            chunk = torch.from_numpy(frames_nhwc[start:start + self.batch_size]).to(self.device)
-            out[:, start:start + len(chunk)] = self.ensemble.member_rewards(chunk).float().cpu().numpy()
+    def member_rewards(self, frames_nhwc: np.ndarray, lengths: list[int] | None = None) -> np.ndarray:
+        """Raw per-frame rewards of every member -> float32 [M, N] (what the Bradley–Terry model was fit on);
+        ``lengths``: runs of consecutive frames (segments, sequences; None = one run), see ``net_input``."""
+        inputs_nhwc = net_input(_check_frames(frames_nhwc), lengths, self.form)
+        out = np.empty((self.n_members, len(inputs_nhwc)), np.float32)
+        for start in range(0, len(inputs_nhwc), self.batch_size):
+            chunk = torch.from_numpy(inputs_nhwc[start:start + self.batch_size]).to(self.device)
+            out[:, start:start + len(chunk)] = self.ensemble.member_outputs(chunk).float().cpu().numpy()
         return out
 
     @property
@@ -107,8 +108,9 @@ class RewardScorer:
 
     def member_segment_returns(self, segments: list[np.ndarray]) -> np.ndarray:
         """Raw returns R of every member for each segment -> float64 [M, S] (one batched pass over all frames)."""
-        rewards_mn = torch.from_numpy(self.member_rewards(np.concatenate(segments)).astype(np.float64))
-        return segment_returns(rewards_mn, [len(s) for s in segments], self.form).numpy()
+        lengths = [len(s) for s in segments]
+        rewards_mn = torch.from_numpy(self.member_rewards(np.concatenate(segments), lengths).astype(np.float64))
+        return segment_returns(rewards_mn, lengths, self.form).numpy()
 
     @torch.inference_mode()
     def score_steps(self, sequences: list[tuple[np.ndarray, np.ndarray]],
@@ -119,13 +121,17 @@ class RewardScorer:
         Each sequence is (frames o_0 … o_T uint8 [T+1,H,W,3], cut_t bool [T]: o_{t+1} starts a new episode); all
         frames go through the networks in batches together. The frame form scores o_0 … o_{T-1}.
         """
-        rewards_mn = torch.from_numpy(self.member_rewards(np.concatenate([frames for frames, _ in sequences])))
+        rewards_mn = torch.from_numpy(self.member_rewards(np.concatenate([frames for frames, _ in sequences]),
+                                                          [len(frames) for frames, _ in sequences]))
         out, start = [], 0
         for frames, cut_t in sequences:
             part_mt1 = rewards_mn[:, start:start + len(frames)]
             start += len(frames)
-            steps_mt = step_rewards(part_mt1, torch.from_numpy(np.asarray(cut_t, bool)), self.form)
-            out.append(self.normaliser.apply(steps_mt, disagreement_coef).float().numpy())
+            cut_t = torch.from_numpy(np.asarray(cut_t, bool))
+            steps_t = self.normaliser.apply(step_rewards(part_mt1, cut_t, self.form), disagreement_coef)
+            if self.form in PAIRED_FORMS:   # no transition across an episode start: the typical step's 0
+                steps_t = steps_t.masked_fill(cut_t, 0.0)
+            out.append(steps_t.float().numpy())
         return out
 
     def score_episode(self, obs_thwc: np.ndarray) -> np.ndarray:
@@ -137,13 +143,7 @@ class RewardScorer:
     @torch.inference_mode()
     def score(self, frames_nhwc: np.ndarray) -> np.ndarray:
         """Normalised ensemble reward per frame -> float32 [N] (eval mode, no grad, batched)."""
-        frames_nhwc = _check_frames(frames_nhwc)
-        out = np.empty(len(frames_nhwc), np.float32)
-        for start in range(0, len(frames_nhwc), self.batch_size):
-            chunk = torch.from_numpy(frames_nhwc[start:start + self.batch_size]).to(self.device)
-            rewards = self.normaliser.apply(self.ensemble.member_rewards(chunk))
-            out[start:start + len(chunk)] = rewards.float().cpu().numpy()
-        return out
+        return self.normaliser.apply(torch.from_numpy(self.member_rewards(frames_nhwc))).float().numpy()
 
 
 def _check_sizes(arch: str, arch_kwargs: dict, n_members: int, tensors: dict[str, torch.Tensor]) -> None:

@@ -82,7 +82,7 @@ class RewardTrainer:
         frames = torch.from_numpy(batch.frames_nhwc).to(self.device)
         lengths = np.bincount(batch.segment_index_n, minlength=2 * batch.n_pairs).tolist()   # packed in order
         mu_b = torch.from_numpy(batch.mu_b).to(self.device)
-        returns = segment_returns(self.ensemble.member_rewards(frames), lengths, self.ensemble.form)
+        returns = segment_returns(self.ensemble.member_rewards(frames, lengths), lengths, self.ensemble.form)
         ret_a, ret_b = returns[:, 0::2], returns[:, 1::2]
         return ret_a, ret_b, bradley_terry_loss(ret_a, ret_b, mu_b, self.cfg.random_response)
 
@@ -198,16 +198,16 @@ class RewardTrainer:
         segments = self.buffer.recent_segments(self.cfg.norm_segments)
         if not segments:
             return
-        if self.ensemble.form == "potential":   # step rewards: consecutive frames of whole segments
+        if self.ensemble.form in ("potential", "transition"):   # step rewards: consecutive frames of whole segments
             lengths = np.array([len(seg) for seg in segments])
             n_kept = max(1, int(np.searchsorted(np.cumsum(lengths), self.cfg.norm_max_frames, side="right")))
             frames, lengths = np.concatenate(segments[:n_kept]), lengths[:n_kept]
             cut_t = np.zeros(len(frames) - 1, bool)
             cut_t[np.cumsum(lengths)[:-1] - 1] = True            # o_{t+1} starts the next segment
-            rewards_mt = step_rewards(torch.from_numpy(self.scorer().member_rewards(frames)),
-                                      torch.from_numpy(cut_t), "potential")[:, ~cut_t]
-            if rewards_mt.shape[1] >= 2:
-                self.normaliser.fit(rewards_mt.numpy())
+            rewards_mt = step_rewards(torch.from_numpy(self.scorer().member_rewards(frames, lengths.tolist())),
+                                      torch.from_numpy(cut_t), self.ensemble.form)[:, ~cut_t]
+            if rewards_mt.shape[1] >= 2:   # events: the typical step (nothing happens) pays 0
+                self.normaliser.fit(rewards_mt.numpy(), "median" if self.ensemble.form == "transition" else "mean")
             return
         frames = np.concatenate(segments)
         if len(frames) > self.cfg.norm_max_frames:

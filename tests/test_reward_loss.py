@@ -5,7 +5,9 @@ import pytest
 import torch
 
 from reward_service.bt_loss import bradley_terry_loss, preference_log_probs, preference_prob
-from reward_service.reward_form import segment_returns, step_rewards
+import numpy as np
+
+from reward_service.reward_form import input_channels, net_input, segment_returns, step_rewards
 
 
 def t(*values):
@@ -74,6 +76,8 @@ def test_segment_returns_per_form():
     assert segment_returns(rewards_mn, [3, 2, 1], "frame").tolist() == [[6.0, 30.0, 0.5], [1.0, 0.0, 4.0]]
     # potential: what changed from the first frame to the last (a one-frame segment: nothing)
     assert segment_returns(rewards_mn, [3, 2, 1], "potential").tolist() == [[2.0, 10.0, 0.0], [1.0, 2.0, 0.0]]
+    # transition: output n is g(o_n, o_{n+1}); a segment's last frame has no next one and is left out
+    assert segment_returns(rewards_mn, [3, 2, 1], "transition").tolist() == [[3.0, 10.0, 0.0], [0.0, -1.0, 0.0]]
     with pytest.raises(ValueError, match="lengths"):
         segment_returns(rewards_mn, [3, 2], "frame")
     with pytest.raises(ValueError, match="form"):
@@ -94,3 +98,20 @@ def test_potential_step_rewards_telescope_to_the_segment_return_and_stop_at_epis
     assert segment_returns(phi_mt1, [5], "potential-state").tolist() == [[-2.0]]
     with pytest.raises(ValueError, match="frames"):
         step_rewards(phi_mt1, torch.zeros(3, dtype=torch.bool), "potential")
+
+
+def test_transition_form_pairs_each_frame_with_the_next_of_its_run_and_pays_the_step_not_the_cut():
+    frames_nhwc = np.arange(5, dtype=np.uint8).reshape(5, 1, 1, 1).repeat(3, axis=-1)   # frame k is all k
+    pairs = net_input(frames_nhwc, [3, 2], "transition")
+    assert pairs.shape == (5, 1, 1, 6) and input_channels("transition") == 6 and input_channels("frame") == 3
+    assert pairs[:, 0, 0, 0].tolist() == [0, 1, 2, 3, 4] and pairs[:, 0, 0, 3].tolist() == [1, 2, 2, 4, 4]
+    assert torch.equal(net_input(torch.from_numpy(frames_nhwc), None, "transition")[:, 0, 0, 3],
+                       torch.tensor([1, 2, 3, 4, 4], dtype=torch.uint8))             # one run, torch as numpy
+    assert net_input(frames_nhwc, [3, 2], "frame") is frames_nhwc
+    with pytest.raises(ValueError, match="lengths"):
+        net_input(frames_nhwc, [3, 3], "transition")
+    g_mt1 = torch.tensor([[0.5, 0.0, 2.0, -1.0, 9.0]])            # g(o_t, o_{t+1}) for t < 4; o_4's self-pair
+    cut = torch.tensor([False, False, True, False])               # o_3 is a reset frame: step 2 pays nothing
+    assert step_rewards(g_mt1, cut, "transition").tolist() == [[0.5, 0.0, 0.0, -1.0]]
+    assert step_rewards(g_mt1, torch.zeros(4, dtype=torch.bool), "transition").sum() == \
+        segment_returns(g_mt1, [5], "transition").sum()              # a clip's return is what its steps pay

@@ -57,7 +57,8 @@ def test_ensemble_learns_known_reward_to_90_percent_held_out():
 
 def test_potential_form_learns_what_changed_in_a_clip_where_the_frame_form_cannot():
     accuracy = {}
-    for form in ("frame", "potential-state", "potential"):
+    scorers = {}
+    for form in ("frame", "potential-state", "transition", "potential"):
         cfg = tiny_cfg(form=form)
         trainer = RewardTrainer(cfg, net_kwargs(cfg), seed=0)
         for sample in gained_item_preferences(320, segment_len=4, side=16, seed=1):
@@ -66,7 +67,9 @@ def test_potential_form_learns_what_changed_in_a_clip_where_the_frame_form_canno
         accuracy[form] = trainer.evaluate()["val_acc"]
         blob_scorer = RewardScorer.from_weights(trainer.export_weights())
         assert blob_scorer.form == form                             # the form travels with the weights
+        scorers[form] = blob_scorer
     assert accuracy["potential"] >= 0.9 and accuracy["potential-state"] >= 0.9 and accuracy["frame"] < 0.8, accuracy
+    assert accuracy["transition"] >= 0.9, accuracy
     # the scorer's step rewards: φ(o_{t+1}) − φ(o_t), normalised; nothing across an episode start
     sample = gained_item_preferences(1, segment_len=4, side=16, seed=5)[0]
     frames = sample.obs_a_thwc
@@ -76,6 +79,14 @@ def test_potential_form_learns_what_changed_in_a_clip_where_the_frame_form_canno
     want = blob_scorer.normaliser.apply(raw_mt[:, 1:] - raw_mt[:, :-1]).numpy()
     assert np.allclose(got[[0, 2]], want[[0, 2]], atol=1e-5) and got[1] == blob_scorer.normaliser.apply(
         torch.zeros(len(raw_mt), 1, dtype=raw_mt.dtype)).item()
+    # transition: g(o_t, o_{t+1}) from the two frames stacked, normalised (centred on the median step); 0 at the cut
+    transition = scorers["transition"]
+    pairs = np.concatenate([frames[:-1], frames[1:]], -1)
+    with torch.no_grad():
+        raw_mt = transition.ensemble.member_outputs(torch.from_numpy(pairs))
+    got = transition.score_steps([(frames, cut)])[0]
+    want = transition.normaliser.apply(raw_mt).numpy()
+    assert np.allclose(got[[0, 2]], want[[0, 2]], atol=1e-5) and got[1] == 0.0
 
 
 def test_training_steps_are_earned_by_preferences():

@@ -21,10 +21,11 @@ import torch.nn.functional as F
 from torch import nn
 
 
-def _frames_to_input(frames_nhwc: torch.Tensor, input_hw: int) -> torch.Tensor:
-    """uint8 [N,H,W,C] -> float [N,C,input_hw,input_hw] in [0, 1] (resized only when the size differs)."""
-    if frames_nhwc.dim() != 4 or frames_nhwc.shape[-1] != 3:
-        raise ValueError(f"reward net expects frames [N,H,W,3], got shape {tuple(frames_nhwc.shape)}")
+def _frames_to_input(frames_nhwc: torch.Tensor, input_hw: int, channels: int = 3) -> torch.Tensor:
+    """uint8 [N,H,W,C] -> float [N,C,input_hw,input_hw] in [0, 1] (resized only when the size differs); C is 3, or
+    6 for two frames stacked (reward.form=transition)."""
+    if frames_nhwc.dim() != 4 or frames_nhwc.shape[-1] != channels:
+        raise ValueError(f"reward net expects frames [N,H,W,{channels}], got shape {tuple(frames_nhwc.shape)}")
     x_nchw = frames_nhwc.permute(0, 3, 1, 2).float().div_(255.0)
     if x_nchw.shape[-2:] != (input_hw, input_hw):
         x_nchw = F.interpolate(x_nchw, size=(input_hw, input_hw), mode="bilinear", align_corners=False,
@@ -35,11 +36,11 @@ def _frames_to_input(frames_nhwc: torch.Tensor, input_hw: int) -> torch.Tensor:
 class ThesisRewardNet(nn.Module):
     """The thesis' reward predictor (§3.3.3), layer for layer (vpt-notes §3.4)."""
 
-    def __init__(self, input_hw: int = 256, batchnorm: bool = True, dropout: float = 0.5):
+    def __init__(self, input_hw: int = 256, batchnorm: bool = True, dropout: float = 0.5, in_channels: int = 3):
         super().__init__()
-        self.input_hw = input_hw
+        self.input_hw, self.in_channels = input_hw, in_channels
         layers: list[nn.Module] = []
-        in_ch = 3
+        in_ch = in_channels
         for kernel, stride in ((7, 3), (5, 2), (3, 1), (3, 1)):
             layers += [nn.Conv2d(in_ch, 16, kernel_size=kernel, stride=stride),
                        nn.BatchNorm2d(16) if batchnorm else nn.Identity(),
@@ -47,11 +48,11 @@ class ThesisRewardNet(nn.Module):
             in_ch = 16
         self.feature_extractor = nn.Sequential(*layers)
         with torch.no_grad():  # the thesis sizes the classifier by a dummy forward (256 -> 36: 16*36*36 = 20736)
-            n_features = self.feature_extractor(torch.zeros(1, 3, input_hw, input_hw)).numel()
+            n_features = self.feature_extractor(torch.zeros(1, in_channels, input_hw, input_hw)).numel()
         self.classifier = nn.Sequential(nn.Linear(n_features, 64), nn.ReLU(), nn.Linear(64, 1))
 
     def forward(self, frames_nhwc: torch.Tensor) -> torch.Tensor:
-        x = _frames_to_input(frames_nhwc, self.input_hw)
+        x = _frames_to_input(frames_nhwc, self.input_hw, self.in_channels)
         return self.classifier(self.feature_extractor(x).flatten(1)).view(-1)
 
 
@@ -59,11 +60,11 @@ class SmallRewardNet(nn.Module):
     """Default for low-resolution envs (Crafter 64×64): stride-2 convs -> MLP with dropout -> one reward."""
 
     def __init__(self, input_hw: int = 64, channels: tuple[int, ...] | list[int] = (16, 32, 32, 32),
-                 hidden: int = 128, dropout: float = 0.2):
+                 hidden: int = 128, dropout: float = 0.2, in_channels: int = 3):
         super().__init__()
-        self.input_hw = input_hw
+        self.input_hw, self.in_channels = input_hw, in_channels
         layers: list[nn.Module] = []
-        in_ch, side = 3, input_hw
+        in_ch, side = in_channels, input_hw
         for out_ch in channels:
             layers += [nn.Conv2d(in_ch, out_ch, kernel_size=3, stride=2, padding=1), nn.ReLU()]
             in_ch, side = out_ch, (side + 1) // 2
@@ -72,7 +73,7 @@ class SmallRewardNet(nn.Module):
                                   nn.Dropout(dropout), nn.Linear(hidden, 1))
 
     def forward(self, frames_nhwc: torch.Tensor) -> torch.Tensor:
-        x = _frames_to_input(frames_nhwc, self.input_hw) - 0.5
+        x = _frames_to_input(frames_nhwc, self.input_hw, self.in_channels) - 0.5
         return self.head(self.features(x)).view(-1)
 
 
