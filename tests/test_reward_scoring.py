@@ -70,6 +70,23 @@ def test_normaliser_standardises_each_member_then_the_mean():
                                                "n_fit": 3}), 2)
 
 
+def test_median_centred_normaliser_pays_the_typical_step_zero_and_events_their_size():
+    """Rewards of events (reward.form=transition): most steps change nothing; centred on the median they pay 0,
+    the rare event pays positive, and the statistics travel in the blob's JSON like the mean-centred ones."""
+    raw = np.array([[0.2] * 95 + [5.2] * 5, [1.0] * 95 + [3.0] * 5])       # two members, 5 % of steps are events
+    norm = RewardNormaliser(2)
+    norm.fit(raw, centre="median")
+    out = norm.apply(torch.from_numpy(raw)).numpy()
+    assert np.allclose(out[:95], 0.0) and (out[95:] > 3).all() and out.std() == pytest.approx(1.0, rel=1e-9)
+    mean_centred = RewardNormaliser(2)
+    mean_centred.fit(raw)
+    assert (mean_centred.apply(torch.from_numpy(raw)).numpy()[:95] < -0.2).all()   # what the median avoids
+    again = RewardNormaliser.from_json(norm.to_json(), 2)
+    assert np.allclose(again.apply(torch.from_numpy(raw)).numpy(), out)
+    with pytest.raises(ValueError, match="centre"):
+        norm.fit(raw, centre="mode")
+
+
 def test_bad_blobs_are_rejected_with_clear_errors(trained):
     blob = trained.export_weights()
     with pytest.raises(RewardWeightsError, match="too short|header"):
