@@ -283,7 +283,8 @@ class PPGLearner:
                 value_loss = losses.clipped_value_loss(value, value_old, target, cfg.value_clip_eps)
                 stats["value_loss"].append(float(value_loss.detach()))
                 stats["critic_grad_norm"].append(self._step(self.critic_optim, self.critic, value_loss))
-        self.buffer.add(batch)
+        if cfg.aux_epochs > 0:   # B is only for the aux phase; with none it would grow without bound
+            self.buffer.add(batch)
         self.counters.iterations += 1
         self.counters.env_steps += batch.n_steps
         result = {k: float(np.mean(v)) for k, v in stats.items()}

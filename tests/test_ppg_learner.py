@@ -328,3 +328,14 @@ def test_learns_the_colour_task():
         means.append(float(np.mean([c.env_reward_t.mean() for c in chunks])))
         learner.iteration(chunks, [c.env_reward_t for c in chunks])
     assert np.mean(means[:5]) < 0.35 and np.mean(means[-5:]) > 0.45, means
+
+
+def test_without_an_aux_phase_no_batch_is_kept_for_one():
+    """learner.aux_epochs = 0 (PPO with a disjoint critic): the aux buffer B stays empty, so memory does not grow
+    with every iteration."""
+    learner, _ = make_learner("gru", aux_epochs=0, aux_every=1)
+    for _ in range(3):
+        chunks, _ = rollout(learner, rounds=1)
+        metrics = learner.iteration(chunks, [c.env_reward_t for c in chunks])
+        assert len(learner.buffer) == 0 and "aux_kl" not in metrics
+    assert learner.counters.aux_phases == 0 and learner.counters.iterations == 3
