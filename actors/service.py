@@ -10,6 +10,7 @@ version between batches, except while the learner's stats say it waits for its f
 from __future__ import annotations
 
 import logging
+import os
 import queue
 import sys
 import threading
@@ -89,6 +90,8 @@ def main(argv: list[str]) -> int:
     logging.basicConfig(level=logging.INFO, format=f"%(asctime)s {args.id} %(levelname)s %(message)s")
     save_resolved(cfg, cfg.run.run_dir, f"actor.{args.id}")
     torch.set_num_threads(1)
+    if cfg.actor.nice:
+        os.nice(cfg.actor.nice)   # before the env workers start: they inherit it
     seed = cfg.run.seed * 7919 + sum(map(ord, args.id))
     # env workers are spawned before the Zenoh session opens (a fork after it hangs; spawn is safe either way)
     envs = make_envs(cfg.env, [seed + i for i in range(cfg.actor.envs_per_actor)], cfg.actor.env_workers)

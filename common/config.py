@@ -136,8 +136,12 @@ class ActorConfig:
     chunks_ahead: int = 1        # batches an actor may run ahead of the learner: 1 = produce the next batch
                                  # while it trains (chunks trained at lag 1); 0 = wait (on-policy, actors idle)
     max_wait_for_weights_s: float = 120.0  # a waiting actor goes on anyway after this long (learner gone?)
+    nice: int = 0                # raise the actor processes' niceness by this much (0-19): where the reward
+                                 # service shares the cores, it then trains more per env step (the envs wait)
 
     def validate(self) -> None:
+        if not 0 <= self.nice <= 19:
+            raise ConfigError(f"actor.nice must be in 0..19, got {self.nice}")
         for name in ("num_actors", "envs_per_actor", "chunk_len", "segment_len", "segment_every"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"actor.{name} must be >= 1, got {getattr(self, name)}")

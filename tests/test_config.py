@@ -45,6 +45,7 @@ def test_resolved_config_saved_and_reloadable(tmp_path):
     (["--set", "learner.reward=oracle"], "learner.reward"),
     (["--set", "transport.mode=satellite"], "transport.mode"),
     (["--set", "actor.chunks_ahead=-1"], "actor.chunks_ahead"),
+    (["--set", "actor.nice=20"], "actor.nice"),
     (["--set", "actor.env_workers=-1"], "actor.env_workers"),
     (["--set", "reward.pretrain=perhaps"], "reward.pretrain"),
     (["--set", "policy.impala_blocks=0"], "policy.impala_blocks"),
