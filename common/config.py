@@ -88,6 +88,8 @@ class PolicyConfig:
     weights_file: str = ""      # OpenAI .weights file to start from (BC or foundation); also the KL prior
     img_size: int = 64          # vpt_small: model-input frame side (match env.size)
     space_to_depth: int = 2     # vpt_small: f×f pixel blocks become channels before the ImpalaCNN (lossless; VPT: 1)
+    image_encoder: str = "impala"  # vpt_small: impala (VPT's ImpalaCNN, sized below) | nature (SB3's CnnPolicy's
+                                   # NatureCNN: 32,64,64 channels, cnn_outsize features; same CPU per frame here)
     impala_width: int = 1       # vpt_small: multiplier on impala_chans (VPT 1x uses 4)
     impala_chans: list[int] = field(default_factory=lambda: [8, 16, 16])  # vpt_small: ImpalaCNN stack widths (2.5× cheaper to train than 16,32,32 on a CPU)
     impala_blocks: int = 1      # vpt_small: residual blocks per ImpalaCNN stack (VPT: 2; each costs 2 convs)
@@ -101,6 +103,8 @@ class PolicyConfig:
     def validate(self) -> None:
         if self.arch not in ("vpt_small", "vpt"):
             raise ConfigError(f"policy.arch: expected vpt_small|vpt, got {self.arch!r}")
+        if self.image_encoder not in ("impala", "nature"):
+            raise ConfigError(f"policy.image_encoder: expected impala|nature, got {self.image_encoder!r}")
         if self.arch == "vpt" and not self.model_file:
             raise ConfigError("policy.model_file is required with policy.arch=vpt")
         for name in ("img_size", "space_to_depth", "impala_width", "impala_blocks", "cnn_outsize", "hidsize", "n_blocks", "heads", "memory_len"):

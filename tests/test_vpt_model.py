@@ -309,3 +309,29 @@ def test_space_to_depth_feeds_each_pixel_block_to_the_first_conv_as_channels():
     assert max_diff(out.logp, logp_s) < 1e-5
     with pytest.raises(ValueError, match="space_to_depth=3"):
         make_policy(PolicyConfig(space_to_depth=3), gym.spaces.Discrete(17))
+
+
+def test_nature_encoder_policy_replays_a_sequence_as_it_stepped_and_reads_every_pixel():
+    """policy.image_encoder=nature (SB3's CnnPolicy's encoder in the small policy): the batched forward over a
+    sequence equals stepping it frame by frame, and a change to one corner's pixels changes the latent."""
+    torch.manual_seed(0)
+    policy = make_policy(PolicyConfig(image_encoder="nature", hidsize=32, heads=4, cnn_outsize=32, memory_len=4),
+                         gym.spaces.Discrete(5)).eval()
+    assert type(policy.net.img_process.cnn).__name__ == "NatureCNN"
+    frames = torch.randint(0, 256, (2, 7, 64, 64, 3), dtype=torch.uint8)
+    first = torch.zeros(2, 7, dtype=torch.bool)
+    first[1, 3] = True
+    with torch.no_grad():
+        whole, _ = policy(frames, first, policy.initial_state(2))
+        state, steps = policy.initial_state(2), []
+        for t in range(7):
+            out, state = policy(frames[:, t:t + 1], first[:, t:t + 1], state)
+            steps.append(out.logp["action"])
+        torch.testing.assert_close(whole.logp["action"], torch.cat(steps, 1), atol=1e-5, rtol=0)
+        edited = frames.clone()
+        edited[:, :, 60:, 60:] = 255 - edited[:, :, 60:, 60:]            # the bottom-right corner only
+        latent, _ = policy.net(frames, first, policy.initial_state(2))
+        changed, _ = policy.net(edited, first, policy.initial_state(2))
+    assert (changed - latent).abs().max() > 1e-3
+    with pytest.raises(Exception, match="image_encoder"):
+        PolicyConfig(image_encoder="resnet").validate()

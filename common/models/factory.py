@@ -42,6 +42,7 @@ def small_policy_kwargs(cfg) -> dict:
         impala_chans=list(getattr(cfg, "impala_chans", [8, 16, 16])),
         impala_kwargs={"post_pool_groups": 1}, impala_nblock=int(getattr(cfg, "impala_blocks", 2)),
         space_to_depth=int(getattr(cfg, "space_to_depth", 1)),
+        image_encoder=str(getattr(cfg, "image_encoder", "impala")),
         init_norm_kwargs={"batch_norm": False, "group_norm_groups": 1},
         cnn_outsize=int(getattr(cfg, "cnn_outsize", 256)),
         hidsize=int(getattr(cfg, "hidsize", 256)),

@@ -132,12 +132,43 @@ class ImpalaCNN(nn.Module):
         return self.dense(x.reshape(b, t, -1))
 
 
-class ImgObsProcess(nn.Module):
-    """ImpalaCNN followed by a pre-normed linear layer to the transformer width."""
+class NatureCNN(nn.Module):
+    """Mnih et al. (2015)'s encoder, SB3's CnnPolicy's: 8×8 stride 4 (padded), 4×4 stride 2, 3×3 stride 1
+    convolutions (32, 64, 64 channels), ReLU, then a ReLU dense layer. [B,T,H,W,C] frames in 0..255 -> [B,T,outsize]. At
+    64×64 it costs a CPU about what the Crafter ImpalaCNN (8,16,16 after a 2×2 space-to-depth) does per frame,
+    with several times its weights and 1600 features before the dense layer instead of 256."""
 
-    def __init__(self, cnn_outsize: int, output_size: int, dense_init_norm_kwargs: dict, **cnn_kwargs):
+    def __init__(self, img_shape: tuple[int, int, int], outsize: int):
         super().__init__()
-        self.cnn = ImpalaCNN(outsize=cnn_outsize, dense_init_norm_kwargs=dense_init_norm_kwargs, **cnn_kwargs)
+        h, w, c = img_shape
+        # padded by 2: unpadded (SB3), a 64×64 frame's last 4 rows and columns (half of Crafter's lower inventory
+        # row) reach only the first convolution's last output, which the second one's stride drops
+        self.convs = nn.Sequential(nn.Conv2d(c, 32, 8, stride=4, padding=2), nn.ReLU(), nn.Conv2d(32, 64, 4, stride=2),
+                                   nn.ReLU(), nn.Conv2d(64, 64, 3, stride=1), nn.ReLU())
+        with torch.no_grad():
+            n_features = self.convs(torch.zeros(1, c, h, w)).numel()
+        self.dense = nn.Linear(n_features, outsize)
+
+    def forward(self, frames_bthwc: torch.Tensor) -> torch.Tensor:
+        b, t, h, w, c = frames_bthwc.shape
+        x = frames_bthwc.reshape(b * t, h, w, c).permute(0, 3, 1, 2)   # NCHW view of channels-last memory
+        x = x / 255.0 if x.is_floating_point() else x.to(torch.float32).div_(255.0)
+        return F.relu(self.dense(self.convs(x).reshape(b * t, -1))).reshape(b, t, -1)
+
+
+class ImgObsProcess(nn.Module):
+    """The image encoder (ImpalaCNN, or ``encoder="nature"``: NatureCNN) followed by a pre-normed linear layer to
+    the transformer width."""
+
+    def __init__(self, cnn_outsize: int, output_size: int, dense_init_norm_kwargs: dict, encoder: str = "impala",
+                 **cnn_kwargs):
+        super().__init__()
+        if encoder == "nature":
+            self.cnn = NatureCNN(cnn_kwargs["img_shape"], cnn_outsize)
+        elif encoder == "impala":
+            self.cnn = ImpalaCNN(outsize=cnn_outsize, dense_init_norm_kwargs=dense_init_norm_kwargs, **cnn_kwargs)
+        else:
+            raise ValueError(f"image encoder: expected impala|nature, got {encoder!r}")
         self.linear = FanInInitReLULayer(cnn_outsize, output_size, layer_type="linear",
                                          **_conv_norm_kwargs(dense_init_norm_kwargs))
 
