@@ -110,3 +110,19 @@ def test_actor_keeps_collecting_while_the_learner_waits_for_its_first_reward_mod
             break
     else:
         raise AssertionError("the actor kept going after the learner stopped waiting")
+
+
+def test_actor_nice_lowers_the_actor_process_priority(bus):
+    """actor.nice: the actor process runs at that niceness above its parent's (so a reward service sharing the
+    cores gets more of them), read back from the kernel."""
+    import os
+    import time
+    bus.cfg.actor.nice = 7
+    proc = bus.spawn("actor", "--id", "actor-nice", log_name="actor")
+    want = os.getpriority(os.PRIO_PROCESS, 0) + 7
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and proc.poll() is None:
+        if os.getpriority(os.PRIO_PROCESS, proc.pid) == want:
+            break
+        time.sleep(0.1)
+    assert os.getpriority(os.PRIO_PROCESS, proc.pid) == want, bus.log("actor")
