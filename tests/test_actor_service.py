@@ -1,6 +1,9 @@
 """The actor as a real subprocess: waits for weights, publishes chunks/segments, picks up new versions."""
 from __future__ import annotations
 
+import os
+import time
+
 import numpy as np
 
 from common.envs import make_env
@@ -115,8 +118,6 @@ def test_actor_keeps_collecting_while_the_learner_waits_for_its_first_reward_mod
 def test_actor_nice_lowers_the_actor_process_priority(bus):
     """actor.nice: the actor process runs at that niceness above its parent's (so a reward service sharing the
     cores gets more of them), read back from the kernel."""
-    import os
-    import time
     bus.cfg.actor.nice = 7
     proc = bus.spawn("actor", "--id", "actor-nice", log_name="actor")
     want = os.getpriority(os.PRIO_PROCESS, 0) + 7

@@ -94,6 +94,11 @@ class CnnDownStack(nn.Module):
         return x
 
 
+def frames_to_unit(x: torch.Tensor) -> torch.Tensor:
+    """Frames in 0..255 (uint8, or float) -> float32 in [0, 1]; never in place on the input."""
+    return x / 255.0 if x.is_floating_point() else x.to(torch.float32).div_(255.0)
+
+
 class ImpalaCNN(nn.Module):
     """(B,T,H,W,C) frames in 0..255 -> (B,T,outsize); the conv output is flattened in C,H,W order."""
 
@@ -126,7 +131,7 @@ class ImpalaCNN(nn.Module):
         # half the cost of pixel_unshuffle on floats (1024 Crafter frames, one thread).
         x = frames_bthwc.reshape(b * t, h // f, f, w // f, f, c).permute(0, 5, 2, 4, 1, 3)
         x = x.reshape(b * t, c * f * f, h // f, w // f).contiguous(memory_format=torch.channels_last)
-        x = x / 255.0 if x.is_floating_point() else x.to(torch.float32).div_(255.0)   # never in place on the input
+        x = frames_to_unit(x)
         for stack in self.stacks:
             x = stack(x)
         return self.dense(x.reshape(b, t, -1))
@@ -152,7 +157,7 @@ class NatureCNN(nn.Module):
     def forward(self, frames_bthwc: torch.Tensor) -> torch.Tensor:
         b, t, h, w, c = frames_bthwc.shape
         x = frames_bthwc.reshape(b * t, h, w, c).permute(0, 3, 1, 2)   # NCHW view of channels-last memory
-        x = x / 255.0 if x.is_floating_point() else x.to(torch.float32).div_(255.0)
+        x = frames_to_unit(x)
         return F.relu(self.dense(self.convs(x).reshape(b * t, -1))).reshape(b, t, -1)
 
 
