@@ -253,6 +253,9 @@ class LearnerConfig:
                               f"(learner.ranks_here={here} < learner.world_size={self.world_size})")
 
 
+REWARD_FORMS = ("frame", "potential", "potential-state", "transition")   # reward_service/reward_form.py
+
+
 @dataclass
 class RewardConfig:
     arch: str = "small"          # reward network: small (for the env's resolution) | thesis (§3.3.3, 256×256)
@@ -298,8 +301,8 @@ class RewardConfig:
     def validate(self) -> None:
         if self.arch not in ("small", "thesis"):
             raise ConfigError(f"reward.arch: expected small|thesis, got {self.arch!r}")
-        if self.form not in ("frame", "potential", "potential-state", "transition"):
-            raise ConfigError(f"reward.form: expected frame|potential|potential-state|transition, got {self.form!r}")
+        if self.form not in REWARD_FORMS:
+            raise ConfigError(f"reward.form: expected {'|'.join(REWARD_FORMS)}, got {self.form!r}")
         for name in ("ensemble_size", "buffer_size", "batch_size", "eval_every", "publish_every", "score_batch"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"reward.{name} must be >= 1, got {getattr(self, name)}")

@@ -32,7 +32,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-FORMS = ("frame", "potential", "potential-state", "transition")
+from common.config import REWARD_FORMS as FORMS
 PAIRED_FORMS = ("transition",)   # the net sees (o_t, o_{t+1}): 6 input channels
 
 
