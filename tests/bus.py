@@ -7,7 +7,7 @@ import sys
 from pathlib import Path
 
 from common.config import Config, save_resolved
-from common.transport import Node, free_port, open_router
+from common.transport import Node, free_port, open_router, wait_for
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -60,3 +60,23 @@ class Bus:
         for node in self.nodes:
             node.close()
         self.router.close()
+
+
+# A node's liveliness token can reach a peer before its subscribers' and queryables' declarations do, so a test
+# that sends right after seeing ``alive/...`` may send into nothing. Zenoh's matching status says when it won't.
+def wait_subscribed(node: Node, key: str, timeout: float = 10.0) -> bool:
+    """True once ``node``'s session knows a subscriber matching ``key``."""
+    publisher = node.session.declare_publisher(key)
+    try:
+        return wait_for(lambda: publisher.matching_status.matching, timeout)
+    finally:
+        publisher.undeclare()
+
+
+def wait_served(node: Node, key: str, timeout: float = 10.0) -> bool:
+    """True once ``node``'s session knows a queryable matching ``key``."""
+    querier = node.session.declare_querier(key)
+    try:
+        return wait_for(lambda: querier.matching_status.matching, timeout)
+    finally:
+        querier.undeclare()

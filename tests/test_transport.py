@@ -4,15 +4,16 @@ from __future__ import annotations
 import msgpack
 import numpy as np
 
-from common.transport import WeightsFollower, WeightsPublisher, alive_nodes, digest_of, wait_for
+from common.transport import WeightsFollower, WeightsPublisher, digest_of, wait_for
 from common.wire import Stats, TrajChunk, WeightsBlob, encode
 from tests import wire_samples
+from tests.bus import wait_served, wait_subscribed
 
 
 def test_block_publisher_delivers_everything_and_malformed_is_counted(bus):
     sender, receiver = bus.node("actor", "a0"), bus.node("learner", "l0")
     inbox = receiver.subscribe(receiver.keys.traj_all(), TrajChunk, capacity=4)   # small: forces backpressure
-    assert wait_for(lambda: "alive/learner/l0" in alive_nodes(sender.session, sender.keys), 5)
+    assert wait_subscribed(sender, sender.keys.traj("a0"))
     pub = sender.publisher(sender.keys.traj("a0"))
     sender.session.put(sender.keys.traj("a0"), b"\x93garbage")
     got = []
@@ -36,6 +37,7 @@ def test_weights_late_joiner_fetches_latest_and_ignores_corrupt(bus):
     publisher.publish(2, b"two" * 100)
     actor = bus.node("actor", "late")
     follower = WeightsFollower(actor, "policy")
+    assert wait_served(actor, actor.keys.weights_latest("policy"))
     blob = follower.poll(force_query=True)
     assert isinstance(blob, WeightsBlob) and (blob.version, blob.blob) == (2, b"two" * 100)
     assert follower.poll() is None                       # nothing newer announced
@@ -54,7 +56,7 @@ def test_query_handler_errors_and_bad_requests_do_not_kill_the_queryable(bus):
             raise RuntimeError("boom")
         return Stats(service="x", node_id="y", counters={"n": float(len(calls))})
     server.serve(server.keys.labels_all(), Stats, handler)
-    assert wait_for(lambda: "alive/preference/p0" in alive_nodes(client.session, client.keys), 5)
+    assert wait_served(client, client.keys.labels("u0"))
     assert client.query(client.keys.labels("u0"), Stats(service="a", node_id="boom"), Stats) == []
     assert client.counters.get("error_replies/labels/u0") == 1
     for reply in client.session.get(client.keys.labels("u0"), payload=b"not msgpack", timeout=5):
@@ -85,6 +87,7 @@ def test_weights_follower_counts_a_reply_with_an_odd_dtype_and_keeps_going(bus, 
             query.reply(query.key_expr, msgpack.packb(body, use_bin_type=True))
     raw_q = forger.session.declare_queryable(forger.keys.weights_latest("policy"), reply_raw)
     follower = WeightsFollower(actor, "policy")
+    assert wait_served(actor, actor.keys.weights_latest("policy"))
     with caplog.at_level("WARNING", logger="hppg.transport"):
         assert follower.poll(force_query=True) is None and follower.poll(force_query=True) is None
     raw_q.undeclare()
@@ -97,7 +100,7 @@ def test_weights_follower_counts_a_reply_with_an_odd_dtype_and_keeps_going(bus, 
 def test_each_rejection_cause_is_logged_once_and_counted(bus, caplog):
     sender, receiver = bus.node("actor", "a0"), bus.node("learner", "l0")
     inbox = receiver.subscribe(receiver.keys.traj_all(), TrajChunk, capacity=16)
-    assert wait_for(lambda: "alive/learner/l0" in alive_nodes(sender.session, sender.keys), 5)
+    assert wait_subscribed(sender, sender.keys.traj("a0"))
     with caplog.at_level("WARNING", logger="hppg.transport"):
         for raw in (b"\xc1", b"\xc1", b"\x91\x01", encode(wire_samples.segment())):
             sender.session.put(sender.keys.traj("a0"), raw)
@@ -116,6 +119,7 @@ def test_weights_over_the_part_size_arrive_whole_in_pieces_and_a_newer_version_r
     publisher, follower = WeightsPublisher(learner, "policy"), WeightsFollower(actor, "policy")
     big = np.random.default_rng(0).integers(0, 256, 2 * WEIGHTS_PART_BYTES + 12345, np.uint8).tobytes()
     publisher.publish(1, big)
+    assert wait_served(actor, actor.keys.weights_latest("policy"))
     blob = follower.poll(force_query=True)
     assert blob.version == 1 and blob.blob == big and blob.digest == digest_of(big)
 
@@ -140,5 +144,6 @@ def test_weights_whose_pieces_do_not_match_their_digest_are_counted_and_ignored(
     publisher.publish(1, b"good" * 10)
     version, digest, blob = publisher._latest
     publisher._latest = (version, digest, b"evil" * 10)       # a blob that is not what its digest says
+    assert wait_served(actor, actor.keys.weights_latest("policy"))
     assert follower.poll(force_query=True) is None
     assert actor.counters.get("rejected/weights/policy/latest") == 1 and follower.held_version == -1

@@ -8,15 +8,16 @@ import numpy as np
 
 from common.summary import StatsBoard
 from common.supervisor import SUPERVISED_SERVICES, build_children
-from common.transport import INCARNATION_ENV, Node, alive_nodes, wait_for
+from common.transport import INCARNATION_ENV, Node, wait_for
 from common.wire import Segment, Stats, encode
+from tests.bus import wait_subscribed
 
 
 def test_an_oversized_payload_is_refused_before_it_is_decoded(bus):
     receiver, sender = bus.node("preference", "p0"), bus.node("actor", "a0")
     inbox = receiver.subscribe(receiver.keys.segments_all(), Segment, capacity=4, when_full="drop_oldest",
                                max_bytes=64 * 1024)
-    assert wait_for(lambda: "alive/preference/p0" in alive_nodes(sender.session, sender.keys), 5)
+    assert wait_subscribed(sender, sender.keys.segments("a0"))
     # noise does not compress: 96 KiB of frames and a 96 KiB clip field put the payload past 64 KiB
     frames = np.random.default_rng(0).integers(0, 256, (8, 64, 64, 3), dtype=np.uint8)
     seg = Segment(segment_id="s0", actor_id="a0", obs_thwc=frames, view_webm=frames.tobytes(),

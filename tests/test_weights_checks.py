@@ -13,6 +13,7 @@ from common.weights_blob import WeightsBlobError, pack_state, read_metadata, unp
 from reward_service.ensemble import RewardEnsemble
 from reward_service.normalise import RewardNormaliser
 from reward_service.scoring import RewardScorer, RewardWeightsError, export_weights
+from tests.bus import wait_served
 
 TINY = {"input_hw": 16, "channels": [8, 16], "hidden": 32}
 
@@ -55,7 +56,9 @@ def test_nan_policy_weights_are_refused_and_leave_the_policy_as_it_was(bus):
     policy = torch.nn.Linear(4, 2)
     before = {k: v.clone() for k, v in policy.state_dict().items()}
     publisher.publish(7, _policy_blob(policy, float("nan")))
+    assert wait_served(actor, actor.keys.weights_latest("policy"))
     assert follower.poll(force_query=True, load=_loader(policy)) is None
+    assert actor.counters.get("rejected_cause/weights/weights_unusable") == 1
     assert follower.held_version == -1 and all(torch.equal(before[k], v) for k, v in policy.state_dict().items())
     with pytest.raises(WeightsBlobError, match="non-finite"):
         load_policy_blob(policy, _policy_blob(policy, float("inf")))
@@ -66,6 +69,7 @@ def test_a_blob_announced_above_the_size_cap_is_refused_before_any_buffer_is_all
     publisher = WeightsPublisher(learner, "policy")
     publisher.publish(3, b"x" * 100)
     follower = WeightsFollower(actor, "policy", max_bytes=50)
+    assert wait_served(actor, actor.keys.weights_latest("policy"))
     assert follower.poll(force_query=True) is None
     assert actor.counters.get("rejected_cause/weights/pieces") == 1 and follower.held_version == -1
 

@@ -8,6 +8,7 @@ import torch
 from common.transport import WeightsFollower, WeightsPublisher
 from common.weights_blob import pack_state, unpack_state
 from common.wire import MAX_MESSAGE_BYTES
+from tests.bus import wait_served
 from tests.vpt_helpers import reference_dir
 
 
@@ -35,7 +36,9 @@ def test_3x_foundation_weights_travel_in_pieces_with_one_copy_on_the_receiving_s
     probe = {name: float(t.float().sum()) for name, t in list(policy.state_dict().items())[:: 40]}
     publisher = WeightsPublisher(bus.node("learner", "l0"), "policy")
     publisher.publish(1, blob)
-    follower = WeightsFollower(bus.node("actor", "a0"), "policy")
+    actor = bus.node("actor", "a0")
+    follower = WeightsFollower(actor, "policy")
+    assert wait_served(actor, actor.keys.weights_latest("policy"))
 
     with open("/proc/self/clear_refs", "w") as f:                           # restart the peak-RSS mark
         f.write("5")
