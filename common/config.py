@@ -253,7 +253,7 @@ class LearnerConfig:
                               f"(learner.ranks_here={here} < learner.world_size={self.world_size})")
 
 
-REWARD_FORMS = ("frame", "potential", "potential-state", "transition")   # reward_service/reward_form.py
+REWARD_FORMS = ("frame", "potential", "potential-state", "transition", "change")   # reward_service/reward_form.py
 
 
 @dataclass
@@ -264,6 +264,7 @@ class RewardConfig:
                                  # R = φ(last) − φ(first): what changed in the clip | potential-state: R as
                                  # potential, r̂_t = φ(o_{t+1}) | transition: r̂_t = g(o_t, o_{t+1}), the net
                                  # sees both frames, R = Σ_t g: paid for events, not for holding their result
+                                 # | change: as transition, the net sees only o_{t+1} − o_t
                                  # (reward_service/reward_form.py)
     ensemble_size: int = 3       # members, each on its own bootstrap resample (Christiano et al.: 3)
     random_response: float = 0.1  # ε: chance the labeller answers at random, in the Bradley–Terry model

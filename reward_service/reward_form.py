@@ -24,6 +24,11 @@
   boundary the step's reward is 0; a run's last frame, with no next one, is paired with itself and its output
   is never used.
 
+- ``change``: as ``transition``, but the net sees only what changed, the signed difference o_{t+1} − o_t (halved
+  and offset to mid-grey, so it stays a uint8 frame: :func:`net_input`). A function of the state alone (how near
+  a tree, which items are held) cannot be read from it, so r̂_t cannot become the state value the transition form's
+  nets drift to (docs/label-efficiency.md): a step is paid only for what it changed on screen.
+
 All forms work on raw member outputs [M, N] (torch); the normaliser and the Bradley–Terry loss then see returns and
 step rewards in the same units, whatever the form.
 """
@@ -33,7 +38,7 @@ import numpy as np
 import torch
 
 from common.config import REWARD_FORMS as FORMS
-PAIRED_FORMS = ("transition",)   # the net sees (o_t, o_{t+1}): 6 input channels
+PAIRED_FORMS = ("transition", "change")   # a step's reward is read from o_t and o_{t+1}
 
 
 def check_form(form: str) -> str:
@@ -43,14 +48,15 @@ def check_form(form: str) -> str:
 
 
 def input_channels(form: str) -> int:
-    """Channels of the reward net's input in ``form``: an RGB frame, or two stacked (transition)."""
-    return 6 if check_form(form) in PAIRED_FORMS else 3
+    """Channels of the reward net's input in ``form``: an RGB frame (or a difference of two), or two stacked."""
+    return 6 if check_form(form) == "transition" else 3
 
 
 def net_input(frames_nhwc, lengths: list[int] | None, form: str):
-    """What the nets score per frame index (numpy or torch, [N,H,W,C]): the frame itself, or for ``transition``
-    the frame and the next one of its run stacked on the channel axis -> [N,H,W,2C]; ``lengths`` cut the N frames
-    into runs (segments, sequences; None = one run), whose last frame is paired with itself."""
+    """What the nets score per frame index (numpy or torch uint8, [N,H,W,C]): the frame itself; for
+    ``transition`` the frame and the next one of its run stacked on the channel axis -> [N,H,W,2C]; for
+    ``change`` their difference, (o_{t+1} − o_t) // 2 + 128 -> [N,H,W,C] (128: nothing changed). ``lengths`` cut
+    the N frames into runs (segments, sequences; None = one run), whose last frame is paired with itself."""
     if check_form(form) not in PAIRED_FORMS:
         return frames_nhwc
     n = len(frames_nhwc)
@@ -61,25 +67,32 @@ def net_input(frames_nhwc, lengths: list[int] | None, form: str):
     last = np.cumsum(lengths) - 1
     next_n[last] = last
     if isinstance(frames_nhwc, torch.Tensor):
-        return torch.cat([frames_nhwc, frames_nhwc[torch.as_tensor(next_n, device=frames_nhwc.device)]], -1)
-    return np.concatenate([frames_nhwc, frames_nhwc[next_n]], -1)
+        following = frames_nhwc[torch.as_tensor(next_n, device=frames_nhwc.device)]
+        if form == "change":
+            return ((following.to(torch.int16) - frames_nhwc.to(torch.int16)).div(2, rounding_mode="floor")
+                    + 128).to(torch.uint8)
+        return torch.cat([frames_nhwc, following], -1)
+    following = frames_nhwc[next_n]
+    if form == "change":
+        return ((following.astype(np.int16) - frames_nhwc.astype(np.int16)) // 2 + 128).astype(np.uint8)
+    return np.concatenate([frames_nhwc, following], -1)
 
 
 def segment_returns(rewards_mn: torch.Tensor, lengths: list[int], form: str) -> torch.Tensor:
     """R per segment -> [M, S] from member outputs [M, N] on segments packed back to back (``lengths`` sum to N).
 
-    frame: Σ of the segment's outputs; transition: Σ of all but its last (self-paired) frame's; potential(-state):
+    frame: Σ of the segment's outputs; transition, change: Σ of all but its last (self-paired) frame's; potential(-state):
     its last output minus its first (0 for one frame).
     """
     check_form(form)
     if sum(lengths) != rewards_mn.shape[-1] or min(lengths, default=1) < 1:
         raise ValueError(f"segment lengths {lengths} do not pack {rewards_mn.shape[-1]} frames")
     lengths_s = torch.as_tensor(lengths, device=rewards_mn.device)
-    if form == "transition":   # g(o_t, o_{t+1}) for every frame but the last of its segment
+    if form in PAIRED_FORMS:   # g(o_t, o_{t+1}) for every frame but the last of its segment
         keep_n = torch.ones(rewards_mn.shape[-1], dtype=torch.bool, device=rewards_mn.device)
         keep_n[torch.cumsum(lengths_s, 0) - 1] = False
         rewards_mn = rewards_mn * keep_n
-    if form in ("frame", "transition"):
+    if form == "frame" or form in PAIRED_FORMS:
         index_n = torch.repeat_interleave(torch.arange(len(lengths), device=rewards_mn.device), lengths_s)
         out = torch.zeros(rewards_mn.shape[0], len(lengths), dtype=rewards_mn.dtype, device=rewards_mn.device)
         return out.index_add_(1, index_n, rewards_mn)
@@ -92,7 +105,7 @@ def step_rewards(rewards_mt1: torch.Tensor, cut_t: torch.Tensor, form: str) -> t
     """Per-step rewards [M, T] of T steps from outputs [M, T+1] on their frames o_0 … o_T (o_T: the frame after
     the last step); ``cut_t[t]`` True where o_{t+1} starts a new episode.
 
-    frame: f(o_t) for t < T; transition: g(o_t, o_{t+1}) (the outputs on :func:`net_input`'s pairs), 0 where cut;
+    frame: f(o_t) for t < T; transition, change: g(o_t, o_{t+1}) (the outputs on :func:`net_input`'s pairs), 0 where cut;
     potential: φ(o_{t+1}) − φ(o_t), 0 where cut; potential-state: φ(o_{t+1}), φ(o_t) where cut.
     """
     check_form(form)
@@ -101,7 +114,7 @@ def step_rewards(rewards_mt1: torch.Tensor, cut_t: torch.Tensor, form: str) -> t
     if form == "frame":
         return rewards_mt1[:, :-1]
     cut_1t = cut_t.to(rewards_mt1.device, torch.bool)[None]
-    if form == "transition":
+    if form in PAIRED_FORMS:
         return rewards_mt1[:, :-1].masked_fill(cut_1t, 0.0)
     if form == "potential-state":
         return torch.where(cut_1t, rewards_mt1[:, :-1], rewards_mt1[:, 1:])

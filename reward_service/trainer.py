@@ -21,7 +21,7 @@ import torch
 
 from common.config import RewardConfig
 from reward_service.bt_loss import bradley_terry_loss, preference_prob
-from reward_service.reward_form import segment_returns, step_rewards
+from reward_service.reward_form import PAIRED_FORMS, segment_returns, step_rewards
 from reward_service.buffer import PairBatch, PreferenceBuffer, PreferenceSample
 from reward_service.ensemble import AdaptiveL2, RewardEnsemble
 from reward_service.normalise import RewardNormaliser
@@ -198,7 +198,7 @@ class RewardTrainer:
         segments = self.buffer.recent_segments(self.cfg.norm_segments)
         if not segments:
             return
-        if self.ensemble.form in ("potential", "transition"):   # step rewards: consecutive frames of whole segments
+        if self.ensemble.form == "potential" or self.ensemble.form in PAIRED_FORMS:   # step rewards: whole segments
             lengths = np.array([len(seg) for seg in segments])
             n_kept = max(1, int(np.searchsorted(np.cumsum(lengths), self.cfg.norm_max_frames, side="right")))
             frames, lengths = np.concatenate(segments[:n_kept]), lengths[:n_kept]
@@ -207,7 +207,7 @@ class RewardTrainer:
             rewards_mt = step_rewards(torch.from_numpy(self.scorer().member_rewards(frames, lengths.tolist())),
                                       torch.from_numpy(cut_t), self.ensemble.form)[:, ~cut_t]
             if rewards_mt.shape[1] >= 2:   # events: the typical step (nothing happens) pays 0
-                self.normaliser.fit(rewards_mt.numpy(), "median" if self.ensemble.form == "transition" else "mean")
+                self.normaliser.fit(rewards_mt.numpy(), "median" if self.ensemble.form in PAIRED_FORMS else "mean")
             return
         frames = np.concatenate(segments)
         if len(frames) > self.cfg.norm_max_frames:

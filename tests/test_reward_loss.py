@@ -100,6 +100,22 @@ def test_potential_step_rewards_telescope_to_the_segment_return_and_stop_at_epis
         step_rewards(phi_mt1, torch.zeros(3, dtype=torch.bool), "potential")
 
 
+def test_change_form_shows_the_net_only_the_signed_difference_of_each_frame_and_the_next():
+    frames_nhwc = np.array([0, 255, 255, 10, 40], np.uint8).reshape(5, 1, 1, 1).repeat(3, axis=-1)
+    diff = net_input(frames_nhwc, [3, 2], "change")
+    assert diff.shape == (5, 1, 1, 3) and diff.dtype == np.uint8 and input_channels("change") == 3
+    # (next − this) // 2 + 128: +255 -> 255, nothing changed (and a run's last frame, self-paired) -> 128
+    assert diff[:, 0, 0, 0].tolist() == [255, 128, 128, 143, 128]
+    assert net_input(np.array([255, 0], np.uint8).reshape(2, 1, 1, 1), None, "change")[0, 0, 0, 0] == 0
+    assert torch.equal(net_input(torch.from_numpy(frames_nhwc), [3, 2], "change"), torch.from_numpy(diff))
+    # two still steps in different states are one input: no state value can be read from it
+    still = np.stack([np.full((2, 2, 3), v, np.uint8) for v in (7, 7, 200, 200)])
+    still_diff = net_input(still, [2, 2], "change")
+    assert (still_diff == 128).all()
+    assert step_rewards(torch.tensor([[1.0, 2.0, 3.0]]), torch.tensor([False, True]), "change").tolist() == [[1.0, 0.0]]
+    assert segment_returns(torch.tensor([[1.0, 2.0, 3.0]]), [3], "change").tolist() == [[3.0]]
+
+
 def test_transition_form_pairs_each_frame_with_the_next_of_its_run_and_pays_the_step_not_the_cut():
     frames_nhwc = np.arange(5, dtype=np.uint8).reshape(5, 1, 1, 1).repeat(3, axis=-1)   # frame k is all k
     pairs = net_input(frames_nhwc, [3, 2], "transition")

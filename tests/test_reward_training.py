@@ -58,7 +58,7 @@ def test_ensemble_learns_known_reward_to_90_percent_held_out():
 def test_potential_form_learns_what_changed_in_a_clip_where_the_frame_form_cannot():
     accuracy = {}
     scorers = {}
-    for form in ("frame", "potential-state", "transition", "potential"):
+    for form in ("frame", "potential-state", "transition", "change", "potential"):
         cfg = tiny_cfg(form=form)
         trainer = RewardTrainer(cfg, net_kwargs(cfg), seed=0)
         for sample in gained_item_preferences(320, segment_len=4, side=16, seed=1):
@@ -69,7 +69,7 @@ def test_potential_form_learns_what_changed_in_a_clip_where_the_frame_form_canno
         assert blob_scorer.form == form                             # the form travels with the weights
         scorers[form] = blob_scorer
     assert accuracy["potential"] >= 0.9 and accuracy["potential-state"] >= 0.9 and accuracy["frame"] < 0.8, accuracy
-    assert accuracy["transition"] >= 0.9, accuracy
+    assert accuracy["transition"] >= 0.9 and accuracy["change"] >= 0.9, accuracy
     # the scorer's step rewards: φ(o_{t+1}) − φ(o_t), normalised; nothing across an episode start
     sample = gained_item_preferences(1, segment_len=4, side=16, seed=5)[0]
     frames = sample.obs_a_thwc
