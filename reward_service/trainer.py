@@ -5,9 +5,11 @@ The shell feeds preferences in sequence order with :meth:`RewardTrainer.add`; ea
 (ensemble accuracy and loss on held-out preferences, agreement with the oracle where true returns exist),
 adapts each member's L2 strength, and refits the reward normalisation on recent segments.  :meth:`should_publish`
 says when the weights are worth publishing (validation improved, or ``publish_every`` steps passed; "improved" is
-judged on one fixed set — the validation pairs the published model was scored on, with its per-pair losses kept
-— because the newest-pairs window moves and its losses are not comparable from one evaluation to the next; a
-published model with none of those pairs left is replaced at the first evaluation that has validation pairs), and
+judged on one fixed set — the validation pairs the published model was scored on, with its per-pair results kept
+— because the newest-pairs window moves and its scores are not comparable from one evaluation to the next; a
+published model with none of those pairs left is replaced at the first evaluation that has validation pairs;
+"improved" means more of those pairs ordered right, the loss deciding only between equal accuracies: the learner
+rescales r̂ to a fixed std, so how confident the returns are is thrown away and the order is what it uses), and
 :meth:`export_weights` stamps a new version.  :meth:`state_dict` / :meth:`load_state_dict` checkpoint everything
 needed to resume (ensemble, optimiser, L2 strengths, normaliser, counters, last sequence number).
 """
@@ -59,6 +61,7 @@ class RewardTrainer:
         self.budget = 0               # training steps still earned by preferences
         self.pretrained = 0           # 1 once `--pretrain` finished (a restart does not pretrain again)
         self.published_val_loss: dict[int, float] = {}   # the published model's loss per validation pair (gate)
+        self.published_val_correct: dict[int, float] = {}   # ... and 1/0 whether it ordered it right (nan: "equal")
         self.steps_at_publish = 0
         self.last_eval: dict = {}
 
@@ -165,7 +168,9 @@ class RewardTrainer:
 
         def frac(x):
             return float(x.float().mean()) if len(x) else math.nan
+        correct_b = torch.where(decided, ((p_ens > 0.5) == (mu_b > 0.5)).float(), torch.nan)
         return {"loss_m": loss_mb.mean(1).cpu().tolist(), "loss_b": loss_mb.mean(0).cpu().tolist(),
+                "correct_b": correct_b.cpu().tolist(),
                 "acc": frac(correct), "oracle_agreement": frac(oracle),
                 "label_oracle_agreement": frac(label_oracle), "n": len(seqs)}
 
@@ -188,7 +193,8 @@ class RewardTrainer:
                 out["l2"] = [self.l2.update(m, tr["loss_m"][m], va["loss_m"][m]) for m in range(len(va["loss_m"]))]
         gate = self._gate_comparison()
         if gate is not None:
-            out["gate_loss"], out["gate_published_loss"], out["gate_n"] = gate
+            (out["gate_loss"], out["gate_published_loss"], out["gate_acc"], out["gate_published_acc"],
+             out["gate_n"]) = gate
         self.refit_normaliser()
         self.last_eval = out
         return out
@@ -216,17 +222,32 @@ class RewardTrainer:
             self.normaliser.fit(self.scorer().member_rewards(frames))
 
     # ------------------------------------------------------------------ publishing
-    def _gate_comparison(self) -> tuple[float, float, int] | None:
-        """(loss now, loss of the published model, n) on the published model's validation pairs still buffered."""
+    def _gate_comparison(self) -> tuple[float, float, float, float, int] | None:
+        """(loss now, the published model's loss, accuracy now, the published model's accuracy, n) on the published
+        model's validation pairs still buffered; accuracies over the strict preferences (nan if none)."""
         seqs = [seq for seq in self.published_val_loss if seq in set(self.buffer.seqs("val"))]
         if not seqs:
             return None
-        now = self._eval_split(seqs)["loss_b"]
-        return float(np.mean(now)), float(np.mean([self.published_val_loss[s] for s in seqs])), len(seqs)
+        now = self._eval_split(seqs)
+
+        def accuracy(correct: list[float]) -> float:
+            decided = [c for c in correct if not math.isnan(c)]
+            return float(np.mean(decided)) if decided else math.nan
+        published_correct = [self.published_val_correct.get(s, math.nan) for s in seqs]
+        return (float(np.mean(now["loss_b"])), float(np.mean([self.published_val_loss[s] for s in seqs])),
+                accuracy(now["correct_b"]), accuracy(published_correct), len(seqs))
+
+    @staticmethod
+    def _gate_passed(ev: dict) -> bool:
+        """More of the gate's pairs ordered right, or as many at a lower loss (nan accuracies count as equal)."""
+        acc, published_acc = ev["gate_acc"], ev["gate_published_acc"]
+        if not (math.isnan(acc) or math.isnan(published_acc)) and acc != published_acc:
+            return acc > published_acc
+        return ev["gate_loss"] < ev["gate_published_loss"]
 
     def should_publish(self) -> bool:
         """Publish when the model beats the published one on the same validation pairs (checked at each
-        evaluation), or ``publish_every`` steps passed. A published model with none of its validation pairs left
+        evaluation: :meth:`_gate_passed`), or ``publish_every`` steps passed. A published model with none of its validation pairs left
         to judge it by (the first one goes out before any pair is held out) is replaced at the first evaluation
         that has validation pairs: otherwise the policy would train on a model of a handful of labels for
         ``publish_every`` steps, which on a shared CPU is most of a run."""
@@ -234,7 +255,7 @@ class RewardTrainer:
             return False
         ev = self.last_eval
         if ev.get("step") == self.step and "val_loss" in ev and (
-                "gate_loss" not in ev or ev["gate_loss"] < ev["gate_published_loss"]):
+                "gate_loss" not in ev or self._gate_passed(ev)):
             return True
         return self.step - self.steps_at_publish >= self.cfg.publish_every or self.version == 0
 
@@ -249,7 +270,9 @@ class RewardTrainer:
         self.version += 1
         self.steps_at_publish = self.step
         val_seqs = self.buffer.seqs("val")[-self.cfg.eval_max_pairs:]   # the gate's fixed set until the next version
-        self.published_val_loss = dict(zip(val_seqs, self._eval_split(val_seqs)["loss_b"])) if val_seqs else {}
+        published = self._eval_split(val_seqs) if val_seqs else {"loss_b": [], "correct_b": []}
+        self.published_val_loss = dict(zip(val_seqs, published["loss_b"]))
+        self.published_val_correct = dict(zip(val_seqs, published["correct_b"]))
         return export_weights(self.ensemble, self.normaliser, self.version, self.last_seq, self.cfg.random_response)
 
     def scorer(self) -> RewardScorer:
@@ -265,6 +288,7 @@ class RewardTrainer:
                              "prefs_trained": self.prefs_trained, "budget": self.budget,
                              "steps_at_publish": self.steps_at_publish, "pretrained": self.pretrained},
                 "published_val_loss": [[int(k), float(v)] for k, v in self.published_val_loss.items()],
+                "published_val_correct": [[int(k), float(v)] for k, v in self.published_val_correct.items()],
                 **self.ensemble.describe()}   # arch, arch_kwargs, ensemble_size, form: the net this checkpoint holds
 
     def load_state_dict(self, state: dict) -> None:
@@ -281,3 +305,4 @@ class RewardTrainer:
         for key, value in state["counters"].items():
             setattr(self, key, int(value))
         self.published_val_loss = {int(k): float(v) for k, v in state.get("published_val_loss", [])}
+        self.published_val_correct = {int(k): float(v) for k, v in state.get("published_val_correct", [])}

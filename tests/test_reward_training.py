@@ -323,3 +323,46 @@ def test_publishing_gate_compares_on_the_published_models_own_validation_pairs()
     restored = RewardTrainer(cfg, net_kwargs(cfg), seed=0)
     restored.load_state_dict(trainer.state_dict())
     assert restored.published_val_loss == pytest.approx(trainer.published_val_loss)
+
+
+def test_the_gate_publishes_the_model_that_orders_more_pairs_right_and_the_loss_decides_only_ties():
+    """The learner rescales r̂ to a fixed std, so a model's confidence is thrown away: a near-constant published
+    model (loss ≈ ln 2 on every pair) must not keep out one that orders more held-out pairs right but is
+    overconfident on a few (a higher loss)."""
+    cfg = tiny_cfg(val_fraction=0.5, eval_max_pairs=16, eval_every=10_000, publish_every=10_000, steps_per_pref=0)
+    trainer = RewardTrainer(cfg, net_kwargs(cfg), seed=0)
+    for sample in known_reward_preferences(160, segment_len=4, side=16, seed=4):
+        trainer.add(sample)
+    trainer.budget = 60
+    trainer.train_some(60)
+    trainer.evaluate()
+    trainer.export_weights()
+    trainer.budget = 1
+    trainer.train_some(1)                                       # a step past the published one: the gate is asked
+    seqs = list(trainer.published_val_loss)
+    now = trainer._eval_split(seqs)
+    right = [i for i, c in enumerate(now["correct_b"]) if c == 1.0]
+    wrong = [i for i, c in enumerate(now["correct_b"]) if c == 0.0]
+    assert right and wrong                                      # both kinds, to move the published count by one
+
+    def gate_with_published(correct_b, loss_shift):
+        trainer.published_val_correct = dict(zip(seqs, correct_b))
+        trainer.published_val_loss = {s: loss + loss_shift for s, loss in zip(seqs, now["loss_b"])}
+        ev = trainer.evaluate()
+        return ev, trainer.should_publish()
+    one_fewer = list(now["correct_b"])
+    one_fewer[right[0]] = 0.0                                    # the published model got one pair fewer right
+    ev, publish = gate_with_published(one_fewer, -0.5)           # ... at a far lower loss
+    assert ev["gate_acc"] > ev["gate_published_acc"] and ev["gate_loss"] > ev["gate_published_loss"] and publish
+    one_more = list(now["correct_b"])
+    one_more[wrong[0]] = 1.0                                     # it got one more right, at a far higher loss
+    ev, publish = gate_with_published(one_more, +0.5)
+    assert ev["gate_acc"] < ev["gate_published_acc"] and ev["gate_loss"] < ev["gate_published_loss"]
+    assert not publish
+    ev, publish = gate_with_published(now["correct_b"], +0.5)   # as many right: the lower loss wins
+    assert ev["gate_acc"] == pytest.approx(ev["gate_published_acc"]) and publish
+    ev, publish = gate_with_published(now["correct_b"], -0.5)
+    assert not publish
+    restored = RewardTrainer(cfg, net_kwargs(cfg), seed=0)
+    restored.load_state_dict(trainer.state_dict())
+    assert restored.published_val_correct == trainer.published_val_correct
