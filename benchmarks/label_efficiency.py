@@ -35,6 +35,8 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
+
 import _common  # noqa: F401  (repo importable)
 from _common import evaluate, launch, report
 
@@ -84,17 +86,39 @@ def training_curve(run_dir: Path, bins: int = 20) -> list[tuple[int, float]]:
     return curve
 
 
+# Crafter's reward per step: +1 for an achievement unlocked, ±0.1 per health point gained or lost, else 0
+EVENT_KINDS = {"achievement": lambda r: r >= 0.5, "health_gain": lambda r: (r > 0) & (r < 0.5),
+               "health_loss": lambda r: (r < 0) & (r > -0.5), "nothing": lambda r: r == 0}
+
+
+def r_hat_by_event(episodes: list[dict]) -> dict[str, float | None]:
+    """Mean normalised r̂ of the evaluation's steps by what the true reward says happened in them: whether the
+    model weighs the events as the return does (an achievement is worth ten health points)."""
+    if not episodes or "predicted_reward_t" not in episodes[0]:
+        return {}
+    predicted = np.concatenate([np.asarray(e["predicted_reward_t"], float) for e in episodes])
+    true = np.concatenate([np.asarray(e["true_reward_t"], float) for e in episodes])
+    out = {}
+    for kind, where in EVENT_KINDS.items():
+        mask = where(true)
+        out[kind] = round(float(predicted[mask].mean()), 3) if mask.any() else None
+    return out
+
+
 def reward_training(run_dir: Path) -> dict:
     """How far the reward model trained (its steps, the last validation accuracy on held-out labels) and how well
-    its final version tracks the task: the correlation of predicted and true episode returns in the evaluation."""
+    its final version tracks the task: the correlation of predicted and true episode returns in the evaluation,
+    and its mean step reward by kind of event (:func:`r_hat_by_event`)."""
     path = run_dir / "metrics" / "reward.jsonl"
     rows = [json.loads(line) for line in path.read_text().splitlines()] if path.is_file() else []
     evals = [r for r in rows if r.get("kind") == "eval"]
     judged = sorted(run_dir.glob("eval/*/eval.json"))   # launch.py eval: r̂ against the true return per episode
-    corr = json.loads(judged[-1].read_text()).get("reward_correlation_returns") if judged else None
+    evaluation = json.loads(judged[-1].read_text()) if judged else {}
+    corr = evaluation.get("reward_correlation_returns")
     return {"reward_train_steps": max((r.get("step", 0) for r in rows), default=0),
             "reward_val_acc": round(evals[-1]["val_acc"], 3) if evals else None,
-            "r_hat_return_corr": round(corr, 3) if corr is not None else None}
+            "r_hat_return_corr": round(corr, 3) if corr is not None else None,
+            "r_hat_by_event": r_hat_by_event(evaluation.get("per_episode", []))}
 
 
 def run_arm(arm: Arm, base: Path, steps: int, seed: int, episodes: str, extra: list[str]) -> dict:

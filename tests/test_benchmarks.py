@@ -197,6 +197,15 @@ def test_label_efficiency_curve_weights_each_iteration_by_its_episodes(tmp_path)
     assert le.training_curve(tmp_path, bins=2) == [(2000, 2.5), (4000, 5.0)]
 
 
+def test_label_efficiency_reports_the_reward_models_mean_step_reward_by_kind_of_event():
+    import label_efficiency as le
+    episodes = [{"predicted_reward_t": [0.1, 2.0, -3.0, 0.3], "true_reward_t": [0.0, 1.0, -0.1, 0.0]},
+                {"predicted_reward_t": [-1.0, 0.5], "true_reward_t": [-0.2, 0.1]}]
+    assert le.r_hat_by_event(episodes) == {"achievement": 2.0, "health_gain": 0.5, "health_loss": -2.0,
+                                           "nothing": 0.2}
+    assert le.r_hat_by_event(episodes[:1])["health_gain"] is None and le.r_hat_by_event([]) == {}
+
+
 def test_label_efficiency_plots_every_arm_done_in_the_keep_dir_not_only_this_invocations(tmp_path):
     """A second invocation (another --tag, or --arms) adds its arms to the table file and plot of the first."""
     import json
