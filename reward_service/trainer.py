@@ -237,9 +237,14 @@ class RewardTrainer:
         return (float(np.mean(now["loss_b"])), float(np.mean([self.published_val_loss[s] for s in seqs])),
                 accuracy(now["correct_b"]), accuracy(published_correct), len(seqs))
 
-    @staticmethod
-    def _gate_passed(ev: dict) -> bool:
-        """More of the gate's pairs ordered right, or as many at a lower loss (nan accuracies count as equal)."""
+    MIN_GATE_PAIRS = 8   # fewer of the published model's validation pairs left judge nothing: the new model goes out
+
+    @classmethod
+    def _gate_passed(cls, ev: dict) -> bool:
+        """More of the gate's pairs ordered right, or as many at a lower loss (nan accuracies count as equal);
+        passed with too few pairs to judge by (a first model scored on one "equal" pair kept out all others)."""
+        if ev["gate_n"] < cls.MIN_GATE_PAIRS:
+            return True
         acc, published_acc = ev["gate_acc"], ev["gate_published_acc"]
         if not (math.isnan(acc) or math.isnan(published_acc)) and acc != published_acc:
             return acc > published_acc
@@ -248,8 +253,8 @@ class RewardTrainer:
     def should_publish(self) -> bool:
         """Publish when the model beats the published one on the same validation pairs (checked at each
         evaluation: :meth:`_gate_passed`), or ``publish_every`` steps passed. A published model with none of its validation pairs left
-        to judge it by (the first one goes out before any pair is held out) is replaced at the first evaluation
-        that has validation pairs: otherwise the policy would train on a model of a handful of labels for
+        to judge it by (the first one goes out before any pair is held out), or too few, is replaced at the first
+        evaluation that has validation pairs: otherwise the policy would train on a model of a handful of labels for
         ``publish_every`` steps, which on a shared CPU is most of a run."""
         if self.step == 0 or self.step == self.steps_at_publish:
             return False

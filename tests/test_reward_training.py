@@ -363,6 +363,11 @@ def test_the_gate_publishes_the_model_that_orders_more_pairs_right_and_the_loss_
     assert ev["gate_acc"] == pytest.approx(ev["gate_published_acc"]) and publish
     ev, publish = gate_with_published(now["correct_b"], -0.5)
     assert not publish
+    few = seqs[:RewardTrainer.MIN_GATE_PAIRS - 1]                # too few pairs to judge by: the new model goes out
+    trainer.published_val_loss = {s: trainer.published_val_loss[s] for s in few}
+    trainer.published_val_correct = {s: trainer.published_val_correct[s] for s in few}
+    ev = trainer.evaluate()
+    assert ev["gate_n"] == len(few) and ev["gate_loss"] > ev["gate_published_loss"] and trainer.should_publish()
     restored = RewardTrainer(cfg, net_kwargs(cfg), seed=0)
     restored.load_state_dict(trainer.state_dict())
     assert restored.published_val_correct == trainer.published_val_correct
