@@ -74,7 +74,7 @@ def build_children(cfg, config_path: Path, labeller: str, logs: Path, resume: bo
     """The services of one run. A restarted learner always resumes from its newest checkpoint; with ``resume``
     its first start does too (the reward and preference services always continue from their run dir)."""
     common = ["--config", str(config_path)]
-    labels_used = not (labeller == "none" and cfg.learner.reward == "env")   # true-reward baseline: nothing labels
+    labels_used = not (labeller == "none" and cfg.learner.reward != "model")   # true-reward baselines: nothing labels
     specs = [("preference", ["preference", "--id", "preference-0"]),
              ("reward", ["reward", "--id", "reward-0"])] if labels_used else []
     specs += [("learner", ["learner", "--id", "learner"] + (["--resume"] if resume else []))]

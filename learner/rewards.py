@@ -83,7 +83,7 @@ class ChunkRewards:
     @property
     def ready(self) -> bool:
         """Whether there is anything to train on: always with the env reward, else once a reward model is held."""
-        return self.mode == "env" or self.scorer is not None
+        return self.mode != "model" or self.scorer is not None
 
     def set_scorer(self, scorer) -> None:
         self.scorer = scorer               # one reference assignment: the drain thread sees old or new, whole
@@ -108,6 +108,8 @@ class ChunkRewards:
         """Per-step rewards of a batch, every chunk scored by the newest scorer held (stale ones re-scored)."""
         if self.mode == "env":
             return [c.env_reward_t for c in chunks]
+        if self.mode == "env-sign":
+            return [np.sign(c.env_reward_t).astype(np.float32) for c in chunks]
         scorer = self.scorer
         if scorer is None:
             raise NoRewardModel("no reward weights yet: the learner must wait (ChunkRewards.ready), never train on "

@@ -88,6 +88,15 @@ def test_env_mode_uses_the_env_reward_and_never_scores():
     assert [r.tolist() for r in source.rewards(chunks)] == [[7.0] * 4] * 2 and source.frames_scored == 0
 
 
+def test_env_sign_mode_pays_the_sign_of_the_env_reward_with_no_reward_model():
+    rng = np.random.default_rng(1)
+    chunks = _chunks(1, rng)
+    chunks[0].env_reward_t = np.array([1.0, -0.1, 0.0, 0.1], np.float32)   # an achievement, a health point lost, ...
+    source = ChunkRewards("env-sign")
+    assert source.ready                                                    # nothing to wait for
+    assert source.rewards(chunks)[0].tolist() == [1.0, -1.0, 0.0, 1.0] and source.frames_scored == 0
+
+
 def test_the_learner_shell_scores_chunks_as_they_arrive(bus):
     """ChunkPool's drain thread scores each accepted chunk with the scorer held then; taking the batch costs
     no second pass while the weights stay the same."""
