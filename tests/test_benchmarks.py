@@ -8,6 +8,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "benchmarks"))
@@ -236,3 +237,31 @@ def test_label_efficiency_tag_names_a_variant_of_the_labelled_arms_and_shares_tr
     assert [a.name for a in args.plan] == ["true-reward", "oracle-1000-disagreement+small"]
     results = [{"arm": "true-reward", "mean_return": 3.0}, {"arm": "oracle-1000-disagreement+small", "mean_return": 2.5}]
     assert le.summarise(results, {"mean_return": 1.0}, [1000], "small")["ratio"] == 0.75
+
+
+def test_reward_offline_names_each_steps_events_and_weighs_achievements_against_health():
+    import reward_offline as ro
+    before = {"achievements": {"collect_wood": 1}, "health": 9}
+    info = {"achievements": {"collect_wood": 2, "collect_sapling": 1}, "inventory": {"health": 8}}
+    assert ro.step_events(before, info) == ["collect_wood (again)", "collect_sapling (first)", "health lost"]
+    assert ro.step_events({"achievements": {}, "health": 8}, {"achievements": {}, "inventory": {"health": 9}}) == \
+        ["health gained"]
+    assert ro.step_events({"achievements": {}, "health": 9}, {"achievements": {}, "inventory": {"health": 9}}) == \
+        ["nothing"]
+
+    class Scorer:   # r̂ per step: what each frame's single pixel says
+        def score_episode(self, frames):
+            return frames[:, 0, 0, 0].astype(np.float32)
+    frames = np.array([3, 0, 0, 1], np.uint8).reshape(4, 1, 1, 1).repeat(3, -1)
+    events = [["collect_wood (first)"], ["nothing"], ["nothing"], ["health lost"]]
+    table = ro.by_event(Scorer(), [(frames, events)])
+    assert table == {"collect_wood (first)": (3.0, 1), "health lost": (1.0, 1), "nothing": (0.0, 2)}
+    # first achievements 3 above nothing, nothing 1 *below* a health point lost: the model pays for losing health
+    assert ro.weighting_ratio(table) == -3.0
+    assert np.isnan(ro.weighting_ratio({"nothing": (0.0, 5)}))
+
+
+def test_reward_offline_refuses_a_run_without_a_preference_database(tmp_path, capsys):
+    import reward_offline as ro
+    with pytest.raises(SystemExit, match="no preference database"):
+        ro.main(["--run-dir", str(tmp_path), "--quick"])
