@@ -66,17 +66,17 @@ class Bus:
 # that sends right after seeing ``alive/...`` may send into nothing. Zenoh's matching status says when it won't.
 def wait_subscribed(node: Node, key: str, timeout: float = 10.0) -> bool:
     """True once ``node``'s session knows a subscriber matching ``key``."""
-    publisher = node.session.declare_publisher(key)
-    try:
-        return wait_for(lambda: publisher.matching_status.matching, timeout)
-    finally:
-        publisher.undeclare()
+    return _wait_matching(node.session.declare_publisher(key), timeout)
 
 
 def wait_served(node: Node, key: str, timeout: float = 10.0) -> bool:
     """True once ``node``'s session knows a queryable matching ``key``."""
-    querier = node.session.declare_querier(key)
+    return _wait_matching(node.session.declare_querier(key), timeout)
+
+
+def _wait_matching(entity, timeout: float) -> bool:
+    """Wait for a publisher's or querier's matching status, then undeclare it."""
     try:
-        return wait_for(lambda: querier.matching_status.matching, timeout)
+        return wait_for(lambda: entity.matching_status.matching, timeout)
     finally:
-        querier.undeclare()
+        entity.undeclare()

@@ -292,18 +292,25 @@ def test_a_model_published_before_any_validation_pair_is_replaced_at_the_first_v
     assert "gate_loss" in trainer.last_eval                     # from now on the gate judges on those pairs
 
 
-def test_publishing_gate_compares_on_the_published_models_own_validation_pairs():
-    """The newest-pairs validation window moves: hard new pairs make its loss higher although the model got
-    better on the pairs it was judged on. The gate must compare like with like and publish the better model."""
-    cfg = tiny_cfg(val_fraction=0.5, eval_max_pairs=8, eval_every=10_000, publish_every=10_000, steps_per_pref=0)
+def _trainer_with_a_published_model(eval_max_pairs: int, preferences: int, steps: int):
+    """A trainer on known-reward preferences, trained ``steps`` and its first model published (the gate's set)."""
+    cfg = tiny_cfg(val_fraction=0.5, eval_max_pairs=eval_max_pairs, eval_every=10_000, publish_every=10_000,
+                   steps_per_pref=0)
     trainer = RewardTrainer(cfg, net_kwargs(cfg), seed=0)
-    for sample in known_reward_preferences(120, segment_len=4, side=16, seed=4):
+    for sample in known_reward_preferences(preferences, segment_len=4, side=16, seed=4):
         trainer.add(sample)
-    trainer.budget = 20
-    trainer.train_some(20)
+    trainer.budget = steps
+    trainer.train_some(steps)
     trainer.evaluate()
     assert trainer.should_publish()                             # version 0: the first model always goes out
     trainer.export_weights()
+    return cfg, trainer
+
+
+def test_publishing_gate_compares_on_the_published_models_own_validation_pairs():
+    """The newest-pairs validation window moves: hard new pairs make its loss higher although the model got
+    better on the pairs it was judged on. The gate must compare like with like and publish the better model."""
+    cfg, trainer = _trainer_with_a_published_model(eval_max_pairs=8, preferences=120, steps=20)
     assert trainer.version == 1 and len(trainer.published_val_loss) == 8
     # new held-out pairs labelled against the known reward (a labeller's systematic mistakes): hard to fit
     hard = [s for s in known_reward_preferences(400, seed=5, first_seq=1000)
@@ -329,14 +336,7 @@ def test_the_gate_publishes_the_model_that_orders_more_pairs_right_and_the_loss_
     """The learner rescales r̂ to a fixed std, so a model's confidence is thrown away: a near-constant published
     model (loss ≈ ln 2 on every pair) must not keep out one that orders more held-out pairs right but is
     overconfident on a few (a higher loss)."""
-    cfg = tiny_cfg(val_fraction=0.5, eval_max_pairs=16, eval_every=10_000, publish_every=10_000, steps_per_pref=0)
-    trainer = RewardTrainer(cfg, net_kwargs(cfg), seed=0)
-    for sample in known_reward_preferences(160, segment_len=4, side=16, seed=4):
-        trainer.add(sample)
-    trainer.budget = 60
-    trainer.train_some(60)
-    trainer.evaluate()
-    trainer.export_weights()
+    cfg, trainer = _trainer_with_a_published_model(eval_max_pairs=16, preferences=160, steps=60)
     trainer.budget = 1
     trainer.train_some(1)                                       # a step past the published one: the gate is asked
     seqs = list(trainer.published_val_loss)
