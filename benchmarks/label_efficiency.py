@@ -6,6 +6,8 @@ Arms, each ``launch.py all`` from the same randomly initialised default policy u
 defaults, one after the other:
 
 - ``true-reward``: PPG on the env's reward (``learner.reward=env``, no labels);
+- ``sign-reward``: PPG on the sign of the env's reward (``learner.reward=env-sign``): all that a teacher's order
+  of clips with one event each conveys, the best a labelled arm can expect;
 - ``oracle-<N>-<selection>``: the synthetic oracle teacher answering at most N pairs, picked by
   ``disagreement`` (ensemble variance, Christiano et al.) or ``random``; for every N in ``--labels``;
 - ``<noise>-<N>-disagreement``: B-Pref's noisy teachers (``mistake``: 10 % flipped; ``equal``: "equal" below
@@ -21,7 +23,7 @@ success rates). One JSON line per arm as it ends, then the result line; ``--keep
 
 An arm whose run and evaluation are already in ``--keep DIR`` is read, not run again, so a stopped run goes on
 where it stopped (``--arms`` picks arms by name; ``--summarise`` reports the arms done so far and runs nothing). Full run: 102 400 env steps (100 learner iterations) per arm,
-9 training arms, about 2 hours on 2 CPU cores. ``--quick``: 12k steps, 60 labels, no noisy arms, 5 episodes, a
+10 training arms, about 2 hours on 2 CPU cores. ``--quick``: 12k steps, 60 labels, no noisy arms, 5 episodes, a
 pipeline check where nothing has learned much.
 """
 from __future__ import annotations
@@ -47,10 +49,12 @@ class Arm:
     teacher: str = ""        # "" = true reward; oracle | mistake | equal
     labels: int = 0
     selection: str = ""      # disagreement | random
+    reward: str = "env"      # an arm without a teacher: env (the true reward) | env-sign (its sign)
 
     def overrides(self, steps: int) -> list[str]:
         if not self.teacher:
-            return ["--labeller", "none", "--set", "learner.reward=env", "--set", "actor.segment_every=1000000"]
+            return ["--labeller", "none", "--set", f"learner.reward={self.reward}",
+                    "--set", "actor.segment_every=1000000"]
         gap = max(1, round(1.5 * steps / self.labels))
         return ["--labeller", "synthetic", "--set", f"label.synthetic={self.teacher}",
                 "--set", f"label.max_labels={self.labels}", "--set", f"preference.selection={self.selection}",
@@ -61,7 +65,8 @@ def plan(labels: list[int], noisy: list[str]) -> list[Arm]:
     """The arms in the order they run: the claim's arms first, so a run stopped early still answers it."""
     top = max(labels)
     arms = [Arm("true-reward"), Arm(f"oracle-{top}-disagreement", "oracle", top, "disagreement"),
-            Arm(f"oracle-{top}-random", "oracle", top, "random")]
+            Arm(f"oracle-{top}-random", "oracle", top, "random"),
+            Arm("sign-reward", reward="env-sign")]   # what ordered one-event clips can convey, at best
     arms += [Arm(f"oracle-{n}-disagreement", "oracle", n, "disagreement") for n in sorted(labels, reverse=True)[1:]]
     arms += [Arm(f"{kind}-{top}-disagreement", kind, top, "disagreement") for kind in noisy]
     arms += [Arm(f"oracle-{n}-random", "oracle", n, "random") for n in sorted(labels, reverse=True)[1:]]
@@ -131,7 +136,7 @@ def run_arm(arm: Arm, base: Path, steps: int, seed: int, episodes: str, extra: l
            *arm.overrides(steps), *extra)
     summary = json.loads((run_dir / "summary.json").read_text())
     score = evaluate("--run-dir", str(run_dir), "--episodes", episodes, "--no-video")
-    result = {"arm": arm.name, "seed": seed, "teacher": arm.teacher or "env", "labels_asked": arm.labels,
+    result = {"arm": arm.name, "seed": seed, "teacher": arm.teacher or arm.reward, "labels_asked": arm.labels,
               "selection": arm.selection, "labels_stored": summary["labels_stored"],
               "env_steps": summary["env_steps"], "mean_return": score["mean_return"],
               "std_return": score["std_return"], "crafter_score": score.get("crafter_score"),
