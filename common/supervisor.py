@@ -94,7 +94,7 @@ def main(argv: list[str]) -> int:
     parser.add_argument("--labeller", choices=["synthetic", "browser", "none"], default="synthetic",
                         help="synthetic: start a simulated teacher (label.synthetic, default oracle); "
                              "browser/none: start none (connect `launch.py label` yourself); none with "
-                             "learner.reward=env starts no reward or preference service either")
+                             "learner.reward=env (or env-sign) starts no reward or preference service either")
     parser.add_argument("--max-env-steps", type=int, default=None, help="stop after the learner trained on N steps")
     parser.add_argument("--num-actors", type=int, default=None, help="actor processes (actor.num_actors)")
     parser.add_argument("--resume", action="store_true",

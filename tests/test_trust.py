@@ -77,6 +77,15 @@ def test_launch_all_names_every_child_s_node_so_its_stats_can_be_expected(tmp_pa
                      "actor-1": ("actor", "actor-1"), "labeller": ("label", "synthetic-0")}
 
 
+def test_a_true_reward_baseline_starts_no_reward_or_preference_service(tmp_path):
+    from common.config import Config
+    for reward, services in (("env", {"learner", "actor-0"}), ("env-sign", {"learner", "actor-0"}),
+                             ("model", {"preference", "reward", "learner", "actor-0"})):
+        cfg = Config()
+        cfg.actor.num_actors, cfg.learner.reward = 1, reward
+        assert {c.name for c in build_children(cfg, tmp_path / "config.toml", "none", tmp_path)} == services, reward
+
+
 def test_a_labeller_asks_and_labels_only_on_keys_of_its_own_id(bus, tmp_path):
     """Ids were client-chosen strings on one shared key; now each labeller has its own keys (an ACL ties them
     to the authenticated user) and a request naming another labeller than its key is refused and counted."""
