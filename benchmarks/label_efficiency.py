@@ -160,7 +160,9 @@ def plot(path: Path, results: list[dict], random_return: float) -> None:
     for r in results:
         if r["curve"]:
             xs, ys = zip(*r["curve"])
-            ax.plot(xs, ys, label=f"{r['arm']} (s{r['seed']})", lw=2 if r["teacher"] == "env" else 1.2)
+            baseline = r["teacher"] in ("env", "env-sign")          # no teacher: true reward, its sign (dotted)
+            ax.plot(xs, ys, label=f"{r['arm']} (s{r['seed']})", lw=2 if baseline else 1.2,
+                    ls=":" if r["teacher"] == "env-sign" else "-")
     ax.axhline(random_return, color="grey", ls="--", label="random actions")
     ax.set_xlabel("env steps")
     ax.set_ylabel("true return of training episodes")
