@@ -67,7 +67,7 @@ def random_episodes(env_cfg, episodes: int, seed: int):
     env, rng = make_env(env_cfg, seed=seed), np.random.default_rng(seed)
     for k in range(episodes):
         obs, _ = env.reset(seed=seed + k)
-        state = {"achievements": {}, "health": 9}
+        state = {"achievements": {}, "health": 9}   # Crafter starts every episode at full health (9), nothing unlocked
         frames, events = [], []
         while True:
             frames.append(obs)

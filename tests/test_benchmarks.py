@@ -266,3 +266,11 @@ def test_reward_offline_refuses_a_run_without_a_preference_database(tmp_path, ca
     import reward_offline as ro
     with pytest.raises(SystemExit, match="no preference database"):
         ro.main(["--run-dir", str(tmp_path), "--quick"])
+
+
+@pytest.mark.parametrize("argv", [["--steps", "0"], ["--episodes", "0"]])
+def test_bad_reward_offline_settings_fail_at_start_naming_the_setting(argv, tmp_path, capsys):
+    import reward_offline as ro
+    with pytest.raises(SystemExit) as exit_info:
+        ro.main(["--run-dir", str(tmp_path), *argv])
+    assert exit_info.value.code == 2 and "--steps and --episodes must be >= 1" in capsys.readouterr().err
