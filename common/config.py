@@ -270,6 +270,8 @@ class RewardConfig:
                                  # (reward_service/reward_form.py)
     ensemble_size: int = 3       # members, each on its own bootstrap resample (Christiano et al.: 3)
     random_response: float = 0.1  # ε: chance the labeller answers at random, in the Bradley–Terry model
+    label_smoothing: float = 0.0  # s: train on μ → (1 − s)μ + s/2; above ε it caps every kind of pair's margin
+                                  # at the same finite value (reward_service/bt_loss.py)
     val_fraction: float = 0.15   # share of preferences held out for validation (by sequence number)
     buffer_size: int = 1000      # train on the most recent N preferences (Christiano et al.: 3000; RAM-bound here)
     batch_size: int = 8          # preference pairs per training step
@@ -311,6 +313,8 @@ class RewardConfig:
                 raise ConfigError(f"reward.{name} must be >= 1, got {getattr(self, name)}")
         if not 0.0 <= self.random_response < 1.0:
             raise ConfigError(f"reward.random_response must be in [0, 1), got {self.random_response}")
+        if not 0.0 <= self.label_smoothing < 1.0:
+            raise ConfigError(f"reward.label_smoothing must be in [0, 1), got {self.label_smoothing}")
         if not 0.0 <= self.val_fraction < 1.0:
             raise ConfigError(f"reward.val_fraction must be in [0, 1), got {self.val_fraction}")
         if self.arch_kwargs:

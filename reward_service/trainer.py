@@ -87,7 +87,8 @@ class RewardTrainer:
         mu_b = torch.from_numpy(batch.mu_b).to(self.device)
         returns = segment_returns(self.ensemble.member_rewards(frames, lengths), lengths, self.ensemble.form)
         ret_a, ret_b = returns[:, 0::2], returns[:, 1::2]
-        return ret_a, ret_b, bradley_terry_loss(ret_a, ret_b, mu_b, self.cfg.random_response)
+        return ret_a, ret_b, bradley_terry_loss(ret_a, ret_b, mu_b, self.cfg.random_response,
+                                                    self.cfg.label_smoothing)
 
     def train_step(self) -> dict:
         """One Adam step on every member: bootstrap-weighted BT loss + that member's adaptive L2."""

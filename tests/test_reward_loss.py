@@ -131,3 +131,23 @@ def test_transition_form_pairs_each_frame_with_the_next_of_its_run_and_pays_the_
     assert step_rewards(g_mt1, cut, "transition").tolist() == [[0.5, 0.0, 0.0, -1.0]]
     assert step_rewards(g_mt1, torch.zeros(4, dtype=torch.bool), "transition").sum() == \
         segment_returns(g_mt1, [5], "transition").sum()              # a clip's return is what its steps pay
+
+
+def test_label_smoothing_caps_the_margin_of_a_certain_preference_at_the_same_finite_value():
+    """With s > ε the loss of a pair labelled "a" is minimised where P(a ≻ b) = 1 − s/2 (bt_loss.py), whatever
+    the pair; without smoothing it keeps falling as the margin grows."""
+    eps, s = 0.1, 0.2
+    optimum = math.log(((1 - s / 2 - eps / 2) / (1 - eps)) / (1 - (1 - s / 2 - eps / 2) / (1 - eps)))
+    margins = torch.linspace(0.0, 12.0, 2401)
+    smoothed = bradley_terry_loss(margins, torch.zeros_like(margins), torch.ones_like(margins), eps, s)
+    assert abs(float(margins[smoothed.argmin()]) - optimum) < 0.01
+    assert float(smoothed[-1]) > float(smoothed.min()) + 0.01      # a larger margin costs: the cap is real
+    plain = bradley_terry_loss(margins, torch.zeros_like(margins), torch.ones_like(margins), eps)
+    assert int(plain.argmin()) == len(margins) - 1                  # no smoothing: the largest margin wins
+    equal = bradley_terry_loss(margins, torch.zeros_like(margins), torch.full_like(margins, 0.5), eps, s)
+    assert int(equal.argmin()) == 0                                 # "equal" still pulls the returns together
+
+
+def test_label_smoothing_out_of_range_rejected():
+    with pytest.raises(ValueError, match="label_smoothing"):
+        bradley_terry_loss(t(1.0), t(0.0), t(1.0), label_smoothing=1.0)

@@ -246,7 +246,8 @@ def test_checkpoint_round_trip_resumes_exactly():
 def test_bad_reward_settings_fail_naming_the_setting():
     from common.config import Config, ConfigError, apply_setting
 
-    for key, value in (("reward.random_response", "1.0"), ("reward.val_fraction", "-0.1"),
+    for key, value in (("reward.random_response", "1.0"), ("reward.label_smoothing", "-0.1"),
+                       ("reward.val_fraction", "-0.1"),
                        ("reward.arch_kwargs", "{not json"), ("reward.arch_kwargs", "[1, 2]"),
                        ("reward.ensemble_size", "0"), ("reward.arch", "resnet")):
         cfg = Config()
