@@ -272,6 +272,9 @@ class RewardConfig:
     random_response: float = 0.1  # ε: chance the labeller answers at random, in the Bradley–Terry model
     label_smoothing: float = 0.0  # s: train on μ → (1 − s)μ + s/2; above ε it caps every kind of pair's margin
                                   # at the same finite value (reward_service/bt_loss.py)
+    sparsity: float = 0.0        # λ: training adds λ·Σ_t |r̂_t| over both clips of a pair (frame, transition,
+                                 # change forms): steps no label needs pay 0, and a certain preference's margin
+                                 # stops where its gradient σ(−Δ) meets λ, however often its kind is sampled
     val_fraction: float = 0.15   # share of preferences held out for validation (by sequence number)
     buffer_size: int = 1000      # train on the most recent N preferences (Christiano et al.: 3000; RAM-bound here)
     batch_size: int = 8          # preference pairs per training step
@@ -315,6 +318,10 @@ class RewardConfig:
             raise ConfigError(f"reward.random_response must be in [0, 1), got {self.random_response}")
         if not 0.0 <= self.label_smoothing < 1.0:
             raise ConfigError(f"reward.label_smoothing must be in [0, 1), got {self.label_smoothing}")
+        if self.sparsity < 0.0:
+            raise ConfigError(f"reward.sparsity must be >= 0, got {self.sparsity}")
+        if self.sparsity > 0.0 and self.form.startswith("potential"):
+            raise ConfigError(f"reward.sparsity: needs a form whose return sums step rewards, got {self.form!r}")
         if not 0.0 <= self.val_fraction < 1.0:
             raise ConfigError(f"reward.val_fraction must be in [0, 1), got {self.val_fraction}")
         if self.arch_kwargs:

@@ -80,22 +80,28 @@ class RewardTrainer:
         return self.buffer.n_train >= max(self.cfg.min_prefs, 1)
 
     # ------------------------------------------------------------------ training
-    def _member_pair_losses(self, batch: PairBatch) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Per-member returns and Bradley–Terry losses: (R_a [M,B], R_b [M,B], loss [M,B])."""
+    def _member_pair_losses(self, batch: PairBatch, sparsity: float = 0.0
+                            ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Per-member returns and Bradley–Terry losses: (R_a [M,B], R_b [M,B], loss [M,B]); with ``sparsity``
+        = λ > 0 the loss adds λ·Σ_t |r̂_t| over both clips' steps (``reward.sparsity``)."""
         frames = torch.from_numpy(batch.frames_nhwc).to(self.device)
         lengths = np.bincount(batch.segment_index_n, minlength=2 * batch.n_pairs).tolist()   # packed in order
         mu_b = torch.from_numpy(batch.mu_b).to(self.device)
-        returns = segment_returns(self.ensemble.member_rewards(frames, lengths), lengths, self.ensemble.form)
+        rewards_mn = self.ensemble.member_rewards(frames, lengths)
+        returns = segment_returns(rewards_mn, lengths, self.ensemble.form)
         ret_a, ret_b = returns[:, 0::2], returns[:, 1::2]
-        return ret_a, ret_b, bradley_terry_loss(ret_a, ret_b, mu_b, self.cfg.random_response,
-                                                    self.cfg.label_smoothing)
+        loss_mb = bradley_terry_loss(ret_a, ret_b, mu_b, self.cfg.random_response, self.cfg.label_smoothing)
+        if sparsity > 0.0:   # a Laplace prior on each step's reward: quiet steps pay 0, as the env's reward
+            abs_sums = segment_returns(rewards_mn.abs(), lengths, self.ensemble.form)
+            loss_mb = loss_mb + sparsity * (abs_sums[:, 0::2] + abs_sums[:, 1::2])
+        return ret_a, ret_b, loss_mb
 
     def train_step(self) -> dict:
         """One Adam step on every member: bootstrap-weighted BT loss + that member's adaptive L2."""
         self.ensemble.train()
         batch = self.buffer.sample_train(self.cfg.batch_size, self.rng)
         counts_mb = torch.from_numpy(batch.counts_mb).to(self.device)
-        _, _, loss_mb = self._member_pair_losses(batch)
+        _, _, loss_mb = self._member_pair_losses(batch, self.cfg.sparsity)
         data_loss_m = (counts_mb * loss_mb).sum(1) / counts_mb.sum(1).clamp_min(1.0)
         l2_m = torch.stack([self.l2.strength[m] * self.ensemble.l2_penalty(m) for m in range(len(data_loss_m))])
         total = (data_loss_m + l2_m).sum()
