@@ -80,14 +80,16 @@ def random_episodes(env_cfg, episodes: int, seed: int):
     env.close()
 
 
-def by_event(scorer, episodes) -> dict[str, tuple[float, int]]:
-    """Mean normalised r̂ and count of steps per event."""
+def by_event(scorer, episodes) -> tuple[dict[str, tuple[float, int]], float]:
+    """Mean normalised r̂ and count of steps per event, and the std of r̂ over steps where nothing happened (what
+    a policy can chase that no event pays: 0 for the env's reward)."""
     rewards = collections.defaultdict(list)
     for frames, events in episodes:
         for r, step in zip(scorer.score_episode(frames), events):
             for event in step:
                 rewards[event].append(float(r))
-    return {e: (round(float(np.mean(v)), 3), len(v)) for e, v in sorted(rewards.items(), key=lambda kv: -np.mean(kv[1]))}
+    table = {e: (round(float(np.mean(v)), 3), len(v)) for e, v in sorted(rewards.items(), key=lambda kv: -np.mean(kv[1]))}
+    return table, round(float(np.std(rewards["nothing"])), 3) if rewards["nothing"] else float("nan")
 
 
 def weighting_ratio(table: dict[str, tuple[float, int]]) -> float:
@@ -129,11 +131,11 @@ def main(argv: list[str] | None = None) -> None:
     trainer.train_some(steps)
     train_s = time.monotonic() - started
     val = trainer.evaluate()
-    table = by_event(trainer.scorer(), random_episodes(cfg.env, episodes, args.seed))
+    table, nothing_std = by_event(trainer.scorer(), random_episodes(cfg.env, episodes, args.seed))
     report("reward_offline", weighting_ratio(table), TRUE_ACHIEVEMENT_TO_HEALTH, preferences=len(prefs),
            steps=trainer.step, train_s=round(train_s, 1), val_acc=val.get("val_acc"), form=cfg.reward.form,
            arch=cfg.reward.arch, arch_kwargs=cfg.reward.arch_kwargs, members=cfg.reward.ensemble_size,
-           r_hat_by_event=table)
+           nothing_std=nothing_std, r_hat_by_event=table)
 
 
 if __name__ == "__main__":

@@ -275,6 +275,8 @@ class RewardConfig:
     sparsity: float = 0.0        # λ: training adds λ·Σ_t |r̂_t| over both clips of a pair (frame, transition,
                                  # change forms): steps no label needs pay 0, and a certain preference's margin
                                  # stops where its gradient σ(−Δ) meets λ, however often its kind is sampled
+    augment_shift: int = 0       # training moves each clip by up to N pixels (edge-replicated random shift;
+                                 # reward_service/augment.py); 0 = off
     val_fraction: float = 0.15   # share of preferences held out for validation (by sequence number)
     buffer_size: int = 1000      # train on the most recent N preferences (Christiano et al.: 3000; RAM-bound here)
     batch_size: int = 8          # preference pairs per training step
@@ -318,6 +320,8 @@ class RewardConfig:
             raise ConfigError(f"reward.random_response must be in [0, 1), got {self.random_response}")
         if not 0.0 <= self.label_smoothing < 1.0:
             raise ConfigError(f"reward.label_smoothing must be in [0, 1), got {self.label_smoothing}")
+        if self.augment_shift < 0:
+            raise ConfigError(f"reward.augment_shift must be >= 0, got {self.augment_shift}")
         if self.sparsity < 0.0:
             raise ConfigError(f"reward.sparsity must be >= 0, got {self.sparsity}")
         if self.sparsity > 0.0 and self.form.startswith("potential"):

@@ -22,6 +22,7 @@ import numpy as np
 import torch
 
 from common.config import RewardConfig
+from reward_service.augment import shift_segments
 from reward_service.bt_loss import bradley_terry_loss, preference_prob
 from reward_service.reward_form import PAIRED_FORMS, segment_returns, step_rewards
 from reward_service.buffer import PairBatch, PreferenceBuffer, PreferenceSample
@@ -80,12 +81,14 @@ class RewardTrainer:
         return self.buffer.n_train >= max(self.cfg.min_prefs, 1)
 
     # ------------------------------------------------------------------ training
-    def _member_pair_losses(self, batch: PairBatch, sparsity: float = 0.0
+    def _member_pair_losses(self, batch: PairBatch, sparsity: float = 0.0, shift: int = 0
                             ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Per-member returns and Bradley–Terry losses: (R_a [M,B], R_b [M,B], loss [M,B]); with ``sparsity``
-        = λ > 0 the loss adds λ·Σ_t |r̂_t| over both clips' steps (``reward.sparsity``)."""
+        = λ > 0 the loss adds λ·Σ_t |r̂_t| over both clips' steps (``reward.sparsity``); ``shift`` > 0 moves
+        each clip by a random offset first (``reward.augment_shift``)."""
         frames = torch.from_numpy(batch.frames_nhwc).to(self.device)
         lengths = np.bincount(batch.segment_index_n, minlength=2 * batch.n_pairs).tolist()   # packed in order
+        frames = shift_segments(frames, lengths, shift, self.rng)
         mu_b = torch.from_numpy(batch.mu_b).to(self.device)
         rewards_mn = self.ensemble.member_rewards(frames, lengths)
         returns = segment_returns(rewards_mn, lengths, self.ensemble.form)
@@ -101,7 +104,7 @@ class RewardTrainer:
         self.ensemble.train()
         batch = self.buffer.sample_train(self.cfg.batch_size, self.rng)
         counts_mb = torch.from_numpy(batch.counts_mb).to(self.device)
-        _, _, loss_mb = self._member_pair_losses(batch, self.cfg.sparsity)
+        _, _, loss_mb = self._member_pair_losses(batch, self.cfg.sparsity, self.cfg.augment_shift)
         data_loss_m = (counts_mb * loss_mb).sum(1) / counts_mb.sum(1).clamp_min(1.0)
         l2_m = torch.stack([self.l2.strength[m] * self.ensemble.l2_penalty(m) for m in range(len(data_loss_m))])
         total = (data_loss_m + l2_m).sum()

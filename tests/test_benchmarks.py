@@ -253,11 +253,14 @@ def test_reward_offline_names_each_steps_events_and_weighs_achievements_against_
     class Scorer:   # r̂ per step: what each frame's single pixel says
         def score_episode(self, frames):
             return frames[:, 0, 0, 0].astype(np.float32)
-    frames = np.array([3, 0, 0, 1], np.uint8).reshape(4, 1, 1, 1).repeat(3, -1)
+    frames = np.array([3, 0, 2, 1], np.uint8).reshape(4, 1, 1, 1).repeat(3, -1)
     events = [["collect_wood (first)"], ["nothing"], ["nothing"], ["health lost"]]
-    table = ro.by_event(Scorer(), [(frames, events)])
-    assert table == {"collect_wood (first)": (3.0, 1), "health lost": (1.0, 1), "nothing": (0.0, 2)}
-    # first achievements 3 above nothing, nothing 1 *below* a health point lost: the model pays for losing health
+    table, nothing_std = ro.by_event(Scorer(), [(frames, events)])
+    assert table == {"collect_wood (first)": (3.0, 1), "health lost": (1.0, 1), "nothing": (1.0, 2)}
+    assert nothing_std == 1.0                       # r̂ 0 and 2 where nothing happened
+    # first achievements 2 above nothing, nothing level with a health point lost: the ratio has no denominator
+    assert np.isnan(ro.weighting_ratio(table))
+    table["nothing"] = (0.0, 2)     # first achievements 3 above nothing, nothing 1 *below* a health point lost
     assert ro.weighting_ratio(table) == -3.0
     assert np.isnan(ro.weighting_ratio({"nothing": (0.0, 5)}))
 

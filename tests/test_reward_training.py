@@ -246,7 +246,8 @@ def test_checkpoint_round_trip_resumes_exactly():
 def test_bad_reward_settings_fail_naming_the_setting():
     from common.config import Config, ConfigError, apply_setting
 
-    for key, value in (("reward.random_response", "1.0"), ("reward.label_smoothing", "-0.1"),
+    for key, value in (("reward.random_response", "1.0"), ("reward.label_smoothing", "-0.1"), ("reward.sparsity", "-1"),
+                       ("reward.augment_shift", "-1"),
                        ("reward.val_fraction", "-0.1"),
                        ("reward.arch_kwargs", "{not json"), ("reward.arch_kwargs", "[1, 2]"),
                        ("reward.ensemble_size", "0"), ("reward.arch", "resnet")):
@@ -254,6 +255,11 @@ def test_bad_reward_settings_fail_naming_the_setting():
         apply_setting(cfg, key, value)
         with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
             cfg.validate()
+    cfg = Config()
+    apply_setting(cfg, "reward.form", "potential")
+    apply_setting(cfg, "reward.sparsity", "0.1")
+    with pytest.raises(ConfigError, match=r"reward\.sparsity: needs a form whose return sums step rewards"):
+        cfg.validate()
     bad_arch = tiny_cfg(arch="resnet")
     with pytest.raises(ValueError, match="unknown reward network 'resnet'"):
         RewardTrainer(bad_arch, net_kwargs(bad_arch))
@@ -372,3 +378,31 @@ def test_the_gate_publishes_the_model_that_orders_more_pairs_right_and_the_loss_
     restored = RewardTrainer(cfg, net_kwargs(cfg), seed=0)
     restored.load_state_dict(trainer.state_dict())
     assert restored.published_val_correct == trainer.published_val_correct
+
+
+def test_sparsity_pulls_the_steps_no_label_needs_to_zero_and_keeps_the_events():
+    """reward.sparsity = λ: training adds λ·Σ_t |r̂_t| over a pair's steps — hand-checked on one batch — and a
+    transition model of the gained-item task then pays ≈ 0 where no item arrives, and the arrivals above it."""
+    cfg = tiny_cfg(form="transition", sparsity=0.05)
+    trainer = RewardTrainer(cfg, net_kwargs(cfg), seed=0)
+    for sample in gained_item_preferences(320, segment_len=4, side=16, seed=1):
+        trainer.add(sample)
+    batch = trainer.buffer.batch(trainer.buffer.seqs("train")[:6], bootstrap=False)
+    with torch.no_grad():
+        _, _, plain_mb = trainer._member_pair_losses(batch)
+        _, _, sparse_mb = trainer._member_pair_losses(batch, 0.05)
+        rewards_mn = trainer.ensemble.member_rewards(torch.from_numpy(batch.frames_nhwc), [4] * 12)
+    counted_mn = rewards_mn.reshape(len(rewards_mn), 12, 4)[:, :, :3].abs().sum(-1)   # a segment's last is unpaired
+    assert torch.allclose(sparse_mb - plain_mb, 0.05 * (counted_mn[:, 0::2] + counted_mn[:, 1::2]), atol=1e-5)
+    trainer.train_some(300)
+    assert trainer.evaluate()["val_acc"] >= 0.9
+    quiet, arrival = [], []
+    for sample in gained_item_preferences(60, segment_len=4, side=16, seed=7):
+        for clip in (sample.obs_a_thwc, sample.obs_b_thwc):
+            items_t = ((clip[..., 0] == 230) & (clip[..., 1] == 30)).reshape(len(clip), -1).sum(1)
+            with torch.no_grad():
+                r_t = trainer.ensemble.member_rewards(torch.from_numpy(clip)).mean(0).numpy()
+            for t in range(len(clip) - 1):
+                (arrival if items_t[t + 1] > items_t[t] else quiet).append(r_t[t])
+    assert np.abs(quiet).mean() < 0.25, np.abs(quiet).mean()       # without λ this one drifts to ≈ 0.75
+    assert np.mean(arrival) - np.mean(quiet) > 0.5
