@@ -30,7 +30,7 @@ import numpy as np
 from common.config import build_arg_parser, parse_config
 from common.transport import Node, describe_runs
 from common.wire import LabelAck, LabelSubmit, PairOffer, PairRequest, check_id
-from preference_service.teachers import PRESETS, Teacher, make_params
+from preference_service.teachers import PRESETS, Teacher, make_params, visible_rewards
 
 log = logging.getLogger("hppg.label")
 
@@ -114,7 +114,7 @@ def run_synthetic(link: LabelLink, teacher: Teacher, delay_s: float, poll_s: flo
             stop.wait(poll_s)
             continue
         started = time.monotonic()
-        choice = teacher.choose(offer.left_env_reward_t, offer.right_env_reward_t)
+        choice = teacher.choose(visible_rewards(offer.left_env_reward_t), visible_rewards(offer.right_env_reward_t))
         if delay_s > 0 and stop.wait(delay_s):
             break   # stopped while "watching": the lease expires and the pair is re-issued
         label = LabelSubmit(label_id=uuid.uuid4().hex, pair_id=offer.pair_id, lease_id=offer.lease_id,

@@ -102,6 +102,14 @@ class Teacher:
         return "right" if right else "left"
 
 
+def visible_rewards(rewards_t: np.ndarray) -> np.ndarray:
+    """The rewards of the steps a clip shows the outcome of: a clip is the frames o_0 … o_{L−1} before each of its
+    L steps, so step L−1's outcome is in o_L, which neither the person watching nor the reward model sees (the
+    transition form scores the L−1 pairs of consecutive frames).  A teacher that counted it would order some
+    clips by an event no one can see in them."""
+    return np.asarray(rewards_t)[:-1]
+
+
 def _discounted(rewards_t: np.ndarray, gamma: float) -> float:
     """Σ_t γ^(L-1-t) r_t (B-Pref's myopic teacher: earlier steps discounted more)."""
     if gamma == 1.0:

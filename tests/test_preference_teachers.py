@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 
-from preference_service.teachers import PRESETS, Teacher, TeacherParams, make_params
+from preference_service.teachers import PRESETS, Teacher, TeacherParams, make_params, visible_rewards
 
 
 def answers(teacher, left, right, n):
@@ -68,3 +68,16 @@ def test_presets_are_b_prefs_and_bad_parameters_fail():
         Teacher(TeacherParams(gamma=1.5))
     with pytest.raises(ValueError, match="eps_skip"):
         Teacher(TeacherParams(eps_skip=-0.1))
+
+
+def test_a_clip_is_judged_by_the_steps_whose_outcome_it_shows():
+    """A clip is the frames before its L steps; the last step's outcome lies in the frame after it, so the
+    simulated labeller (label_client.run_synthetic) counts the first L − 1 rewards only."""
+    oracle = Teacher(make_params("oracle"))
+    unseen_wood = np.array([0, 0, 0, 1.0], np.float32)      # the wood arrives in the frame after the clip
+    seen_wood = np.array([0, 0, 1.0, 0], np.float32)
+    nothing = np.zeros(4, np.float32)
+    assert visible_rewards(unseen_wood).tolist() == [0, 0, 0]
+    assert oracle.choose(visible_rewards(unseen_wood), visible_rewards(nothing)) == "equal"
+    assert oracle.choose(visible_rewards(seen_wood), visible_rewards(nothing)) == "left"
+    assert oracle.choose(visible_rewards(np.array([1.0], np.float32)), visible_rewards(nothing[:1])) == "equal"
