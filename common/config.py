@@ -262,14 +262,17 @@ REWARD_FORMS = ("frame", "potential", "potential-state", "transition", "change")
 class RewardConfig:
     arch: str = "small"          # reward network: small (for the env's resolution) | thesis (§3.3.3, 256×256)
     arch_kwargs: str = ""        # JSON object overriding the network's defaults, e.g. {"channels": [32, 64, 64, 64]}
-    form: str = "frame"          # frame: r̂_t = f(o_t), R = Σ_t f (eq. 3.10) | potential: r̂_t = φ(o_{t+1}) − φ(o_t),
+    form: str = "transition"     # Crafter's default (docs/label-efficiency.md; the VPT preset: frame, the thesis)
+                                 # frame: r̂_t = f(o_t), R = Σ_t f (eq. 3.10) | potential: r̂_t = φ(o_{t+1}) − φ(o_t),
                                  # R = φ(last) − φ(first): what changed in the clip | potential-state: R as
                                  # potential, r̂_t = φ(o_{t+1}) | transition: r̂_t = g(o_t, o_{t+1}), the net
                                  # sees both frames, R = Σ_t g: paid for events, not for holding their result
                                  # | change: as transition, the net sees only o_{t+1} − o_t
                                  # (reward_service/reward_form.py)
     ensemble_size: int = 3       # members, each on its own bootstrap resample (Christiano et al.: 3)
-    random_response: float = 0.1  # ε: chance the labeller answers at random, in the Bradley–Terry model
+    random_response: float = 0.3  # ε: chance the labeller answers at random, in the Bradley–Terry model
+                                  # (Christiano et al. and the VPT preset: 0.1; a higher ε stops the model pushing
+                                  # apart the kinds of clip it already orders: docs/label-efficiency.md)
     label_smoothing: float = 0.0  # s: train on μ → (1 − s)μ + s/2; above ε it caps every kind of pair's margin
                                   # at the same finite value (reward_service/bt_loss.py)
     sparsity: float = 0.0        # λ: training adds λ·Σ_t |r̂_t| over both clips of a pair (frame, transition,

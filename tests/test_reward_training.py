@@ -19,8 +19,9 @@ TINY = {"input_hw": 16, "channels": [8, 16], "hidden": 32, "dropout": 0.0}
 
 
 def tiny_cfg(**overrides) -> RewardConfig:
+    """The thesis' frame form with Christiano et al.'s ε unless a test asks for another."""
     cfg = RewardConfig(arch="small", arch_kwargs=json.dumps(TINY), batch_size=16, val_fraction=0.25,
-                       steps_per_pref=1, eval_every=50, min_prefs=4)
+                       steps_per_pref=1, eval_every=50, min_prefs=4, form="frame", random_response=0.1)
     for key, value in overrides.items():
         setattr(cfg, key, value)
     return cfg
