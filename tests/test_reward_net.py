@@ -62,3 +62,18 @@ def test_build_reward_net_by_name_and_bad_names():
 def test_bad_frames_rejected():
     with pytest.raises(ValueError, match=r"\[N,H,W,3\]"):
         SmallRewardNet(input_hw=16)(torch.zeros(2, 3, 16, 16, dtype=torch.uint8))
+
+
+def test_small_net_strides_keep_a_first_layer_at_full_resolution_and_bad_strides_are_refused():
+    from common.models.reward_net import SmallRewardNet
+    full = SmallRewardNet(input_hw=16, channels=[4, 8, 8], strides=[1, 2, 2], in_channels=6).eval()
+    assert full(torch.zeros(3, 16, 16, 6, dtype=torch.uint8)).shape == (3,)
+    assert full.head[1].in_features == 8 * 4 * 4           # 16 -> 16 -> 8 -> 4
+    assert SmallRewardNet(input_hw=16, channels=[4, 8, 8]).head[1].in_features == 8 * 2 * 2   # all stride 2
+    frame = torch.zeros(1, 16, 16, 6, dtype=torch.uint8)
+    dotted = frame.clone()
+    dotted[0, 5, 5] = 255                                   # one pixel: it reaches the reward
+    assert full(frame).item() != full(dotted).item()
+    for bad in ([1, 2], [1, 3, 2]):
+        with pytest.raises(ValueError, match="strides"):
+            SmallRewardNet(channels=[4, 8, 8], strides=bad)

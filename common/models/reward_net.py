@@ -60,14 +60,18 @@ class SmallRewardNet(nn.Module):
     """Default for low-resolution envs (Crafter 64×64): stride-2 convs -> MLP with dropout -> one reward."""
 
     def __init__(self, input_hw: int = 64, channels: tuple[int, ...] | list[int] = (16, 32, 32, 32),
-                 hidden: int = 128, dropout: float = 0.2, in_channels: int = 3):
+                 hidden: int = 128, dropout: float = 0.2, in_channels: int = 3,
+                 strides: tuple[int, ...] | list[int] | None = None):
         super().__init__()
         self.input_hw, self.in_channels = input_hw, in_channels
+        strides = [2] * len(channels) if strides is None else list(strides)
+        if len(strides) != len(channels) or any(s not in (1, 2) for s in strides):
+            raise ValueError(f"strides {strides}: one stride of 1 or 2 per conv layer {list(channels)}")
         layers: list[nn.Module] = []
         in_ch, side = in_channels, input_hw
-        for out_ch in channels:
-            layers += [nn.Conv2d(in_ch, out_ch, kernel_size=3, stride=2, padding=1), nn.ReLU()]
-            in_ch, side = out_ch, (side + 1) // 2
+        for out_ch, stride in zip(channels, strides):   # stride 1 first: a 64×64 frame's few-pixel icons intact
+            layers += [nn.Conv2d(in_ch, out_ch, kernel_size=3, stride=stride, padding=1), nn.ReLU()]
+            in_ch, side = out_ch, (side + stride - 1) // stride
         self.features = nn.Sequential(*layers)
         self.head = nn.Sequential(nn.Flatten(), nn.Linear(in_ch * side * side, hidden), nn.ReLU(),
                                   nn.Dropout(dropout), nn.Linear(hidden, 1))
