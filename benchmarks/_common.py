@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import math
 import sys
 from pathlib import Path
 
@@ -11,10 +12,12 @@ if str(ROOT) not in sys.path:
 
 
 def report(bench: str, ratio: float, target: float | None, higher_is_better: bool = True, **details) -> dict:
-    """Print one result line: {"bench", "ratio", "target", "met", ...details}."""
-    line = {"bench": bench, "ratio": round(float(ratio), 4), "target": target}
+    """Print one result line: {"bench", "ratio", "target", "met", ...details}; a ratio that could not be measured
+    (nan: e.g. the arm it compares was not run) is null and not met, so the line stays strict JSON."""
+    measured = math.isfinite(float(ratio))
+    line = {"bench": bench, "ratio": round(float(ratio), 4) if measured else None, "target": target}
     if target is not None:
-        line["met"] = bool(ratio >= target if higher_is_better else ratio <= target)
+        line["met"] = measured and bool(ratio >= target if higher_is_better else ratio <= target)
     line.update(details)
     print(json.dumps(line), flush=True)
     return line

@@ -2,6 +2,7 @@
 the benchmarks' settings checks."""
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
@@ -277,3 +278,12 @@ def test_bad_reward_offline_settings_fail_at_start_naming_the_setting(argv, tmp_
     with pytest.raises(SystemExit) as exit_info:
         ro.main(["--run-dir", str(tmp_path), *argv])
     assert exit_info.value.code == 2 and "--steps and --episodes must be >= 1" in capsys.readouterr().err
+
+
+def test_a_ratio_that_could_not_be_measured_prints_as_null_and_not_met(capsys):
+    from _common import report
+    report("x", float("nan"), 0.8)
+    line = json.loads(capsys.readouterr().out, parse_constant=lambda c: pytest.fail(f"non-JSON constant {c}"))
+    assert line["ratio"] is None and line["met"] is False
+    report("x", 0.81234, 0.8)
+    assert json.loads(capsys.readouterr().out) == {"bench": "x", "ratio": 0.8123, "target": 0.8, "met": True}
