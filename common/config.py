@@ -271,8 +271,9 @@ class RewardConfig:
                                  # (reward_service/reward_form.py)
     ensemble_size: int = 3       # members, each on its own bootstrap resample (Christiano et al.: 3)
     random_response: float = 0.3  # ε: chance the labeller answers at random, in the Bradley–Terry model
-                                  # (Christiano et al. and the VPT preset: 0.1; a higher ε stops the model pushing
-                                  # apart the kinds of clip it already orders: docs/label-efficiency.md)
+                                  # (Christiano et al. and the VPT preset: 0.1; a higher ε bounds what a pair the
+                                  # model orders wrongly can cost, so pairs decided by what it cannot see bend it
+                                  # less: reward_service/bt_loss.py, docs/label-efficiency.md)
     label_smoothing: float = 0.0  # s: train on μ → (1 − s)μ + s/2; above ε it caps every kind of pair's margin
                                   # at the same finite value (reward_service/bt_loss.py)
     sparsity: float = 0.0        # λ: training adds λ·Σ_t |r̂_t| over both clips of a pair (frame, transition,
