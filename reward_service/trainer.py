@@ -81,14 +81,17 @@ class RewardTrainer:
         return self.buffer.n_train >= max(self.cfg.min_prefs, 1)
 
     # ------------------------------------------------------------------ training
-    def _member_pair_losses(self, batch: PairBatch, sparsity: float = 0.0, shift: int = 0
+    def _member_pair_losses(self, batch: PairBatch, training: bool = False
                             ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Per-member returns and Bradley–Terry losses: (R_a [M,B], R_b [M,B], loss [M,B]); with ``sparsity``
-        = λ > 0 the loss adds λ·Σ_t |r̂_t| over both clips' steps (``reward.sparsity``); ``shift`` > 0 moves
-        each clip by a random offset first (``reward.augment_shift``)."""
+        """Per-member returns and Bradley–Terry losses: (R_a [M,B], R_b [M,B], loss [M,B]).  ``training`` adds
+        what only a training step has: each clip moved by a random offset (``reward.augment_shift``) and
+        λ·Σ_t |r̂_t| over both clips' steps in the loss (``reward.sparsity``); validation and the gate score
+        the clips as they are, by the Bradley–Terry loss alone."""
         frames = torch.from_numpy(batch.frames_nhwc).to(self.device)
         lengths = np.bincount(batch.segment_index_n, minlength=2 * batch.n_pairs).tolist()   # packed in order
-        frames = shift_segments(frames, lengths, shift, self.rng)
+        sparsity = self.cfg.sparsity if training else 0.0
+        if training:
+            frames = shift_segments(frames, lengths, self.cfg.augment_shift, self.rng)
         mu_b = torch.from_numpy(batch.mu_b).to(self.device)
         rewards_mn = self.ensemble.member_rewards(frames, lengths)
         returns = segment_returns(rewards_mn, lengths, self.ensemble.form)
@@ -104,7 +107,7 @@ class RewardTrainer:
         self.ensemble.train()
         batch = self.buffer.sample_train(self.cfg.batch_size, self.rng)
         counts_mb = torch.from_numpy(batch.counts_mb).to(self.device)
-        _, _, loss_mb = self._member_pair_losses(batch, self.cfg.sparsity, self.cfg.augment_shift)
+        _, _, loss_mb = self._member_pair_losses(batch, training=True)
         data_loss_m = (counts_mb * loss_mb).sum(1) / counts_mb.sum(1).clamp_min(1.0)
         l2_m = torch.stack([self.l2.strength[m] * self.ensemble.l2_penalty(m) for m in range(len(data_loss_m))])
         total = (data_loss_m + l2_m).sum()

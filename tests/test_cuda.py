@@ -41,8 +41,8 @@ def test_ppg_iteration_on_cuda_matches_the_behaviour_policy_and_publishes_cpu_we
 
 def test_reward_trainer_and_scorer_on_cuda_agree_with_the_cpu():
     tiny = {"input_hw": 16, "channels": [8, 16], "hidden": 32, "dropout": 0.3}
-    cfg = RewardConfig(arch="small", form="frame", arch_kwargs=json.dumps(tiny), batch_size=8, eval_every=10, min_prefs=2,
-                       device="cuda")
+    cfg = RewardConfig(arch="small", form="frame", arch_kwargs=json.dumps(tiny), batch_size=8, eval_every=10,
+                       min_prefs=2, device="cuda")
     trainer = RewardTrainer(cfg, net_kwargs(cfg), seed=1)
     for sample in known_reward_preferences(40, seed=11):
         trainer.add(sample)

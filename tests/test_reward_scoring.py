@@ -21,8 +21,8 @@ TINY = {"input_hw": 16, "channels": [8, 16], "hidden": 32, "dropout": 0.3}
 @pytest.fixture(scope="module")
 def trained():
     torch.set_num_threads(1)
-    cfg = RewardConfig(arch="small", form="frame", arch_kwargs=json.dumps(TINY), batch_size=8, eval_every=10, min_prefs=2,
-                       norm_target_std=0.5)
+    cfg = RewardConfig(arch="small", form="frame", arch_kwargs=json.dumps(TINY), batch_size=8, eval_every=10,
+                       min_prefs=2, norm_target_std=0.5)
     trainer = RewardTrainer(cfg, net_kwargs(cfg), seed=1)
     for sample in known_reward_preferences(40, seed=11):
         trainer.add(sample)
@@ -148,8 +148,8 @@ def test_members_that_agree_give_no_disagreement():
 
 
 def test_thesis_net_trains_and_travels_with_its_batchnorm_statistics():
-    cfg = RewardConfig(arch="thesis", form="frame", arch_kwargs=json.dumps({"input_hw": 64}), ensemble_size=2, batch_size=4,
-                       eval_every=1000, min_prefs=2)
+    cfg = RewardConfig(arch="thesis", form="frame", arch_kwargs=json.dumps({"input_hw": 64}), ensemble_size=2,
+                       batch_size=4, eval_every=1000, min_prefs=2)
     trainer = RewardTrainer(cfg, net_kwargs(cfg), seed=2)
     for sample in known_reward_preferences(8, segment_len=3, side=16, seed=12):
         trainer.add(sample)

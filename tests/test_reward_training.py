@@ -247,9 +247,8 @@ def test_checkpoint_round_trip_resumes_exactly():
 def test_bad_reward_settings_fail_naming_the_setting():
     from common.config import Config, ConfigError, apply_setting
 
-    for key, value in (("reward.random_response", "1.0"), ("reward.label_smoothing", "-0.1"), ("reward.sparsity", "-1"),
-                       ("reward.augment_shift", "-1"),
-                       ("reward.val_fraction", "-0.1"),
+    for key, value in (("reward.random_response", "1.0"), ("reward.label_smoothing", "-0.1"),
+                       ("reward.sparsity", "-1"), ("reward.augment_shift", "-1"), ("reward.val_fraction", "-0.1"),
                        ("reward.arch_kwargs", "{not json"), ("reward.arch_kwargs", "[1, 2]"),
                        ("reward.ensemble_size", "0"), ("reward.arch", "resnet")):
         cfg = Config()
@@ -390,8 +389,8 @@ def test_sparsity_pulls_the_steps_no_label_needs_to_zero_and_keeps_the_events():
         trainer.add(sample)
     batch = trainer.buffer.batch(trainer.buffer.seqs("train")[:6], bootstrap=False)
     with torch.no_grad():
-        _, _, plain_mb = trainer._member_pair_losses(batch)
-        _, _, sparse_mb = trainer._member_pair_losses(batch, 0.05)
+        _, _, plain_mb = trainer._member_pair_losses(batch)                  # validation: the BT loss alone
+        _, _, sparse_mb = trainer._member_pair_losses(batch, training=True)
         rewards_mn = trainer.ensemble.member_rewards(torch.from_numpy(batch.frames_nhwc), [4] * 12)
     counted_mn = rewards_mn.reshape(len(rewards_mn), 12, 4)[:, :, :3].abs().sum(-1)   # a segment's last is unpaired
     assert torch.allclose(sparse_mb - plain_mb, 0.05 * (counted_mn[:, 0::2] + counted_mn[:, 1::2]), atol=1e-5)
