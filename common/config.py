@@ -175,6 +175,7 @@ class LearnerConfig:
     critic_policy: str = '{"heads": 2, "impala_chans": [4, 8, 8]}'
     aux_lr: float = 3e-4         # aux-phase Adam lr (its own optimiser, as official PPG)
     weight_decay: float = 0.0    # Adam weight decay (VPT RL used 0.04)
+    adam_eps: float = 1e-8       # Adam ε of all three optimisers (PyTorch's default; SB3 PPO uses 1e-5)
     gamma: float = 0.99          # discount γ (table 3.2)
     gae_lambda: float = 0.95     # GAE λ (table 3.2)
     clip_eps: float = 0.2        # PPO ratio clip ε (table 3.2)
@@ -196,6 +197,7 @@ class LearnerConfig:
                                  # (Crafter: a quarter, so the aux phase costs a quarter of a policy phase per batch)
     max_grad_norm: float = 5.0   # gradient-norm clip (table 3.2)
     normalize_advantages: bool = True  # advantages to mean 0 / std 1 over each batch
+    normalize_advantages_per_minibatch: bool = False  # ... over each minibatch instead (SB3 PPO's scope)
     normalize_rewards: bool = True     # divide rewards by the running std of discounted returns (official PPG)
     wait_for_labels: int = 0     # seed mode: block before each aux phase until this many new labels (0 = never)
     checkpoint_every: int = 50   # iterations between checkpoints (also on SIGTERM)
@@ -233,6 +235,8 @@ class LearnerConfig:
                 raise ConfigError(f"learner.{name} must be >= 0, got {getattr(self, name)}")
         if not 0.0 <= self.gamma <= 1.0 or not 0.0 <= self.gae_lambda <= 1.0:
             raise ConfigError("learner.gamma and learner.gae_lambda must be in [0, 1]")
+        if not self.adam_eps > 0:
+            raise ConfigError(f"learner.adam_eps must be > 0, got {self.adam_eps}")
 
     def _validate_ranks(self) -> None:
         if self.world_size < 1:

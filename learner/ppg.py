@@ -105,11 +105,11 @@ class PPGLearner:
         self.prior.eval()
         for p in self.prior.parameters():
             p.requires_grad_(False)
-        self.policy_optim = torch.optim.Adam(_trainable(policy), lr=cfg.lr, betas=ADAM_BETAS,
+        self.policy_optim = torch.optim.Adam(_trainable(policy), lr=cfg.lr, betas=ADAM_BETAS, eps=cfg.adam_eps,
                                              weight_decay=cfg.weight_decay)
-        self.aux_optim = torch.optim.Adam(_trainable(policy), lr=cfg.aux_lr, betas=ADAM_BETAS,
+        self.aux_optim = torch.optim.Adam(_trainable(policy), lr=cfg.aux_lr, betas=ADAM_BETAS, eps=cfg.adam_eps,
                                           weight_decay=cfg.weight_decay)
-        self.critic_optim = torch.optim.Adam(_trainable(critic), lr=cfg.critic_lr, betas=ADAM_BETAS,
+        self.critic_optim = torch.optim.Adam(_trainable(critic), lr=cfg.critic_lr, betas=ADAM_BETAS, eps=cfg.adam_eps,
                                              weight_decay=cfg.weight_decay)
         self.counters = Counters(kl_prior_coef=cfg.kl_prior_coef)
         self.reward_normalizer = RewardNormalizer(cfg.gamma)
@@ -243,7 +243,10 @@ class PPGLearner:
                 logp_new = action_logp(out.logp, self._dev_group(mb, "action"))
                 logp_behaviour = mb.tensors["behaviour_logp"].to(self.device)
                 logp_old = logp_prox[idx].to(self.device) if proximal else logp_behaviour
-                surrogate = losses.clipped_surrogate_loss(logp_new, logp_old, mb.tensors["advantage"].to(self.device),
+                advantage = mb.tensors["advantage_raw" if cfg.normalize_advantages_per_minibatch else "advantage"]
+                if cfg.normalize_advantages_per_minibatch and advantage.numel() > 1:   # SB3 PPO's scope
+                    advantage = (advantage - advantage.mean()) / (advantage.std() + 1e-8)
+                surrogate = losses.clipped_surrogate_loss(logp_new, logp_old, advantage.to(self.device),
                                                           cfg.clip_eps, logp_behaviour if proximal else None)
                 ent = entropy(out.logp)
                 ent_loss = losses.entropy_bonus_loss(ent, cfg.entropy_coef)
