@@ -77,3 +77,21 @@ def test_small_net_strides_keep_a_first_layer_at_full_resolution_and_bad_strides
     for bad in ([1, 2], [1, 3, 2]):
         with pytest.raises(ValueError, match="strides"):
             SmallRewardNet(channels=[4, 8, 8], strides=bad)
+
+
+def test_hud_stream_sees_the_bottom_rows_per_cell_and_bad_settings_are_refused():
+    from common.models.reward_net import SmallRewardNet
+    torch.manual_seed(0)
+    net = SmallRewardNet(input_hw=16, channels=[4, 8], hud_rows=4, hud_cells=[1, 4], hud_channels=3).eval()
+    assert net.head[1].in_features == 8 * 4 * 4 + 3 * 1 * 4      # trunk 16 -> 8 -> 4, plus 3 features per cell
+    frame = torch.zeros(2, 16, 16, 3, dtype=torch.uint8)
+    hud_in = frame.clone()
+    hud_in[:, 13, 9] = 255                                          # one pixel of the HUD band (rows 12..15)
+    assert net(frame)[0].item() != net(hud_in)[0].item()
+    with torch.no_grad():                                           # the HUD stream's cell of that pixel changes
+        cells = net.hud(hud_in.permute(0, 3, 1, 2).float()[:, :, -4:] / 255 - 0.5) - \
+            net.hud(frame.permute(0, 3, 1, 2).float()[:, :, -4:] / 255 - 0.5)
+    assert cells[0, :, 0, 2].abs().sum() > 0 and cells[0, :, 0, 0].abs().sum() == 0
+    for bad in (dict(hud_rows=17), dict(hud_rows=4, hud_cells=[0, 4]), dict(hud_rows=4, hud_cells=[4])):
+        with pytest.raises(ValueError, match="hud_rows"):
+            SmallRewardNet(input_hw=16, channels=[4, 8], **bad)

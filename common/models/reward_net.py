@@ -61,9 +61,21 @@ class SmallRewardNet(nn.Module):
 
     def __init__(self, input_hw: int = 64, channels: tuple[int, ...] | list[int] = (16, 32, 32, 32),
                  hidden: int = 128, dropout: float = 0.2, in_channels: int = 3,
-                 strides: tuple[int, ...] | list[int] | None = None):
+                 strides: tuple[int, ...] | list[int] | None = None, hud_rows: int = 0,
+                 hud_cells: tuple[int, int] | list[int] = (2, 9), hud_channels: int = 16):
         super().__init__()
         self.input_hw, self.in_channels = input_hw, in_channels
+        if not 0 <= hud_rows <= input_hw or len(hud_cells) != 2 or min(hud_cells) < 1 or hud_channels < 1:
+            raise ValueError(f"hud_rows {hud_rows} (0..{input_hw}), hud_cells {list(hud_cells)} (rows, columns >= 1), "
+                             f"hud_channels {hud_channels} (>= 1)")
+        # the HUD stream: the frame's bottom hud_rows rows (Crafter's inventory, Minecraft's hotbar) at full
+        # resolution, max-pooled to one feature vector per cell (an item slot), so a few-pixel icon or digit that
+        # changes is not averaged away by the stride-2 trunk
+        self.hud_rows, self.hud_cells = int(hud_rows), tuple(int(c) for c in hud_cells)
+        self.hud = nn.Sequential(nn.Conv2d(in_channels, hud_channels, 3, padding=1), nn.ReLU(),
+                                 nn.Conv2d(hud_channels, hud_channels, 3, padding=1), nn.ReLU(),
+                                 nn.AdaptiveMaxPool2d(self.hud_cells)) if hud_rows else None
+        hud_features = hud_channels * self.hud_cells[0] * self.hud_cells[1] if hud_rows else 0
         strides = [2] * len(channels) if strides is None else list(strides)
         if len(strides) != len(channels) or any(s not in (1, 2) for s in strides):
             raise ValueError(f"strides {strides}: one stride of 1 or 2 per conv layer {list(channels)}")
@@ -73,12 +85,15 @@ class SmallRewardNet(nn.Module):
             layers += [nn.Conv2d(in_ch, out_ch, kernel_size=3, stride=stride, padding=1), nn.ReLU()]
             in_ch, side = out_ch, (side + stride - 1) // stride
         self.features = nn.Sequential(*layers)
-        self.head = nn.Sequential(nn.Flatten(), nn.Linear(in_ch * side * side, hidden), nn.ReLU(),
+        self.head = nn.Sequential(nn.Flatten(), nn.Linear(in_ch * side * side + hud_features, hidden), nn.ReLU(),
                                   nn.Dropout(dropout), nn.Linear(hidden, 1))
 
     def forward(self, frames_nhwc: torch.Tensor) -> torch.Tensor:
         x = _frames_to_input(frames_nhwc, self.input_hw, self.in_channels) - 0.5
-        return self.head(self.features(x)).view(-1)
+        features = self.features(x).flatten(1)
+        if self.hud is not None:
+            features = torch.cat([features, self.hud(x[:, :, -self.hud_rows:]).flatten(1)], 1)
+        return self.head(features).view(-1)
 
 
 REWARD_NETS: dict[str, type[nn.Module]] = {"thesis": ThesisRewardNet, "small": SmallRewardNet}
