@@ -99,10 +99,14 @@ class PolicyConfig:
     heads: int = 4              # vpt_small: attention heads (hidsize / heads = head dim)
     memory_len: int = 32        # vpt_small: frames each step attends to, itself included (VPT: 128)
     temperature: float = 0.0    # logits divisor at sampling and training; 0 = the .model file's (vpt_small: 1)
+    init: str = "vpt"           # vpt_small's fresh weights: vpt (VPT's fan-in-normed layers) | orthogonal (SB3 PPO's:
+                                # gain √2 for every conv and linear layer, 1 for the value head; action heads 0.01)
 
     def validate(self) -> None:
         if self.arch not in ("vpt_small", "vpt"):
             raise ConfigError(f"policy.arch: expected vpt_small|vpt, got {self.arch!r}")
+        if self.init not in ("vpt", "orthogonal"):
+            raise ConfigError(f"policy.init: expected vpt|orthogonal, got {self.init!r}")
         if self.image_encoder not in ("impala", "nature"):
             raise ConfigError(f"policy.image_encoder: expected impala|nature, got {self.image_encoder!r}")
         if self.arch == "vpt" and not self.model_file:

@@ -335,3 +335,24 @@ def test_nature_encoder_policy_replays_a_sequence_as_it_stepped_and_reads_every_
     assert (changed - latent).abs().max() > 1e-3
     with pytest.raises(Exception, match="image_encoder"):
         PolicyConfig(image_encoder="resnet").validate()
+
+
+def test_orthogonal_init_gives_sb3_gains_and_keeps_near_uniform_heads():
+    from common.config import ConfigError
+    torch.manual_seed(0)
+    policy = make_policy(PolicyConfig(init="orthogonal"), gym.spaces.Discrete(17))
+    layers = [m for m in policy.net.modules() if isinstance(m, (torch.nn.Linear, torch.nn.Conv2d))]
+    assert layers
+    for layer in layers:
+        w = layer.weight.detach().flatten(1)
+        gram = w @ w.T if w.shape[0] <= w.shape[1] else w.T @ w     # orthogonal rows (or columns) of norm √2
+        assert torch.allclose(gram, 2.0 * torch.eye(len(gram)), atol=1e-4), layer
+        assert layer.bias is None or not layer.bias.detach().any()
+    value_w = policy.value_head.linear.weight.detach()
+    assert torch.allclose((value_w ** 2).sum(), torch.tensor(1.0), atol=1e-5)   # one row of norm 1
+    head_w = policy.pi_head["action"].linear_layer.weight.detach()
+    assert torch.allclose(head_w.norm(dim=1), torch.full((17,), 0.01), atol=1e-6)
+    default = make_policy(PolicyConfig(), gym.spaces.Discrete(17))
+    assert not torch.allclose(default.net.lastlayer.layer.weight.detach().flatten(1).pow(2).sum(1), torch.tensor(2.0))
+    with pytest.raises(ConfigError, match="policy.init"):
+        PolicyConfig(init="xavier").validate()

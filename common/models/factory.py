@@ -12,7 +12,10 @@ MineRL agent space ``{buttons: Discrete(8641), camera: Discrete(121)}``) -> one 
 """
 from __future__ import annotations
 
+import math
+
 import gymnasium as gym
+from torch import nn
 
 from common.models.vpt import VPTPolicy, build_vpt, load_state_dict_checked
 from common.models.vpt_files import read_model_file, read_weights
@@ -53,6 +56,17 @@ def small_policy_kwargs(cfg) -> dict:
         use_pointwise_layer=True, use_pre_lstm_ln=False)
 
 
+def orthogonal_init_(policy: VPTPolicy) -> None:
+    """SB3 PPO's initialisation: orthogonal weights of gain √2 in every conv and linear layer, zero biases, and
+    gain 1 for the value head (the action heads are then scaled down by the caller)."""
+    for module in policy.modules():
+        if isinstance(module, (nn.Linear, nn.Conv2d)):
+            nn.init.orthogonal_(module.weight, gain=math.sqrt(2))
+            if module.bias is not None:
+                nn.init.zeros_(module.bias)
+    nn.init.orthogonal_(policy.value_head.linear.weight, gain=1.0)
+
+
 def make_policy(policy_cfg, action_space) -> VPTPolicy:
     """Build the policy for ``action_space`` as ``policy_cfg`` (a PolicyConfig, or None for defaults) says."""
     arch = getattr(policy_cfg, "arch", "vpt_small")
@@ -60,6 +74,8 @@ def make_policy(policy_cfg, action_space) -> VPTPolicy:
     heads = action_heads_for(action_space)
     if arch == "vpt_small":
         policy = VPTPolicy(small_policy_kwargs(policy_cfg), heads, temperature or 1.0)
+        if getattr(policy_cfg, "init", "vpt") == "orthogonal":
+            orthogonal_init_(policy)
         for head in policy.pi_head.values():
             small_init_(head.linear_layer, HEAD_INIT_SCALE)
     elif arch == "vpt":
