@@ -295,7 +295,7 @@ class Preference(Message):
     labeller: str = ident()
     obs_a_thwc: np.ndarray = array("uint8", ("L", "H", "W", "C"), compress=True)
     obs_b_thwc: np.ndarray = array("uint8", ("LB", "H", "W", "C"), compress=True)   # lengths may differ, frames not
-    true_return_a: float = 0.0       # oracle metrics only
+    true_return_a: float = 0.0       # oracle metrics only: the true return of the steps the clip shows
     true_return_b: float = 0.0
 
 

@@ -38,6 +38,7 @@ from common.wire import (LABEL_CHOICES, PREFS_PAGE, LabelAck, LabelSubmit, PairO
 from common.video import check_webm
 from preference_service.clips import CLIP_MIME, ClipError, ClipStore
 from preference_service.store import LabelRow, LeaseRow, PairRow, PrefRow, SegmentRow, Store
+from preference_service.teachers import visible_rewards
 
 log = logging.getLogger(__name__)
 
@@ -63,6 +64,12 @@ class LabelImportError(ValueError):
 
 def new_id() -> str:
     return uuid.uuid4().hex
+
+
+def visible_return(segment: SegmentRow) -> float:
+    """The true return of the steps whose outcome the clip shows, as the simulated teacher judges it (the
+    reward trainer's oracle-agreement metric compares with it)."""
+    return float(visible_rewards(segment.rewards_t).sum())
 
 
 class PreferenceCore:
@@ -376,7 +383,7 @@ class PreferenceCore:
                               segment_b_id=row.right_id, mu=row.mu, labeller=label.labeller,
                               obs_a_thwc=self.clips.read_obs(left.obs_file),
                               obs_b_thwc=self.clips.read_obs(right.obs_file),
-                              true_return_a=left.true_return, true_return_b=right.true_return)
+                              true_return_a=visible_return(left), true_return_b=visible_return(right))
             validate(pref)   # e.g. two frame sizes in one pair: sent as a skip, never as an encode error later
             return pref
         except (ClipError, WireError) as exc:

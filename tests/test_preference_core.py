@@ -84,6 +84,16 @@ def test_segments_pairs_labels_prefs_round_trip(tmp_path):
     assert core.stats()["labels_stored"] == 1
 
 
+def test_a_preference_carries_the_true_return_of_the_steps_its_clips_show(tmp_path):
+    core = make_core(tmp_path)
+    core.add_segment(make_segment("s1", rewards=(0.0, 0.5, 0.0, 1.0)))   # the last step's outcome is unseen
+    core.add_segment(make_segment("s2", rewards=(0.0, 0.0, 0.0, 0.0)))
+    offer = core.next_pair(PairRequest(labeller="ann"))
+    _, pref = core.submit_label(label_for(offer, "ann", "left"))
+    returns = {pref.segment_a_id: pref.true_return_a, pref.segment_b_id: pref.true_return_b}
+    assert returns == {"s1": pytest.approx(0.5), "s2": 0.0}
+
+
 def test_bad_labels_get_clear_errors_and_store_nothing(tmp_path):
     clock = FakeClock()
     core = make_core(tmp_path, clock=clock, lease_s=10.0)
