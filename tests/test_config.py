@@ -54,6 +54,8 @@ def test_resolved_config_saved_and_reloadable(tmp_path):
     (["--set", "learner.clip_centre=middle"], "learner.clip_centre"),
     (["--set", "learner.aux_fraction=0"], "learner.aux_fraction"),
     (["--set", "learner.aux_fraction=1.5"], "learner.aux_fraction"),
+    (["--set", "learner.adam_eps=0"], "learner.adam_eps"),
+    (["--set", "policy.init=xavier"], "policy.init"),
     (["--set", "reward.form=delta"], "reward.form"),
     (["--set", "learner.reward_disagreement_coef=-0.5"], "learner.reward_disagreement_coef"),
     (["--set", "learner.policy_value_coef=-1"], "learner.policy_value_coef"),

@@ -339,3 +339,35 @@ def test_without_an_aux_phase_no_batch_is_kept_for_one():
         metrics = learner.iteration(chunks, [c.env_reward_t for c in chunks])
         assert len(learner.buffer) == 0 and "aux_kl" not in metrics
     assert learner.counters.aux_phases == 0 and learner.counters.iterations == 3
+
+
+@pytest.mark.parametrize("per_minibatch", [False, True])
+def test_advantages_are_normalised_over_the_batch_or_each_minibatch(monkeypatch, per_minibatch):
+    from learner import losses
+    seen = []
+    original = losses.clipped_surrogate_loss
+
+    def spy(logp_new, logp_old, advantage, *args):
+        seen.append(advantage.detach().clone())
+        return original(logp_new, logp_old, advantage, *args)
+
+    monkeypatch.setattr(losses, "clipped_surrogate_loss", spy)
+    learner, _ = make_learner(normalize_advantages_per_minibatch=per_minibatch, policy_epochs=1)
+    chunks, _ = rollout(learner)
+    batch = learner.prepare(chunks, [c.env_reward_t + np.arange(len(c.env_reward_t)) * 0.1 for c in chunks])
+    learner.policy_phase(batch)
+    assert len(seen) == len(chunks) // 2                     # minibatches of 2 chunks
+    means = [float(a.mean()) for a in seen]
+    stds = [float(a.std()) for a in seen]
+    if per_minibatch:                                        # SB3's scope: every minibatch at mean 0, std 1
+        assert means == pytest.approx([0] * len(seen), abs=1e-5) and stds == pytest.approx([1] * len(seen), abs=1e-4)
+    else:                                                    # over the batch: the minibatches' own stats differ
+        whole = torch.cat(seen)
+        assert float(whole.mean()) == pytest.approx(0, abs=1e-5) and float(whole.std()) == pytest.approx(1, abs=1e-3)
+        assert max(abs(m) for m in means) > 1e-3
+
+
+def test_adam_eps_reaches_all_three_optimisers():
+    learner, _ = make_learner(adam_eps=1e-5)
+    for optim in (learner.policy_optim, learner.aux_optim, learner.critic_optim):
+        assert all(group["eps"] == 1e-5 for group in optim.param_groups)
