@@ -12,7 +12,9 @@ defaults, one after the other:
   ``disagreement`` (ensemble variance, Christiano et al.) or ``random``; for every N in ``--labels``;
 - ``<noise>-<N>-disagreement``: B-Pref's noisy teachers (``mistake``: 10 % flipped; ``equal``: "equal" below
   10 % of a segment's mean |return|) at the largest N;
-- ``random``: uniformly random actions (evaluated only).
+- ``random``: uniformly random actions (evaluated only);
+- with ``--frozen``, ``<arm>+frozen`` after each labelled arm: PPG from scratch on that arm's final reward model,
+  held fixed: how much of the shortfall is the model's, and how much the weak models of a run's first labels.
 
 An arm asks for its N labels over its whole run: segments are cut at a mean gap of 1.5 × steps ÷ N per env,
 so about N/1.5 segments arise, which pair into at most 4/2 × N/1.5 ≈ 1.3 N pairs, and the teacher stops at N
@@ -32,6 +34,7 @@ import argparse
 import dataclasses
 import json
 import math
+import shutil
 import tempfile
 import time
 from dataclasses import dataclass
@@ -49,7 +52,8 @@ class Arm:
     teacher: str = ""        # "" = true reward; oracle | mistake | equal
     labels: int = 0
     selection: str = ""      # disagreement | random
-    reward: str = "env"      # an arm without a teacher: env (the true reward) | env-sign (its sign)
+    reward: str = "env"      # an arm without a teacher: env (the true reward) | env-sign (its sign) | model
+    frozen_from: str = ""    # reward=model: the labelled arm whose final reward model this arm's PPG trains on
 
     def overrides(self, steps: int) -> list[str]:
         if not self.teacher:
@@ -71,6 +75,18 @@ def plan(labels: list[int], noisy: list[str]) -> list[Arm]:
     arms += [Arm(f"{kind}-{top}-disagreement", kind, top, "disagreement") for kind in noisy]
     arms += [Arm(f"oracle-{n}-random", "oracle", n, "random") for n in sorted(labels, reverse=True)[1:]]
     return arms
+
+
+def frozen_arms(arms: list[Arm]) -> list[Arm]:
+    """``--frozen``: after each labelled arm, PPG from scratch on that arm's final reward model, held fixed (no
+    labels, no reward training): what the model trained on all N labels teaches, without the weak models of the
+    run's first labels that the online arm learned from."""
+    out = []
+    for arm in arms:
+        out.append(arm)
+        if arm.teacher:
+            out.append(Arm(f"{arm.name}+frozen", reward="model", frozen_from=arm.name))
+    return out
 
 
 def training_curve(run_dir: Path, bins: int = 20) -> list[tuple[int, float]]:
@@ -132,7 +148,14 @@ def run_arm(arm: Arm, base: Path, steps: int, seed: int, episodes: str, extra: l
     if result_file.is_file():
         return json.loads(result_file.read_text())
     started = time.monotonic()
-    launch("all", "--run-dir", str(run_dir), "--fresh", "--max-env-steps", str(steps), "--set", f"run.seed={seed}",
+    start = ["--fresh"]
+    if arm.frozen_from:   # a run dir holding only the source arm's reward model: --resume makes its service serve it
+        shutil.rmtree(run_dir, ignore_errors=True)
+        (run_dir / "reward").mkdir(parents=True)
+        for name in ("checkpoint.pt", "published_version"):
+            shutil.copy2(base / f"{arm.frozen_from}-s{seed}" / "reward" / name, run_dir / "reward" / name)
+        start = ["--resume"]
+    launch("all", "--run-dir", str(run_dir), *start, "--max-env-steps", str(steps), "--set", f"run.seed={seed}",
            *arm.overrides(steps), *extra)
     summary = json.loads((run_dir / "summary.json").read_text())
     score = evaluate("--run-dir", str(run_dir), "--episodes", episodes, "--no-video")
@@ -201,6 +224,9 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--tag", default="",
                         help="a variant of the labelled arms: they run as <arm>+TAG with the --set settings, beside "
                              "the untagged arms; the true-reward arm stays the plain one (the defaults' PPG)")
+    parser.add_argument("--frozen", action="store_true",
+                        help="after each labelled arm, an <arm>+frozen arm: PPG from scratch on that arm's final "
+                             "reward model, held fixed (is the model good enough, if it had been there from the start?)")
     args = parser.parse_args(argv)
     args.steps = args.steps or (12_000 if args.quick else 102_400)
     args.labels = _ints(parser, args.labels or ("60" if args.quick else "250,500,1000"), "--labels")
@@ -222,6 +248,8 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
         arms = [a for a in arms if a.name in wanted or a.name == "true-reward"]
     if args.tag:
         arms = [a if not a.teacher else dataclasses.replace(a, name=f"{a.name}+{args.tag}") for a in arms]
+    if args.frozen:
+        arms = frozen_arms(arms)
     if args.summarise and not args.keep:
         parser.error("--summarise must come with --keep DIR")
     args.plan = arms
@@ -243,7 +271,8 @@ def main(argv: list[str] | None = None) -> None:
         results = arms_done(base) if args.summarise else []
         for seed in [] if args.summarise else args.seeds:
             for arm in args.plan:
-                shared = args.tag and not arm.teacher      # a variant is judged against the defaults' PPG
+                # a variant is judged against the defaults' PPG; a frozen arm runs its source arm's reward net
+                shared = args.tag and not arm.teacher and not arm.frozen_from
                 results.append(run_arm(arm, base, args.steps, seed, episodes, [] if shared else extra))
                 print(json.dumps({k: v for k, v in results[-1].items() if k != "curve"}), flush=True)
         if args.keep:   # the file and the plot cover every arm done in DIR, from earlier invocations too

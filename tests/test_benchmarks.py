@@ -241,6 +241,38 @@ def test_label_efficiency_tag_names_a_variant_of_the_labelled_arms_and_shares_tr
     assert le.summarise(results, {"mean_return": 1.0}, [1000], "small")["ratio"] == 0.75
 
 
+def test_label_efficiency_frozen_arm_trains_ppg_on_its_source_arms_final_reward_model(tmp_path, monkeypatch):
+    import label_efficiency as le
+    args = le.parse(["--arms", "oracle-1000-disagreement", "--tag", "n10", "--frozen"])
+    assert [a.name for a in args.plan] == ["true-reward", "oracle-1000-disagreement+n10",
+                                           "oracle-1000-disagreement+n10+frozen"]
+    frozen = args.plan[2]
+    assert frozen.frozen_from == "oracle-1000-disagreement+n10" and not frozen.teacher
+    argv = frozen.overrides(100_000)
+    assert "learner.reward=model" in argv and argv[:2] == ["--labeller", "none"]   # no labels, no new training
+    source = tmp_path / "oracle-1000-disagreement+n10-s3" / "reward"
+    source.mkdir(parents=True)
+    (source / "checkpoint.pt").write_bytes(b"ensemble")
+    (source / "published_version").write_text("7")
+    stale = tmp_path / "oracle-1000-disagreement+n10+frozen-s3" / "checkpoints"
+    stale.mkdir(parents=True)                       # an interrupted try: its policy must not be resumed
+    calls = []
+
+    def fake_launch(*argv):
+        run_dir = Path(argv[argv.index("--run-dir") + 1])
+        calls.append((argv, sorted(p.name for p in run_dir.rglob("*"))))
+        (run_dir / "summary.json").write_text(json.dumps({"labels_stored": 0, "env_steps": 100}))
+    monkeypatch.setattr(le, "launch", fake_launch)
+    monkeypatch.setattr(le, "evaluate", lambda *a: {"mean_return": 2.0, "std_return": 1.0})
+    result = le.run_arm(frozen, tmp_path, 100, 3, "2", ["--set=reward.arch_kwargs={}"])
+    (argv, files), = calls
+    assert "--resume" in argv and "--fresh" not in argv and "--set=reward.arch_kwargs={}" in argv
+    assert files == ["checkpoint.pt", "published_version", "reward"]   # only the source's reward model
+    assert (tmp_path / "oracle-1000-disagreement+n10+frozen-s3" / "reward" / "checkpoint.pt").read_bytes() == \
+        b"ensemble"
+    assert result["arm"] == "oracle-1000-disagreement+n10+frozen" and result["teacher"] == "model"
+
+
 def test_reward_offline_names_each_steps_events_and_weighs_achievements_against_health():
     import reward_offline as ro
     before = {"achievements": {"collect_wood": 1}, "health": 9}
