@@ -204,6 +204,10 @@ class LearnerConfig:
     normalize_advantages_per_minibatch: bool = False  # ... over each minibatch instead (SB3 PPO's scope)
     normalize_rewards: bool = True     # divide rewards by the running std of discounted returns (official PPG)
     wait_for_labels: int = 0     # seed mode: block before each aux phase until this many new labels (0 = never)
+    reward_warmup_labels: int = 0  # reward=model: the policy stays as initialised until the reward model in use
+                                 # has seen this many labels; its batches count as env steps and are not trained
+                                 # on, actors roll out on, so clips reach the labellers (0 = off;
+                                 # docs/label-efficiency.md: the weak first models cost most)
     checkpoint_every: int = 50   # iterations between checkpoints (also on SIGTERM)
     checkpoint_every_s: float = 60.0  # ... and at the first iteration this many seconds after the last (0 = off)
     keep_checkpoints: int = 3    # newest checkpoints kept
@@ -233,7 +237,8 @@ class LearnerConfig:
                      "keep_checkpoints", "log_every"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"learner.{name} must be >= 1, got {getattr(self, name)}")
-        for name in ("value_epochs", "aux_epochs", "wait_for_labels", "max_policy_lag", "max_env_steps",
+        for name in ("value_epochs", "aux_epochs", "wait_for_labels", "reward_warmup_labels", "max_policy_lag",
+                     "max_env_steps",
                      "checkpoint_every_s", "reward_disagreement_coef", "policy_value_coef"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"learner.{name} must be >= 0, got {getattr(self, name)}")

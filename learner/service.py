@@ -240,15 +240,22 @@ class LearnerShell:
         self.node.counters.inc("label_wait_seconds", waited)
         self._label_wait.append(waited)
 
+    def warming_up(self) -> bool:
+        """``learner.reward_warmup_labels``: no reward model yet that has seen that many labels."""
+        return self.lc.reward == "model" and self.rewards.pref_seq < self.lc.reward_warmup_labels
+
     def train_once(self) -> bool:
         """One PPG iteration on the freshest batch, published; False when the loop should end."""
-        self.wait_for_reward_model()
+        if not self.warming_up():
+            self.wait_for_reward_model()
         if self.node.stop.is_set():
             return False
         self.rewards.refresh()                 # before take: chunks arriving from now on are scored by it
         chunks, episode_returns = self.pool.take(self.lc.batch_chunks)
         if chunks is None:
             return True
+        if self.warming_up():
+            return self.pass_over(chunks, episode_returns)
         lags = [self.learner.counters.policy_version - c.policy_version for c in chunks]
         t0, cpu0 = time.monotonic(), time.thread_time()
         self._label_wait = []
@@ -271,10 +278,25 @@ class LearnerShell:
         if c.iterations % self.lc.checkpoint_every == 0 or \
                 (self.lc.checkpoint_every_s and time.monotonic() - self._last_save >= self.lc.checkpoint_every_s):
             self.save()                        # by iterations, or by time: a kill -9 loses minutes at most
+        return not self.reached_max_env_steps()
+
+    def pass_over(self, chunks, episode_returns: list[float]) -> bool:
+        """Warm-up: count the batch's env steps without training on them; the same weights go out as a new
+        version, so actors that wait for one roll out on."""
+        lags = [self.learner.counters.policy_version - c.policy_version for c in chunks]
+        t0, cpu0 = time.monotonic(), time.thread_time()
+        self.learner.counters.env_steps += sum(len(c.first_t) for c in chunks)
+        self.learner.finish_iteration()
+        self.publish()
+        self.record({"warmup": 1}, chunks, episode_returns, lags, t0, cpu0)
+        return not self.reached_max_env_steps()
+
+    def reached_max_env_steps(self) -> bool:
+        c = self.learner.counters
         if self.lc.max_env_steps and c.env_steps >= self.lc.max_env_steps:
             log.info("trained on %d env steps (max %d): stopping", c.env_steps, self.lc.max_env_steps)
-            return False
-        return True
+            return True
+        return False
 
     def record(self, result: dict, chunks, episode_returns: list[float], lags: list[int], t0: float,
                cpu0: float) -> None:

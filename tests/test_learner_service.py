@@ -119,6 +119,33 @@ def test_learner_trains_rejects_bad_chunks_and_resumes_after_kill9(bus):
     assert int(newest.stem.split("-")[1]) >= published_now + 1, (newest, bus.log("learner3"))
 
 
+def test_reward_warmup_counts_batches_without_training_on_them_and_never_waits_for_a_reward_model(bus):
+    """learner.reward_warmup_labels: with reward=model and no reward model at all, the learner takes batches,
+    counts their env steps and publishes new versions of the unchanged initial weights, so actors roll on."""
+    import torch
+
+    run_dir = Path(bus.cfg.run.run_dir)
+    bus.cfg.actor.chunk_len = 8
+    pc = bus.cfg.policy
+    pc.impala_chans, pc.cnn_outsize, pc.hidsize, pc.n_blocks, pc.heads, pc.memory_len = [8, 8, 8], 32, 32, 1, 2, 16
+    lc = bus.cfg.learner
+    lc.reward, lc.reward_warmup_labels, lc.batch_chunks, lc.minibatch_chunks = "model", 3, 2, 1
+    lc.max_policy_lag, lc.max_env_steps = 100, 3 * 2 * 8
+    actor = InProcessActor(bus)
+    learner = bus.spawn("learner", log_name="warmup")
+    assert _wait(lambda: actor.versions, 90, lambda: actor.follow(force=True)), bus.log("warmup")
+    initial = {k: v.clone() for k, v in actor.policy.state_dict().items()}
+    assert _wait(lambda: learner.poll() is not None, 120, actor.send_chunk), bus.log("warmup")
+    assert learner.returncode == 0, bus.log("warmup")
+    assert "waiting for the first reward model" not in bus.log("warmup")
+    lines = [json.loads(l) for l in (run_dir / "metrics" / "learner.jsonl").read_text().splitlines()]
+    assert [l["env_steps"] for l in lines] == [16, 32, 48] and all(l["warmup"] == 1 for l in lines)
+    assert "policy_loss" not in lines[0]                   # nothing was trained
+    actor.follow(force=True)
+    assert actor.versions[-1] >= 2 and actor.versions == sorted(actor.versions)
+    assert all(torch.equal(initial[k], v) for k, v in actor.policy.state_dict().items())   # the same weights
+
+
 def test_reward_source_scores_with_the_newest_reward_weights(bus):
     """reward=model: the learner's RewardSource fetches published reward weights and scores r̂(o_t) with them."""
     import torch
