@@ -66,13 +66,9 @@ def test_launch_learner_world_size_2_trains_publishes_from_rank0_and_stops_toget
     ranks in step after every iteration, checkpoints by rank 0; --resume restores both ranks; SIGTERM stops both."""
     from common.wire import Stats
     from learner import checkpoint
-    from tests.test_learner_service import InProcessActor, _stats_counter, _wait
+    from tests.test_learner_service import InProcessActor, _stats_counter, _wait, small_learner_setup
 
-    run_dir = Path(bus.cfg.run.run_dir)
-    bus.cfg.actor.chunk_len = 8
-    pc = bus.cfg.policy
-    pc.impala_chans, pc.cnn_outsize, pc.hidsize, pc.n_blocks, pc.heads, pc.memory_len = [8, 8, 8], 32, 32, 1, 2, 16
-    lc = bus.cfg.learner
+    run_dir, lc = small_learner_setup(bus)
     lc.reward, lc.batch_chunks, lc.minibatch_chunks, lc.threads = "env", 2, 2, 1
     lc.aux_every, lc.aux_epochs, lc.checkpoint_every, lc.max_policy_lag = 2, 1, 2, 100
     actor = InProcessActor(bus)

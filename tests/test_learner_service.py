@@ -61,12 +61,16 @@ def _wait(predicate, timeout, step):
     return predicate()
 
 
-def test_learner_trains_rejects_bad_chunks_and_resumes_after_kill9(bus):
-    run_dir = Path(bus.cfg.run.run_dir)
+def small_learner_setup(bus):
+    """Chunks of 8 steps and the real VPT-family policy sized down for a 2-core CI box: (run dir, learner config)."""
     bus.cfg.actor.chunk_len = 8
-    pc = bus.cfg.policy                       # the real VPT-family policy, sized down for a 2-core CI box
+    pc = bus.cfg.policy
     pc.impala_chans, pc.cnn_outsize, pc.hidsize, pc.n_blocks, pc.heads, pc.memory_len = [8, 8, 8], 32, 32, 1, 2, 16
-    lc = bus.cfg.learner
+    return Path(bus.cfg.run.run_dir), bus.cfg.learner
+
+
+def test_learner_trains_rejects_bad_chunks_and_resumes_after_kill9(bus):
+    run_dir, lc = small_learner_setup(bus)
     lc.reward, lc.batch_chunks, lc.minibatch_chunks = "env", 2, 1
     lc.aux_every, lc.aux_epochs, lc.checkpoint_every, lc.max_policy_lag = 2, 1, 2, 100
     actor = InProcessActor(bus)
@@ -124,11 +128,7 @@ def test_reward_warmup_counts_batches_without_training_on_them_and_never_waits_f
     counts their env steps and publishes new versions of the unchanged initial weights, so actors roll on."""
     import torch
 
-    run_dir = Path(bus.cfg.run.run_dir)
-    bus.cfg.actor.chunk_len = 8
-    pc = bus.cfg.policy
-    pc.impala_chans, pc.cnn_outsize, pc.hidsize, pc.n_blocks, pc.heads, pc.memory_len = [8, 8, 8], 32, 32, 1, 2, 16
-    lc = bus.cfg.learner
+    run_dir, lc = small_learner_setup(bus)
     lc.reward, lc.reward_warmup_labels, lc.batch_chunks, lc.minibatch_chunks = "model", 3, 2, 1
     lc.max_policy_lag, lc.max_env_steps = 100, 3 * 2 * 8
     actor = InProcessActor(bus)
@@ -228,11 +228,7 @@ def test_learner_trains_nothing_until_the_first_reward_model(bus):
     stats say it is waiting; the first published reward version starts training, every update scored by it."""
     from common.transport import WeightsPublisher
 
-    run_dir = Path(bus.cfg.run.run_dir)
-    bus.cfg.actor.chunk_len = 8
-    pc = bus.cfg.policy
-    pc.impala_chans, pc.cnn_outsize, pc.hidsize, pc.n_blocks, pc.heads, pc.memory_len = [8, 8, 8], 32, 32, 1, 2, 16
-    lc = bus.cfg.learner
+    run_dir, lc = small_learner_setup(bus)
     lc.reward, lc.batch_chunks, lc.minibatch_chunks, lc.aux_every, lc.aux_epochs = "model", 2, 1, 100, 0
     lc.max_policy_lag = 100
     actor = InProcessActor(bus)
@@ -305,11 +301,7 @@ def test_chunk_order_drops_repeats_and_counts_rewinds():
 def test_learner_checkpoints_by_time_and_rejects_repeated_chunks(bus):
     """A learner killed before its first iteration-count checkpoint lost every env step (issue 15); now it
     also checkpoints by time. A chunk index repeated on a stream is rejected, an older one counted."""
-    run_dir = Path(bus.cfg.run.run_dir)
-    bus.cfg.actor.chunk_len = 8
-    pc = bus.cfg.policy
-    pc.impala_chans, pc.cnn_outsize, pc.hidsize, pc.n_blocks, pc.heads, pc.memory_len = [8, 8, 8], 32, 32, 1, 2, 16
-    lc = bus.cfg.learner
+    run_dir, lc = small_learner_setup(bus)
     lc.reward, lc.batch_chunks, lc.minibatch_chunks, lc.aux_every, lc.aux_epochs = "env", 2, 1, 2, 1
     lc.checkpoint_every, lc.checkpoint_every_s, lc.max_policy_lag = 100000, 0.5, 100
     actor = InProcessActor(bus)
