@@ -44,6 +44,7 @@ import numpy as np
 
 import _common  # noqa: F401  (repo importable)
 from _common import evaluate, launch, report
+from reward_service.service import CHECKPOINT_FILE, PUBLISHED_FILE
 
 
 @dataclass(frozen=True)
@@ -152,8 +153,8 @@ def run_arm(arm: Arm, base: Path, steps: int, seed: int, episodes: str, extra: l
     if arm.frozen_from:   # a run dir holding only the source arm's reward model: --resume makes its service serve it
         shutil.rmtree(run_dir, ignore_errors=True)
         (run_dir / "reward").mkdir(parents=True)
-        for name in ("checkpoint.pt", "published_version"):
-            shutil.copy2(base / f"{arm.frozen_from}-s{seed}" / "reward" / name, run_dir / "reward" / name)
+        for name in (CHECKPOINT_FILE, PUBLISHED_FILE):
+            shutil.copy2(base / f"{arm.frozen_from}-s{seed}" / name, run_dir / name)
         start = ["--resume"]
     launch("all", "--run-dir", str(run_dir), *start, "--max-env-steps", str(steps), "--set", f"run.seed={seed}",
            *arm.overrides(steps), *extra)

@@ -43,6 +43,7 @@ FILL_EVERY_S = 2.0        # query prefs/since/<last> this often even without a v
 GAP_RETRY_S = 0.3         # retry a gap fill no faster than this
 GAP_WARN_S = 30.0         # warn when a gap in the sequence numbers stays open this long
 PUBLISHED_FILE = "reward/published_version"   # survives a lost checkpoint, so versions only grow
+CHECKPOINT_FILE = "reward/checkpoint.pt"
 STEPS_PER_TICK = 1        # training steps between checks of the bus and of stop (a step can take seconds)
 
 
@@ -70,7 +71,7 @@ class RewardShell:
     def __init__(self, cfg, trainer: RewardTrainer, node: Node, run_dir: Path, metrics: MetricsLog):
         self.cfg, self.rc, self.trainer, self.node = cfg, cfg.reward, trainer, node
         self.run_dir, self.metrics = run_dir, metrics
-        self.ckpt_path = run_dir / "reward" / "checkpoint.pt"
+        self.ckpt_path = run_dir / CHECKPOINT_FILE
         self.figure_path = run_dir / "reward" / "fig4_2.png"
         replay_from = max(0, trainer.last_seq - self.rc.buffer_size)   # refill the buffer window after a restart
         self.sequencer = PreferenceSequencer(last_seq=replay_from)
@@ -297,7 +298,7 @@ def main(argv: list[str]) -> int:
         trainer = new_trainer()
     except ValueError as exc:
         parser.error(str(exc))
-    ckpt = run_dir / "reward" / "checkpoint.pt"
+    ckpt = run_dir / CHECKPOINT_FILE
     if ckpt.is_file() and not args.fresh:
         try:
             trainer.load_state_dict(torch.load(ckpt, weights_only=True, map_location=cfg.reward.device))
