@@ -102,3 +102,23 @@ def _alive(pid: int) -> bool:
             return f.read().split(") ", 1)[1][0] != "Z"     # a zombie has exited
     except FileNotFoundError:
         return False
+
+
+def test_crafter_gives_the_same_episodes_for_the_same_seeds_and_actions():
+    """crafter despawns a creature picked from a set of a chunk's objects (memory-address order); the env orders
+    them as they entered the world, so evaluations on the same seeds compare like with like across processes."""
+    from common.envs.crafter_env import CrafterEnv
+
+    def frame_sums() -> list[int]:
+        env, rng, sums = CrafterEnv(), np.random.default_rng(0), []
+        for seed in range(6):
+            env.reset(seed=seed)
+            for _ in range(400):
+                obs, _, terminated, truncated, _ = env.step(int(rng.integers(5)))   # moves and noops
+                sums.append(int(obs.sum()))
+                if terminated or truncated:
+                    break
+        return sums
+
+    first = frame_sums()
+    assert len(first) > 900 and frame_sums() == first   # six episodes: unordered, 4 of 4 tries differed

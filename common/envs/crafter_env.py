@@ -1,6 +1,8 @@
 """Crafter (danijar/crafter, old Gym API) as a gymnasium env with a larger view for people."""
 from __future__ import annotations
 
+import functools
+
 import gymnasium as gym
 import numpy as np
 
@@ -15,6 +17,21 @@ TASK_TEXT = ("Crafter: prefer the clip where the player makes more progress towa
              "you cannot judge.")
 
 
+@functools.cache
+def _ordered_crafter():
+    """crafter.Env whose creature balancing sees each chunk's objects in the order they were added. crafter keeps
+    a chunk's objects in a set, ordered by memory address, and despawns ``creatures[random.randint(...)]`` of it:
+    the same seed and actions then gave another episode in every process (random actions, seed 0: 2.1, then 0.1)."""
+    import crafter  # imported here: only this env needs it
+
+    class OrderedCrafter(crafter.Env):
+        def _balance_chunk(self, chunk, objs):
+            index_of = self._world._obj_map   # object index per cell: the order objects entered the world
+            super()._balance_chunk(chunk, sorted(objs, key=lambda obj: index_of[obj.pos[0], obj.pos[1]]))
+
+    return OrderedCrafter
+
+
 class CrafterEnv(gym.Env):
     """Observations uint8 [size,size,3]; 17 discrete actions; ``info["achievements"]`` as crafter gives it.
 
@@ -24,8 +41,7 @@ class CrafterEnv(gym.Env):
     metadata = {"render_modes": ["rgb_array"]}
 
     def __init__(self, size: int = 64, view_size: int = 256, max_episode_steps: int = 10000, seed: int | None = None):
-        import crafter  # imported here: only this env needs it
-        self._env = crafter.Env(size=(size, size), length=max_episode_steps, seed=seed)
+        self._env = _ordered_crafter()(size=(size, size), length=max_episode_steps, seed=seed)
         self.view_size = view_size
         self.observation_space = gym.spaces.Box(0, 255, (size, size, 3), np.uint8)
         self.action_space = gym.spaces.Discrete(len(ACTION_NAMES))
