@@ -353,6 +353,12 @@ class PPGLearner:
         self.counters.policy_version += 1
         return self.counters.policy_version
 
+    def pass_over(self, chunks: list[Chunk]) -> int:
+        """A batch seen and not trained on (the shell's reward warm-up): its env steps count towards the budget,
+        the weights are unchanged and go out as a new version; returns it."""
+        self.counters.env_steps += sum(len(c.first_t) for c in chunks)
+        return self.finish_iteration()
+
     def iteration(self, chunks: list[Chunk], rewards_t: list[np.ndarray],
                   before_aux: Callable[[], None] | None = None) -> dict[str, float]:
         """prepare → policy phase → (``before_aux()``, aux phase if due) → new version.

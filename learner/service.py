@@ -285,8 +285,7 @@ class LearnerShell:
         version, so actors that wait for one roll out on."""
         lags = [self.learner.counters.policy_version - c.policy_version for c in chunks]
         t0, cpu0 = time.monotonic(), time.thread_time()
-        self.learner.counters.env_steps += sum(len(c.first_t) for c in chunks)
-        self.learner.finish_iteration()
+        self.learner.pass_over(chunks)
         self.publish()
         self.record({"warmup": 1}, chunks, episode_returns, lags, t0, cpu0)
         return not self.reached_max_env_steps()

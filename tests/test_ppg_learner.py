@@ -341,6 +341,19 @@ def test_without_an_aux_phase_no_batch_is_kept_for_one():
     assert learner.counters.aux_phases == 0 and learner.counters.iterations == 3
 
 
+def test_a_batch_passed_over_counts_its_env_steps_and_a_version_and_trains_nothing():
+    """The reward warm-up's batches: counted towards learner.max_env_steps, a new version of the same weights,
+    no policy phase (iterations), nothing kept for the aux phase."""
+    learner, policy = make_learner("gru")
+    before, critic_before = trainable(policy, ""), trainable(learner.critic, "")
+    chunks, _ = rollout(learner, rounds=1)
+    assert learner.pass_over(chunks) == 1
+    c = learner.counters
+    assert c.env_steps == sum(len(ch.first_t) for ch in chunks) > 0 and c.policy_version == 1
+    assert c.iterations == 0 and c.optimizer_steps == 0 and len(learner.buffer) == 0
+    assert same(before, trainable(policy, "")) and same(critic_before, trainable(learner.critic, ""))
+
+
 @pytest.mark.parametrize("per_minibatch", [False, True])
 def test_advantages_are_normalised_over_the_batch_or_each_minibatch(monkeypatch, per_minibatch):
     from learner import losses
