@@ -208,6 +208,8 @@ class LearnerConfig:
                                  # has seen this many labels; its batches count as env steps and are not trained
                                  # on, actors roll out on, so clips reach the labellers (0 = off;
                                  # docs/label-efficiency.md: the weak first models cost most)
+    reward_warmup_max_share: float = 0.5  # ... and at the latest once this share of learner.max_env_steps is done
+                                 # (when set), so a short run trains too
     checkpoint_every: int = 50   # iterations between checkpoints (also on SIGTERM)
     checkpoint_every_s: float = 60.0  # ... and at the first iteration this many seconds after the last (0 = off)
     keep_checkpoints: int = 3    # newest checkpoints kept
@@ -246,6 +248,8 @@ class LearnerConfig:
             raise ConfigError("learner.gamma and learner.gae_lambda must be in [0, 1]")
         if not self.adam_eps > 0:
             raise ConfigError(f"learner.adam_eps must be > 0, got {self.adam_eps}")
+        if not 0.0 <= self.reward_warmup_max_share <= 1.0:
+            raise ConfigError(f"learner.reward_warmup_max_share must be in [0, 1], got {self.reward_warmup_max_share}")
 
     def _validate_ranks(self) -> None:
         if self.world_size < 1:

@@ -241,8 +241,12 @@ class LearnerShell:
         self._label_wait.append(waited)
 
     def warming_up(self) -> bool:
-        """``learner.reward_warmup_labels``: no reward model yet that has seen that many labels."""
-        return self.lc.reward == "model" and self.rewards.pref_seq < self.lc.reward_warmup_labels
+        """``learner.reward_warmup_labels``: no reward model yet that has seen that many labels, and (with
+        ``learner.max_env_steps``) less than ``reward_warmup_max_share`` of the run done."""
+        lc = self.lc
+        if lc.reward != "model" or self.rewards.pref_seq >= lc.reward_warmup_labels:
+            return False
+        return not lc.max_env_steps or self.learner.counters.env_steps < lc.reward_warmup_max_share * lc.max_env_steps
 
     def train_once(self) -> bool:
         """One PPG iteration on the freshest batch, published; False when the loop should end."""

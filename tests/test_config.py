@@ -56,6 +56,7 @@ def test_resolved_config_saved_and_reloadable(tmp_path):
     (["--set", "learner.aux_fraction=1.5"], "learner.aux_fraction"),
     (["--set", "learner.adam_eps=0"], "learner.adam_eps"),
     (["--set", "learner.reward_warmup_labels=-5"], "learner.reward_warmup_labels"),
+    (["--set", "learner.reward_warmup_max_share=1.5"], "learner.reward_warmup_max_share"),
     (["--set", "policy.init=xavier"], "policy.init"),
     (["--set", "reward.form=delta"], "reward.form"),
     (["--set", "learner.reward_disagreement_coef=-0.5"], "learner.reward_disagreement_coef"),

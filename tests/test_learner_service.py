@@ -130,7 +130,7 @@ def test_reward_warmup_counts_batches_without_training_on_them_and_never_waits_f
 
     run_dir, lc = small_learner_setup(bus)
     lc.reward, lc.reward_warmup_labels, lc.batch_chunks, lc.minibatch_chunks = "model", 3, 2, 1
-    lc.max_policy_lag, lc.max_env_steps = 100, 3 * 2 * 8
+    lc.max_policy_lag, lc.max_env_steps, lc.reward_warmup_max_share = 100, 3 * 2 * 8, 1.0
     actor = InProcessActor(bus)
     learner = bus.spawn("learner", log_name="warmup")
     assert _wait(lambda: actor.versions, 90, lambda: actor.follow(force=True)), bus.log("warmup")
@@ -144,6 +144,21 @@ def test_reward_warmup_counts_batches_without_training_on_them_and_never_waits_f
     actor.follow(force=True)
     assert actor.versions[-1] >= 2 and actor.versions == sorted(actor.versions)
     assert all(torch.equal(initial[k], v) for k, v in actor.policy.state_dict().items())   # the same weights
+
+
+def test_reward_warmup_ends_at_its_share_of_the_run_even_without_the_labels(bus):
+    """learner.reward_warmup_max_share: a short run (max_env_steps 48, share 0.5) passes over batches only until
+    24 env steps are done; then it waits for a reward model to train on, as without a warm-up."""
+    run_dir, lc = small_learner_setup(bus)
+    lc.reward, lc.reward_warmup_labels, lc.batch_chunks, lc.minibatch_chunks = "model", 1000, 2, 1
+    lc.max_policy_lag, lc.max_env_steps, lc.reward_warmup_max_share = 100, 3 * 2 * 8, 0.5
+    actor = InProcessActor(bus)
+    bus.spawn("learner", log_name="warmup-share")
+    assert _wait(lambda: actor.versions, 90, lambda: actor.follow(force=True)), bus.log("warmup-share")
+    assert _wait(lambda: "waiting for the first reward model" in bus.log("warmup-share"), 120,
+                 actor.send_chunk), bus.log("warmup-share")
+    lines = [json.loads(l) for l in (run_dir / "metrics" / "learner.jsonl").read_text().splitlines()]
+    assert [l["env_steps"] for l in lines] == [16, 32] and all(l["warmup"] == 1 for l in lines)
 
 
 def test_reward_source_scores_with_the_newest_reward_weights(bus):
