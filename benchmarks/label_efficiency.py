@@ -124,7 +124,20 @@ def r_hat_by_event(episodes: list[dict]) -> dict[str, float | None]:
     for kind, where in EVENT_KINDS.items():
         mask = where(true)
         out[kind] = round(float(predicted[mask].mean()), 3) if mask.any() else None
+    out.update(r_hat_by_achievement(episodes))
     return out
+
+
+def r_hat_by_achievement(episodes: list[dict]) -> dict[str, float]:
+    """Mean normalised r̂ at the steps each achievement was first unlocked (``<name>``, paid +1 by the env) and
+    made again (``<name> again``, paid nothing): which events the model sees, and whether it pays repeats."""
+    steps: dict[str, list[float]] = {}
+    for episode in episodes:
+        predicted = episode["predicted_reward_t"]
+        for name, at in episode.get("achievement_steps", {}).items():
+            for k, t in enumerate(at):
+                steps.setdefault(name if k == 0 else f"{name} again", []).append(predicted[t])
+    return {name: round(float(np.mean(values)), 3) for name, values in sorted(steps.items())}
 
 
 def reward_training(run_dir: Path) -> dict:

@@ -51,6 +51,8 @@ def _load(path: Path, fallback: Config) -> Config:
 def episode_entry(index: int, ep: EpisodeRecord, video: str | None, predicted_t: np.ndarray | None) -> dict:
     entry = {"episode": index, "seed": ep.seed, "return": round(ep.total, 4), "length": ep.length,
              "achievements": ep.unlocked, "video": video}
+    if ep.achievement_steps:
+        entry["achievement_steps"] = ep.achievement_steps   # name -> the steps its count rose (first, then repeats)
     if ep.blocks_placed is not None:
         entry["blocks_placed"] = ep.blocks_placed
     if predicted_t is not None:

@@ -134,6 +134,7 @@ class EpisodeRecord:
     obs_thwc: np.ndarray           # uint8 model-input frame o_t each step acted on
     views: dict[int, np.ndarray]   # uint8 viewing frame [H,W,3] of each step asked for (keep_view)
     unlocked: list[str]            # Crafter achievements unlocked this episode ([] elsewhere)
+    achievement_steps: dict[str, list[int]]   # Crafter: the steps at which each achievement's count rose
     blocks_placed: int | None      # MineRL: eval_metrics.blocks_placed; None elsewhere
 
     @property
@@ -158,6 +159,8 @@ def rollout(env, agent: Agent, seed: int, max_steps: int, keep_view: Callable[[i
     uses: list[bool] = []
     minerl = hasattr(env, "minerl_action")
     first = True
+    achievement_steps: dict[str, list[int]] = {}
+    counts_before: dict = {}
     for t in range(max_steps):
         keep = keep_view is not None and keep_view(t)
         if keep or on_view is not None:
@@ -172,10 +175,16 @@ def rollout(env, agent: Agent, seed: int, max_steps: int, keep_view: Callable[[i
         obs_list.append(obs)
         obs, reward, terminated, truncated, info = env.step(action)
         rewards.append(float(reward))
+        counts_now = info.get("achievements") if isinstance(info, dict) else None
+        if isinstance(counts_now, dict):
+            for name, count in counts_now.items():
+                if int(count) > int(counts_before.get(name, 0)):
+                    achievement_steps.setdefault(name, []).append(t)
+            counts_before = dict(counts_now)
         first = False
         if terminated or truncated:
             break
     counts = info.get("achievements") if isinstance(info, dict) else None
     return EpisodeRecord(seed, np.asarray(rewards, np.float32), np.stack(obs_list).astype(np.uint8),
-                         views,
-                         unlocked(counts) if isinstance(counts, dict) else [], blocks_placed(uses) if minerl else None)
+                         views, unlocked(counts) if isinstance(counts, dict) else [], achievement_steps,
+                         blocks_placed(uses) if minerl else None)

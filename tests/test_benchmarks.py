@@ -207,6 +207,9 @@ def test_label_efficiency_reports_the_reward_models_mean_step_reward_by_kind_of_
     assert le.r_hat_by_event(episodes) == {"achievement": 2.0, "health_gain": 0.5, "health_loss": -2.0,
                                            "nothing": 0.2}
     assert le.r_hat_by_event(episodes[:1])["health_gain"] is None and le.r_hat_by_event([]) == {}
+    episodes[0]["achievement_steps"], episodes[1]["achievement_steps"] = {"wake_up": [1, 3]}, {"wake_up": [0]}
+    assert le.r_hat_by_event(episodes) == {"achievement": 2.0, "health_gain": 0.5, "health_loss": -2.0,
+                                           "nothing": 0.2, "wake_up": 0.5, "wake_up again": 0.3}   # (2 - 1) / 2
 
 
 def test_label_efficiency_plots_every_arm_done_in_the_keep_dir_not_only_this_invocations(tmp_path):

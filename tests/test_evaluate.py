@@ -116,6 +116,8 @@ def test_eval_writes_achievements_score_videos_and_predicted_vs_true_reward(tmp_
         assert (out / e["reward_plot"]).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
         pooled_pred += e["predicted_reward_t"]
         pooled_true += e["true_reward_t"]
+        for name, at in e.get("achievement_steps", {}).items():   # the first unlock is the step paid +1
+            assert name in e["achievements"] and e["true_reward_t"][at[0]] > 0.5
     assert (out / "achievements.png").read_bytes()[:4] == b"\x89PNG"
     expected = pearson(pooled_pred, pooled_true)
     assert report["reward_correlation"] == (None if expected is None else pytest.approx(expected, abs=1e-3))
@@ -154,3 +156,27 @@ def test_the_reward_model_is_rebuilt_as_its_checkpoint_records_it_not_as_todays_
     scorer = newest_reward_scorer(tmp_path, Config())          # no config.reward.toml; defaults ask for another net
     frames = np.zeros((3, 64, 64, 3), np.uint8)
     assert scorer is not None and scorer.score(frames).shape == (3,)
+
+
+def test_rollout_records_the_steps_each_achievement_count_rose():
+    """achievement_steps: first unlock and every repeat, from the env's running counts (crafter's info)."""
+    from learner.eval_rollout import random_agent, rollout
+
+    class CountingEnv(gym.Env):
+        observation_space, action_space = gym.spaces.Box(0, 255, (4, 4, 3), "uint8"), gym.spaces.Discrete(2)
+        rises = {1: "wake_up", 3: "collect_wood", 4: "wake_up"}
+
+        def reset(self, *, seed=None, options=None):
+            self.t, self.counts = 0, {"wake_up": 0, "collect_wood": 0}
+            return self.observation_space.sample(), {}
+
+        def step(self, action):
+            if self.t in self.rises:
+                self.counts[self.rises[self.t]] += 1
+            self.t += 1
+            return self.observation_space.sample(), 0.0, False, self.t == 6, {"achievements": dict(self.counts)}
+
+    env = CountingEnv()
+    ep = rollout(env, random_agent(env.action_space, 0), seed=0, max_steps=10)
+    assert ep.length == 6 and ep.unlocked == ["collect_wood", "wake_up"]
+    assert ep.achievement_steps == {"wake_up": [1, 4], "collect_wood": [3]}
