@@ -198,7 +198,7 @@ class RewardShell:
             self.figure()
 
     def checkpoint(self) -> None:
-        state = self.trainer.state_dict()   # durable: a kill -9 or power loss leaves the old or the new one
+        state = self.trainer.checkpoint_state()   # durable: a kill -9 or power loss leaves the old or the new one
         atomic_write(self.ckpt_path, lambda fh: torch.save(state, fh))
         self._last_ckpt = time.monotonic()
 

@@ -54,6 +54,7 @@ class RewardTrainer:
                              enabled=cfg.l2_adapt)
         self.buffer = PreferenceBuffer(cfg.buffer_size, cfg.ensemble_size, cfg.val_fraction, seed)
         self.normaliser = RewardNormaliser(cfg.ensemble_size, cfg.norm_target_std)
+        self.normaliser_step = -1   # the training step whose weights the normaliser was fit on
         self.rng = np.random.default_rng([seed, 7])
         self.step = 0                 # training steps taken
         self.version = 0              # last exported weights version
@@ -227,12 +228,23 @@ class RewardTrainer:
                                       torch.from_numpy(cut_t), self.ensemble.form)[:, ~cut_t]
             if rewards_mt.shape[1] >= 2:   # events: the typical step (nothing happens) pays 0
                 self.normaliser.fit(rewards_mt.numpy(), "median" if self.ensemble.form in PAIRED_FORMS else "mean")
+                self.normaliser_step = self.step
             return
         frames = np.concatenate(segments)
         if len(frames) > self.cfg.norm_max_frames:
             frames = frames[np.sort(self.rng.choice(len(frames), self.cfg.norm_max_frames, replace=False))]
         if len(frames) >= 2:
             self.normaliser.fit(self.scorer().member_rewards(frames))
+            self.normaliser_step = self.step
+
+    def checkpoint_state(self) -> dict:
+        """:meth:`state_dict` with the normaliser refit on the weights it holds. Between validations the weights
+        move on, and the members' raw rewards spread by a few hundredths, so a normaliser fit on older weights
+        offsets every reward by whole stds in whatever scores the checkpoint: a resumed service, an evaluation,
+        a frozen-model run."""
+        if self.normaliser_step != self.step:
+            self.refit_normaliser()
+        return self.state_dict()
 
     # ------------------------------------------------------------------ publishing
     def _gate_comparison(self) -> tuple[float, float, float, float, int] | None:
@@ -320,6 +332,7 @@ class RewardTrainer:
         self.optimizer.load_state_dict(state["optimizer"])
         self.l2.strength = [float(v) for v in state["l2"]]
         self.normaliser = RewardNormaliser.from_json(state["norm"], self.ensemble.n_members)
+        self.normaliser_step = int(state["counters"]["step"])
         for key, value in state["counters"].items():
             setattr(self, key, int(value))
         self.published_val_loss = {int(k): float(v) for k, v in state.get("published_val_loss", [])}

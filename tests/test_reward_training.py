@@ -406,3 +406,30 @@ def test_sparsity_pulls_the_steps_no_label_needs_to_zero_and_keeps_the_events():
                 (arrival if items_t[t + 1] > items_t[t] else quiet).append(r_t[t])
     assert np.abs(quiet).mean() < 0.25, np.abs(quiet).mean()       # without λ this one drifts to ≈ 0.75
     assert np.mean(arrival) - np.mean(quiet) > 0.5
+
+
+@pytest.mark.parametrize("form", ["frame", "transition"])
+def test_a_checkpoint_holds_a_normaliser_fit_on_its_own_weights(form):
+    """Weights trained on after the last validation, checkpointed: a scorer rebuilt from the checkpoint pays the
+    recent frames rewards centred as the normaliser promises (mean 0, or median 0 for events), not offset by
+    the drift since the last fit."""
+    cfg = tiny_cfg(eval_every=10_000, form=form, lr=3e-3)
+    trainer = RewardTrainer(cfg, net_kwargs(cfg), seed=0)
+    for sample in known_reward_preferences(80, segment_len=4, side=16, seed=2):
+        trainer.add(sample)
+    trainer.train_some(5)
+    trainer.export_weights()                       # the normaliser fit on step 5's weights
+    trainer.train_some(60)                         # no validation since: the weights moved on
+    segments = trainer.buffer.recent_segments(cfg.norm_segments)
+
+    def centre_of(state: dict) -> float:
+        b = RewardTrainer(cfg, net_kwargs(cfg), seed=0)
+        b.load_state_dict(state)
+        scorer = b.scorer()
+        if form == "frame":
+            return float(scorer.score(np.concatenate(segments)).mean())
+        return float(np.median(np.concatenate([scorer.score_episode(seg) for seg in segments])))
+
+    stale = centre_of(trainer.state_dict())
+    assert abs(centre_of(trainer.checkpoint_state())) < 0.05 and trainer.normaliser_step == trainer.step == 65
+    assert abs(stale) > 0.2                        # what the checkpoint held before (the test can fail)
