@@ -12,6 +12,8 @@ defaults, one after the other:
   ``disagreement`` (ensemble variance, Christiano et al.) or ``random``; for every N in ``--labels``;
 - ``<noise>-<N>-disagreement``: B-Pref's noisy teachers (``mistake``: 10 % flipped; ``equal``: "equal" below
   10 % of a segment's mean |return|) at the largest N;
+- ``survival-reward``: PPG on +1 per step alive (``learner.reward=survival``): what a reward that knows only that
+  living is good teaches, the bar a reward model has to clear to have taught anything of the task;
 - ``random``: uniformly random actions (evaluated only);
 - with ``--frozen``, ``<arm>+frozen`` after each labelled arm: PPG from scratch on that arm's final reward model,
   held fixed: how much of the shortfall is the model's, and how much the weak models of a run's first labels.
@@ -53,7 +55,7 @@ class Arm:
     teacher: str = ""        # "" = true reward; oracle | mistake | equal
     labels: int = 0
     selection: str = ""      # disagreement | random
-    reward: str = "env"      # an arm without a teacher: env (the true reward) | env-sign (its sign) | model
+    reward: str = "env"      # an arm without a teacher: env (the true reward) | env-sign (its sign) | survival | model
     frozen_from: str = ""    # reward=model: the labelled arm whose final reward model this arm's PPG trains on
 
     def overrides(self, steps: int) -> list[str]:
@@ -71,7 +73,8 @@ def plan(labels: list[int], noisy: list[str]) -> list[Arm]:
     top = max(labels)
     arms = [Arm("true-reward"), Arm(f"oracle-{top}-disagreement", "oracle", top, "disagreement"),
             Arm(f"oracle-{top}-random", "oracle", top, "random"),
-            Arm("sign-reward", reward="env-sign")]   # what ordered one-event clips can convey, at best
+            Arm("sign-reward", reward="env-sign"),   # what ordered one-event clips can convey, at best
+            Arm("survival-reward", reward="survival")]   # staying alive alone, the bar for a reward model
     arms += [Arm(f"oracle-{n}-disagreement", "oracle", n, "disagreement") for n in sorted(labels, reverse=True)[1:]]
     arms += [Arm(f"{kind}-{top}-disagreement", kind, top, "disagreement") for kind in noisy]
     arms += [Arm(f"oracle-{n}-random", "oracle", n, "random") for n in sorted(labels, reverse=True)[1:]]
@@ -197,9 +200,9 @@ def plot(path: Path, results: list[dict], random_return: float) -> None:
     for r in results:
         if r["curve"]:
             xs, ys = zip(*r["curve"])
-            baseline = r["teacher"] in ("env", "env-sign")          # no teacher: true reward, its sign (dotted)
+            baseline = r["teacher"] in ("env", "env-sign", "survival")   # no teacher: drawn thick
             ax.plot(xs, ys, label=f"{r['arm']} (s{r['seed']})", lw=2 if baseline else 1.2,
-                    ls=":" if r["teacher"] == "env-sign" else "-")
+                    ls={"env-sign": ":", "survival": "-."}.get(r["teacher"], "-"))
     ax.axhline(random_return, color="grey", ls="--", label="random actions")
     ax.set_xlabel("env steps")
     ax.set_ylabel("true return of training episodes")

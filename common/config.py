@@ -165,7 +165,8 @@ class LearnerConfig:
     max_policy_lag: int = 4      # chunks older than this many policy versions are dropped and counted
     reward: str = "model"        # model (reward service) | env (true reward; baselines only) | env-sign: the sign of
                                  # the true reward (what a teacher's order of one-event clips conveys: Crafter's
-                                 # achievement and a health point then weigh the same; docs/label-efficiency.md)
+                                 # achievement and a health point then weigh the same; docs/label-efficiency.md) |
+                                 # survival: +1 every step (staying alive, nothing of the task: a baseline)
     reward_disagreement_coef: float = 0.0  # κ: r̂ = mean − κ·(std − its recent mean) of the members' z-scores: less where
                                            # the ensemble disagrees (against reward hacking; 0 = the plain mean)
     batch_chunks: int = 16       # chunks per policy-phase iteration (one new policy version each)
@@ -229,8 +230,8 @@ class LearnerConfig:
         self._validate_ranks()
         if self.publish_dtype not in ("float32", "bfloat16"):
             raise ConfigError(f"learner.publish_dtype: expected float32|bfloat16, got {self.publish_dtype!r}")
-        if self.reward not in ("model", "env", "env-sign"):
-            raise ConfigError(f"learner.reward: expected model|env|env-sign, got {self.reward!r}")
+        if self.reward not in ("model", "env", "env-sign", "survival"):
+            raise ConfigError(f"learner.reward: expected model|env|env-sign|survival, got {self.reward!r}")
         if not 0.0 < self.aux_fraction <= 1.0:
             raise ConfigError(f"learner.aux_fraction must be in (0, 1], got {self.aux_fraction}")
         if self.clip_centre not in ("proximal", "behaviour"):

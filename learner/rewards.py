@@ -110,6 +110,8 @@ class ChunkRewards:
             return [c.env_reward_t for c in chunks]
         if self.mode == "env-sign":
             return [np.sign(c.env_reward_t).astype(np.float32) for c in chunks]
+        if self.mode == "survival":   # a step alive pays 1, whatever happened in it
+            return [np.ones_like(c.env_reward_t, dtype=np.float32) for c in chunks]
         scorer = self.scorer
         if scorer is None:
             raise NoRewardModel("no reward weights yet: the learner must wait (ChunkRewards.ready), never train on "

@@ -164,11 +164,13 @@ def test_label_efficiency_plans_the_claims_arms_first_and_spreads_each_budget_ov
     import label_efficiency as le
     arms = le.plan([250, 500, 1000], ["mistake", "equal"])
     assert [a.name for a in arms] == ["true-reward", "oracle-1000-disagreement", "oracle-1000-random",
-                                      "sign-reward", "oracle-500-disagreement", "oracle-250-disagreement",
+                                      "sign-reward", "survival-reward", "oracle-500-disagreement",
+                                      "oracle-250-disagreement",
                                       "mistake-1000-disagreement", "equal-1000-disagreement",
                                       "oracle-500-random", "oracle-250-random"]
     assert "learner.reward=env-sign" in arms[3].overrides(100_000) and "none" in arms[3].overrides(100_000)
-    argv = arms[5].overrides(100_000)
+    assert "learner.reward=survival" in arms[4].overrides(100_000)
+    argv = arms[6].overrides(100_000)
     assert "label.max_labels=250" in argv and "preference.selection=disagreement" in argv
     assert "actor.segment_every=600" in argv            # 1.5 × 100k / 250: about 167 segments, up to 333 pairs
     assert "learner.reward=env" in arms[0].overrides(100_000) and "none" in arms[0].overrides(100_000)

@@ -97,6 +97,13 @@ def test_env_sign_mode_pays_the_sign_of_the_env_reward_with_no_reward_model():
     assert source.rewards(chunks)[0].tolist() == [1.0, -1.0, 0.0, 1.0] and source.frames_scored == 0
 
 
+def test_survival_mode_pays_every_step_alive_the_same_with_no_reward_model():
+    chunks = _chunks(1, np.random.default_rng(1))
+    chunks[0].env_reward_t = np.array([1.0, -0.1, 0.0, 0.1], np.float32)
+    source = ChunkRewards("survival")
+    assert source.ready and source.rewards(chunks)[0].tolist() == [1.0] * 4 and source.frames_scored == 0
+
+
 def test_the_learner_shell_scores_chunks_as_they_arrive(bus):
     """ChunkPool's drain thread scores each accepted chunk with the scorer held then; taking the batch costs
     no second pass while the weights stay the same."""

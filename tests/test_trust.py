@@ -80,6 +80,7 @@ def test_launch_all_names_every_child_s_node_so_its_stats_can_be_expected(tmp_pa
 def test_a_true_reward_baseline_starts_no_reward_or_preference_service(tmp_path):
     from common.config import Config
     for reward, services in (("env", {"learner", "actor-0"}), ("env-sign", {"learner", "actor-0"}),
+                             ("survival", {"learner", "actor-0"}),
                              ("model", {"preference", "reward", "learner", "actor-0"})):
         cfg = Config()
         cfg.actor.num_actors, cfg.learner.reward = 1, reward
