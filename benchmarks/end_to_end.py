@@ -46,8 +46,9 @@ def raw_rate(processes: int, seconds: float) -> float:
 
 def hppg_rate(run_dir: Path, actors: int, steps: int, overrides: list[str]) -> tuple[float, dict]:
     layout = ["--num-actors", str(actors)] if actors else []
-    launch("all", "--run-dir", str(run_dir), "--labeller", "synthetic", *layout,
-           "--max-env-steps", str(steps), *(f"--set={o}" for o in overrides))
+    # no reward warm-up: its batches pass untrained, and this measures the env steps that are trained on
+    launch("all", "--run-dir", str(run_dir), "--labeller", "synthetic", *layout, "--max-env-steps", str(steps),
+           "--set=learner.reward_warmup_labels=0", *(f"--set={o}" for o in overrides))
     lines = [json.loads(x) for x in (run_dir / "metrics" / "learner.jsonl").read_text().splitlines()]
     lines = [x for x in lines if "step" in x and "time" in x]
     first, last = lines[0], lines[-1]

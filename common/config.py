@@ -205,7 +205,7 @@ class LearnerConfig:
     normalize_advantages_per_minibatch: bool = False  # ... over each minibatch instead (SB3 PPO's scope)
     normalize_rewards: bool = True     # divide rewards by the running std of discounted returns (official PPG)
     wait_for_labels: int = 0     # seed mode: block before each aux phase until this many new labels (0 = never)
-    reward_warmup_labels: int = 0  # reward=model: the policy stays as initialised until the reward model in use
+    reward_warmup_labels: int = 250  # reward=model: the policy stays as initialised until the reward model in use
                                  # has seen this many labels; its batches count as env steps and are not trained
                                  # on, actors roll out on, so clips reach the labellers (0 = off;
                                  # docs/label-efficiency.md: the weak first models cost most)

@@ -64,10 +64,14 @@ class RunProgress:
     def fields(self) -> dict:
         b = self.board
         returns = [s.counters["mean_return_last20"] for s in b.nodes("actor") if "mean_return_last20" in s.counters]
-        return {"policy_v": int(b.value("learner", "policy_version")),
-                "reward_v": int(b.max_value("learner", "reward_version")),
-                "labels": int(b.value("preference", "labels_stored")),
-                "return": round(sum(returns) / len(returns), 2) if returns else None}
+        out = {"policy_v": int(b.value("learner", "policy_version")),
+               "reward_v": int(b.max_value("learner", "reward_version")),
+               "labels": int(b.value("preference", "labels_stored")),
+               "return": round(sum(returns) / len(returns), 2) if returns else None}
+        passed_over = int(b.value("learner", "env_steps_passed_over"))
+        if passed_over:
+            out["warmup_steps"] = passed_over   # of the env steps, those passed over untrained (reward warm-up)
+        return out
 
     def pace(self, trained: int, now: float) -> str:
         """``12.3 steps/s, 4 min 10 s left`` (the rate over the run so far, startup included)."""

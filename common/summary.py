@@ -121,6 +121,7 @@ class StatsBoard:
         return {
             "reason": reason,
             "env_steps": int(self.value("learner", "env_steps")),
+            "env_steps_passed_over": int(self.value("learner", "env_steps_passed_over")),   # reward warm-up
             "learner_updates": int(self.value("learner", "learner_updates")),
             "policy_version": int(self.value("learner", "policy_version")),
             # newest reward model published, and the one the learner scored its last batch with

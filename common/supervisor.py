@@ -155,7 +155,9 @@ class Supervisor:
             atomic_write(self.run_dir / "summary.json", json.dumps(summary, indent=2))
             board.close()
             router.close()
-        print(f"{self.reason}; summary in {self.run_dir / 'summary.json'}", flush=True)
+        warmup = summary.get("env_steps_passed_over", 0)
+        held = f" ({warmup} of them passed over in the reward warm-up, learner.reward_warmup_labels)" if warmup else ""
+        print(f"{self.reason}{held}; summary in {self.run_dir / 'summary.json'}", flush=True)
         return 0 if self.reason.startswith("trained") else (0 if self.reason == "interrupted" else 1)
 
     def _request_stop(self, reason: str, escalate: bool = False) -> int:

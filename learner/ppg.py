@@ -78,6 +78,7 @@ class Counters:
     aux_phases: int = 0
     optimizer_steps: int = 0
     env_steps: int = 0          # steps trained on (dropped chunks not counted)
+    env_steps_passed_over: int = 0   # of env_steps, those of batches passed over (the reward warm-up)
     kl_prior_coef: float = 0.0  # λ now (decays per iteration)
 
 
@@ -356,7 +357,9 @@ class PPGLearner:
     def pass_over(self, chunks: list[Chunk]) -> int:
         """A batch seen and not trained on (the shell's reward warm-up): its env steps count towards the budget,
         the weights are unchanged and go out as a new version; returns it."""
-        self.counters.env_steps += sum(len(c.first_t) for c in chunks)
+        n_steps = sum(len(c.first_t) for c in chunks)
+        self.counters.env_steps += n_steps
+        self.counters.env_steps_passed_over += n_steps
         return self.finish_iteration()
 
     def iteration(self, chunks: list[Chunk], rewards_t: list[np.ndarray],

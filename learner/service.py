@@ -206,7 +206,8 @@ class LearnerShell:
 
     def stats(self) -> dict:
         c = self.learner.counters
-        return {"env_steps": c.env_steps, "learner_updates": c.iterations, "policy_version": c.policy_version,
+        return {"env_steps": c.env_steps, "env_steps_passed_over": c.env_steps_passed_over,
+                "learner_updates": c.iterations, "policy_version": c.policy_version,
                 "reward_version": self.rewards.version, "reward_pref_seq": self.rewards.pref_seq,
                 "aux_phases": c.aux_phases, "chunks_stale_dropped": self.selector.chunks_dropped,
                 "chunks_future_rejected": self.selector.chunks_future_rejected}

@@ -23,6 +23,9 @@ class Bus:
         self.cfg.run.run_dir = str(run_dir)
         self.cfg.transport.connect = [self.endpoint]
         self.cfg.transport.stats_every_s = 0.3
+        # the learner trains from the first reward model, as the tests of waiting, scoring and faults expect; the
+        # reward warm-up (default 250 labels, more than a test gathers) has tests of its own
+        self.cfg.learner.reward_warmup_labels = 0
         self.router = open_router(self.cfg.transport, [self.endpoint])
         self.nodes: list[Node] = []
         self.procs: list[subprocess.Popen] = []

@@ -349,7 +349,8 @@ def test_a_batch_passed_over_counts_its_env_steps_and_a_version_and_trains_nothi
     chunks, _ = rollout(learner, rounds=1)
     assert learner.pass_over(chunks) == 1
     c = learner.counters
-    assert c.env_steps == sum(len(ch.first_t) for ch in chunks) > 0 and c.policy_version == 1
+    assert c.env_steps == c.env_steps_passed_over == sum(len(ch.first_t) for ch in chunks) > 0
+    assert c.policy_version == 1
     assert c.iterations == 0 and c.optimizer_steps == 0 and len(learner.buffer) == 0
     assert same(before, trainable(policy, "")) and same(critic_before, trainable(learner.critic, ""))
 
