@@ -155,12 +155,11 @@ def rollout(env, agent: Agent, seed: int, max_steps: int, keep_view: Callable[[i
     agent.reset()
     obs_list, rewards = [], []
     views: dict[int, np.ndarray] = {}
-    info: dict = {}
     uses: list[bool] = []
     minerl = hasattr(env, "minerl_action")
     first = True
     achievement_steps: dict[str, list[int]] = {}
-    counts_before: dict = {}
+    counts: dict = {}   # the newest achievement counts the env reported
     for t in range(max_steps):
         keep = keep_view is not None and keep_view(t)
         if keep or on_view is not None:
@@ -178,13 +177,11 @@ def rollout(env, agent: Agent, seed: int, max_steps: int, keep_view: Callable[[i
         counts_now = info.get("achievements") if isinstance(info, dict) else None
         if isinstance(counts_now, dict):
             for name, count in counts_now.items():
-                if int(count) > int(counts_before.get(name, 0)):
+                if int(count) > int(counts.get(name, 0)):
                     achievement_steps.setdefault(name, []).append(t)
-            counts_before = dict(counts_now)
+            counts = dict(counts_now)
         first = False
         if terminated or truncated:
             break
-    counts = info.get("achievements") if isinstance(info, dict) else None
     return EpisodeRecord(seed, np.asarray(rewards, np.float32), np.stack(obs_list).astype(np.uint8),
-                         views, unlocked(counts) if isinstance(counts, dict) else [], achievement_steps,
-                         blocks_placed(uses) if minerl else None)
+                         views, unlocked(counts), achievement_steps, blocks_placed(uses) if minerl else None)

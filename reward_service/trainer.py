@@ -237,13 +237,17 @@ class RewardTrainer:
             self.normaliser.fit(self.scorer().member_rewards(frames))
             self.normaliser_step = self.step
 
-    def checkpoint_state(self) -> dict:
-        """:meth:`state_dict` with the normaliser refit on the weights it holds. Between validations the weights
-        move on, and the members' raw rewards spread by a few hundredths, so a normaliser fit on older weights
-        offsets every reward by whole stds in whatever scores the checkpoint: a resumed service, an evaluation,
-        a frozen-model run."""
+    def refit_normaliser_if_stale(self) -> None:
+        """Refit unless the normaliser was fit on the weights held now. Between validations the weights move on,
+        and the members' raw rewards spread by a few hundredths, so a normaliser fit on older weights offsets
+        every reward by whole stds in whatever scores them: published weights, and a checkpoint's (a resumed
+        service, an evaluation, a frozen-model run)."""
         if self.normaliser_step != self.step:
             self.refit_normaliser()
+
+    def checkpoint_state(self) -> dict:
+        """:meth:`state_dict` with the normaliser fit on the weights it holds."""
+        self.refit_normaliser_if_stale()
         return self.state_dict()
 
     # ------------------------------------------------------------------ publishing
@@ -295,8 +299,7 @@ class RewardTrainer:
         if not new_version:
             return export_weights(self.ensemble, self.normaliser, self.version, self.last_seq,
                                   self.cfg.random_response)
-        if self.last_eval.get("step") != self.step:
-            self.refit_normaliser()
+        self.refit_normaliser_if_stale()
         self.version += 1
         self.steps_at_publish = self.step
         val_seqs = self.buffer.seqs("val")[-self.cfg.eval_max_pairs:]   # the gate's fixed set until the next version
