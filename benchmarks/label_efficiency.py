@@ -37,6 +37,7 @@ import dataclasses
 import json
 import math
 import shutil
+import statistics
 import tempfile
 import time
 from dataclasses import dataclass
@@ -179,7 +180,7 @@ def run_arm(arm: Arm, base: Path, steps: int, seed: int, episodes: str, extra: l
     result = {"arm": arm.name, "seed": seed, "teacher": arm.teacher or arm.reward, "labels_asked": arm.labels,
               "selection": arm.selection, "labels_stored": summary["labels_stored"],
               "env_steps": summary["env_steps"], "mean_return": score["mean_return"],
-              "std_return": score["std_return"], "crafter_score": score.get("crafter_score"),
+              "std_return": score["std_return"], "episodes": int(episodes), "crafter_score": score.get("crafter_score"),
               "train_wall_seconds": round(time.monotonic() - started, 1), **reward_training(run_dir),
               "curve": training_curve(run_dir)}
     result_file.write_text(json.dumps(result))
@@ -308,18 +309,51 @@ def _round(x: float, digits: int | None):
     return None if math.isnan(x) else round(x, digits)
 
 
+def by_seed(results: list[dict], name: str, random_score: dict) -> tuple[dict, float | None]:
+    """Per seed, the arm's normalised ratio against that seed's true-reward arm (the pooled one where a seed has
+    none), and the ratio's standard error: across seeds where there are two or more (run-to-run spread, the larger
+    noise here), else from the one run's evaluation episodes by the delta method on r = (a − c) ÷ (b − c):
+    se_r² · (b − c)² = se_a² + r² · se_b² + (1 − r)² · se_c², with se = std ÷ √episodes of each mean."""
+    low, pooled = random_score["mean_return"], _mean(results, "true-reward")
+    truth = {r.get("seed"): r for r in results if r["arm"] == "true-reward"}
+    ratios, ses = {}, {}
+    for r in results:
+        if r["arm"] != name:
+            continue
+        ref = truth.get(r.get("seed"), {"mean_return": pooled})
+        high = ref["mean_return"]
+        if high == low:
+            continue
+        ratio = (r["mean_return"] - low) / (high - low)
+        ratios[r.get("seed")] = round(ratio, 3)
+        n = r.get("episodes") or random_score.get("episodes")
+        stds = (r.get("std_return"), ref.get("std_return"), random_score.get("std_return"))
+        if n and None not in stds:
+            se_a, se_b, se_c = (s / math.sqrt(n) for s in stds)
+            ses[r.get("seed")] = math.sqrt(se_a ** 2 + (ratio * se_b) ** 2 + ((1 - ratio) * se_c) ** 2) / abs(high - low)
+    if len(ratios) >= 2:
+        se = statistics.stdev(ratios.values()) / math.sqrt(len(ratios))
+    else:
+        se = next(iter(ses.values()), None)
+    return ratios, None if se is None else round(se, 3)
+
+
 def summarise(results: list[dict], random_score: dict, labels: list[int], tag: str = "") -> dict:
     """The result line's fields: per arm its means over seeds and its normalised ratio (arm − random) ÷
-    (true-reward − random); the headline ratio (oracle, largest budget, disagreement); disagreement ≥ random."""
+    (true-reward − random), per seed and with its standard error (``by_seed``); the headline ratio (oracle,
+    largest budget, disagreement); disagreement ≥ random."""
     low, high = random_score["mean_return"], _mean(results, "true-reward")
     names = sorted({r["arm"] for r in results}, key=[r["arm"] for r in results].index)
-    table = {name: {"mean_return": _round(_mean(results, name), 3),
-                    "crafter_score": _round(_mean(results, name, "crafter_score"), 3),
-                    "labels_stored": _round(_mean(results, name, "labels_stored"), None),
-                    "reward_train_steps": _round(_mean(results, name, "reward_train_steps"), None),
-                    "r_hat_return_corr": _round(_mean(results, name, "r_hat_return_corr"), 3),
-                    "normalised": round((_mean(results, name) - low) / (high - low), 3) if high != low else None}
-             for name in names}
+    table = {}
+    for name in names:
+        ratios, se = by_seed(results, name, random_score)
+        table[name] = {"mean_return": _round(_mean(results, name), 3),
+                       "crafter_score": _round(_mean(results, name, "crafter_score"), 3),
+                       "labels_stored": _round(_mean(results, name, "labels_stored"), None),
+                       "reward_train_steps": _round(_mean(results, name, "reward_train_steps"), None),
+                       "r_hat_return_corr": _round(_mean(results, name, "r_hat_return_corr"), 3),
+                       "normalised": round((_mean(results, name) - low) / (high - low), 3) if high != low else None,
+                       "normalised_by_seed": ratios, "normalised_se": se}
     top, suffix = max(labels), f"+{tag}" if tag else ""
     headline = table.get(f"oracle-{top}-disagreement{suffix}", {}).get("normalised")
     dis_vs_random = {n: table[f"oracle-{n}-disagreement{suffix}"]["mean_return"] >=

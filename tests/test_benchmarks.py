@@ -185,9 +185,30 @@ def test_label_efficiency_normalises_each_arm_between_random_and_true_reward():
     got = le.summarise(results, {"mean_return": 1.0, "crafter_score": 0.5}, [100])
     assert got["table"]["oracle-100-disagreement"] == {"mean_return": 3.5, "crafter_score": 2.5, "labels_stored": 99,
                                                        "reward_train_steps": None, "r_hat_return_corr": None,
-                                                       "normalised": 0.625}    # (3.5 − 1) / (5 − 1), seeds averaged
+                                                       "normalised": 0.625,    # (3.5 − 1) / (5 − 1), seeds averaged
+                                                       "normalised_by_seed": {None: 0.5}, "normalised_se": None}
     assert got["ratio"] == 0.625 and got["disagreement_ge_random"] == {100: False}
     assert got["table"]["true-reward"]["normalised"] == 1.0
+
+
+def test_label_efficiency_ratio_per_seed_against_that_seeds_true_reward_with_its_standard_error():
+    import math
+    import label_efficiency as le
+    random_score = {"mean_return": 1.0, "std_return": 1.0, "episodes": 25}
+    results = [{"arm": "true-reward", "seed": 0, "mean_return": 3.0, "std_return": 2.0},
+               {"arm": "true-reward", "seed": 1, "mean_return": 5.0, "std_return": 2.0},
+               {"arm": "oracle-100-disagreement", "seed": 0, "mean_return": 2.0, "std_return": 1.5},
+               {"arm": "oracle-100-disagreement", "seed": 1, "mean_return": 4.0, "std_return": 1.5}]
+    ratios, se = le.by_seed(results, "oracle-100-disagreement", random_score)
+    assert ratios == {0: 0.5, 1: 0.75}            # (2 − 1) / (3 − 1) and (4 − 1) / (5 − 1): each seed its own PPG
+    assert se == round(math.sqrt(((0.5 - 0.625) ** 2 + (0.75 - 0.625) ** 2) / 1) / math.sqrt(2), 3)   # over seeds
+    # one seed: from its 25 episodes, se of each mean std / 5; r = 0.5, b − c = 2
+    ratios, se = le.by_seed(results[:1] + results[2:3], "oracle-100-disagreement", random_score)
+    assert ratios == {0: 0.5}
+    assert se == round(math.sqrt(0.3 ** 2 + (0.5 * 0.4) ** 2 + (0.5 * 0.2) ** 2) / 2, 3)
+    table = le.summarise(results, random_score, [100])["table"]
+    assert table["oracle-100-disagreement"]["normalised_by_seed"] == {0: 0.5, 1: 0.75}
+    assert table["true-reward"]["normalised_by_seed"] == {0: 1.0, 1: 1.0} and table["true-reward"]["normalised_se"] == 0.0
 
 
 def test_label_efficiency_curve_weights_each_iteration_by_its_episodes(tmp_path):
