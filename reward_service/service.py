@@ -4,7 +4,7 @@
   strictly in order and fills every gap (and, every few seconds, the tail) by querying ``prefs/since/<n>`` on
   the preference service, page by page.  The inbox may drop under load: whatever it drops is fetched again.
 - ``weights/reward`` + ``weights/reward/latest``: versioned weights (safetensors with the normalisation stats),
-  published when validation improves or every ``reward.publish_every`` training steps.
+  published when they beat the published weights on the newest held-out pairs, or every ``reward.publish_every`` steps.
 - ``stats/reward/<id>``: ``reward_version``, ``prefs_trained``, ``last_seq``, validation accuracy and loss, ...
 - ``<run_dir>/reward/checkpoint.pt``: ensemble + optimiser + L2 strengths + normaliser + last sequence number.
   After a restart (kill -9 included) it resumes from it and replays ``prefs/since/<last_seq − buffer_size>`` to

@@ -4,17 +4,18 @@ The shell feeds preferences in sequence order with :meth:`RewardTrainer.add`; ea
 ``steps_per_pref`` training steps, spent by :meth:`train_some`.  Every ``eval_every`` steps the trainer validates
 (ensemble accuracy and loss on held-out preferences, agreement with the oracle where true returns exist),
 adapts each member's L2 strength, and refits the reward normalisation on recent segments.  :meth:`should_publish`
-says when the weights are worth publishing (validation improved, or ``publish_every`` steps passed; "improved" is
-judged on one fixed set — the validation pairs the published model was scored on, with its per-pair results kept
-— because the newest-pairs window moves and its scores are not comparable from one evaluation to the next; a
-published model with none of those pairs left is replaced at the first evaluation that has validation pairs;
-"improved" means more of those pairs ordered right, the loss deciding only between equal accuracies: the learner
-rescales r̂ to a fixed std, so how confident the returns are is thrown away and the order is what it uses), and
+says when the weights are worth publishing (they beat the published weights, or ``publish_every`` steps passed;
+"beat" is judged on the newest held-out pairs, which both models are scored on at each validation — a copy of the
+published weights is kept for it — so the judgement is like with like and on the clips the policy makes now, not
+on pairs from when the published model went out; "beat" means more of those pairs ordered right, the loss deciding
+only between equal accuracies: the learner rescales r̂ to a fixed std, so how confident the returns are is thrown
+away and the order is what it uses), and
 :meth:`export_weights` stamps a new version.  :meth:`state_dict` / :meth:`load_state_dict` checkpoint everything
 needed to resume (ensemble, optimiser, L2 strengths, normaliser, counters, last sequence number).
 """
 from __future__ import annotations
 
+import copy
 import json
 import math
 
@@ -62,8 +63,7 @@ class RewardTrainer:
         self.prefs_trained = 0        # preferences added since the start of the run (survives restarts)
         self.budget = 0               # training steps still earned by preferences
         self.pretrained = 0           # 1 once `--pretrain` finished (a restart does not pretrain again)
-        self.published_val_loss: dict[int, float] = {}   # the published model's loss per validation pair (gate)
-        self.published_val_correct: dict[int, float] = {}   # ... and 1/0 whether it ordered it right (nan: "equal")
+        self.published: RewardEnsemble | None = None   # a copy of the weights last published: the gate's rival
         self.steps_at_publish = 0
         self.last_eval: dict = {}
 
@@ -82,20 +82,22 @@ class RewardTrainer:
         return self.buffer.n_train >= max(self.cfg.min_prefs, 1)
 
     # ------------------------------------------------------------------ training
-    def _member_pair_losses(self, batch: PairBatch, training: bool = False
+    def _member_pair_losses(self, batch: PairBatch, training: bool = False, ensemble: RewardEnsemble | None = None
                             ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Per-member returns and Bradley–Terry losses: (R_a [M,B], R_b [M,B], loss [M,B]).  ``training`` adds
         what only a training step has: each clip moved by a random offset (``reward.augment_shift``) and
         λ·Σ_t |r̂_t| over both clips' steps in the loss (``reward.sparsity``); validation and the gate score
-        the clips as they are, by the Bradley–Terry loss alone."""
+        the clips as they are, by the Bradley–Terry loss alone. ``ensemble``: another set of weights (the gate's
+        published copy) in place of the trained one."""
         frames = torch.from_numpy(batch.frames_nhwc).to(self.device)
         lengths = np.bincount(batch.segment_index_n, minlength=2 * batch.n_pairs).tolist()   # packed in order
         sparsity = self.cfg.sparsity if training else 0.0
         if training:
             frames = shift_segments(frames, lengths, self.cfg.augment_shift, self.rng)
         mu_b = torch.from_numpy(batch.mu_b).to(self.device)
-        rewards_mn = self.ensemble.member_rewards(frames, lengths)
-        returns = segment_returns(rewards_mn, lengths, self.ensemble.form)
+        ensemble = self.ensemble if ensemble is None else ensemble
+        rewards_mn = ensemble.member_rewards(frames, lengths)
+        returns = segment_returns(rewards_mn, lengths, ensemble.form)
         ret_a, ret_b = returns[:, 0::2], returns[:, 1::2]
         loss_mb = bradley_terry_loss(ret_a, ret_b, mu_b, self.cfg.random_response, self.cfg.label_smoothing)
         if sparsity > 0.0:   # a Laplace prior on each step's reward: quiet steps pay 0, as the env's reward
@@ -167,10 +169,11 @@ class RewardTrainer:
 
     # ------------------------------------------------------------------ validation
     @torch.no_grad()
-    def _eval_split(self, seqs: list[int]) -> dict:
-        self.ensemble.eval()
+    def _eval_split(self, seqs: list[int], ensemble: RewardEnsemble | None = None) -> dict:
+        ensemble = self.ensemble if ensemble is None else ensemble
+        ensemble.eval()
         batch = self.buffer.batch(seqs, bootstrap=False)
-        ret_a, ret_b, loss_mb = self._member_pair_losses(batch)
+        ret_a, ret_b, loss_mb = self._member_pair_losses(batch, ensemble=ensemble)
         mu_b = torch.from_numpy(batch.mu_b).to(self.device)
         true_diff_b = torch.from_numpy(batch.true_diff_b).to(self.device)
         p_ens = preference_prob(ret_a, ret_b).mean(0)  # ensemble P(a ≻ b): mean of the members' (eq. 3.10)
@@ -205,7 +208,7 @@ class RewardTrainer:
                        oracle_agreement=va["oracle_agreement"], label_oracle_agreement=va["label_oracle_agreement"])
             if train_seqs and len(val_seqs) >= 8:  # too few held-out pairs make the ratio noise
                 out["l2"] = [self.l2.update(m, tr["loss_m"][m], va["loss_m"][m]) for m in range(len(va["loss_m"]))]
-        gate = self._gate_comparison()
+        gate = self._gate_comparison(val_seqs, va) if val_seqs else None
         if gate is not None:
             (out["gate_loss"], out["gate_published_loss"], out["gate_acc"], out["gate_published_acc"],
              out["gate_n"]) = gate
@@ -251,22 +254,28 @@ class RewardTrainer:
         return self.state_dict()
 
     # ------------------------------------------------------------------ publishing
-    def _gate_comparison(self) -> tuple[float, float, float, float, int] | None:
-        """(loss now, the published model's loss, accuracy now, the published model's accuracy, n) on the published
-        model's validation pairs still buffered; accuracies over the strict preferences (nan if none)."""
-        seqs = [seq for seq in self.published_val_loss if seq in set(self.buffer.seqs("val"))]
-        if not seqs:
+    def _gate_comparison(self, seqs: list[int], now: dict) -> tuple[float, float, float, float, int] | None:
+        """(loss now, the published weights' loss, accuracy now, the published weights' accuracy, n) on the
+        validation pairs ``seqs`` (``now``: this model's ``_eval_split`` of them); accuracies over the strict
+        preferences (nan if none). None before anything was published."""
+        if self.published is None:
             return None
-        now = self._eval_split(seqs)
+        published = self._eval_split(seqs, self.published)
 
         def accuracy(correct: list[float]) -> float:
             decided = [c for c in correct if not math.isnan(c)]
             return float(np.mean(decided)) if decided else math.nan
-        published_correct = [self.published_val_correct.get(s, math.nan) for s in seqs]
-        return (float(np.mean(now["loss_b"])), float(np.mean([self.published_val_loss[s] for s in seqs])),
-                accuracy(now["correct_b"]), accuracy(published_correct), len(seqs))
+        return (float(np.mean(now["loss_b"])), float(np.mean(published["loss_b"])),
+                accuracy(now["correct_b"]), accuracy(published["correct_b"]), len(seqs))
 
-    MIN_GATE_PAIRS = 8   # fewer of the published model's validation pairs left judge nothing: the new model goes out
+    def _keep_published(self) -> None:
+        """Copy the weights going out (the gate's rival until the next version)."""
+        if self.published is None:
+            self.published = copy.deepcopy(self.ensemble)
+        else:
+            self.published.load_state_dict(self.ensemble.state_dict())
+
+    MIN_GATE_PAIRS = 8   # fewer held-out pairs judge nothing: the new model goes out
 
     @classmethod
     def _gate_passed(cls, ev: dict) -> bool:
@@ -280,11 +289,11 @@ class RewardTrainer:
         return ev["gate_loss"] < ev["gate_published_loss"]
 
     def should_publish(self) -> bool:
-        """Publish when the model beats the published one on the same validation pairs (checked at each
-        evaluation: :meth:`_gate_passed`), or ``publish_every`` steps passed. A published model with none of its validation pairs left
-        to judge it by (the first one goes out before any pair is held out), or too few, is replaced at the first
-        evaluation that has validation pairs: otherwise the policy would train on a model of a handful of labels for
-        ``publish_every`` steps, which on a shared CPU is most of a run."""
+        """Publish when the model beats the published weights on the newest validation pairs (both scored on them
+        at each evaluation: :meth:`_gate_passed`), or ``publish_every`` steps passed. With too few held-out pairs
+        to judge by (the first model goes out before any pair is held out) the new model goes out at each
+        evaluation: otherwise the policy would train on a model of a handful of labels for ``publish_every``
+        steps, which on a shared CPU is most of a run."""
         if self.step == 0 or self.step == self.steps_at_publish:
             return False
         ev = self.last_eval
@@ -296,16 +305,13 @@ class RewardTrainer:
     def export_weights(self, new_version: bool = True) -> bytes:
         """The weights blob (safetensors with everything needed to rebuild), stamped with a new version unless
         ``new_version`` is False (re-serving the checkpointed version after a restart)."""
+        self._keep_published()
         if not new_version:
             return export_weights(self.ensemble, self.normaliser, self.version, self.last_seq,
                                   self.cfg.random_response)
         self.refit_normaliser_if_stale()
         self.version += 1
         self.steps_at_publish = self.step
-        val_seqs = self.buffer.seqs("val")[-self.cfg.eval_max_pairs:]   # the gate's fixed set until the next version
-        published = self._eval_split(val_seqs) if val_seqs else {"loss_b": [], "correct_b": []}
-        self.published_val_loss = dict(zip(val_seqs, published["loss_b"]))
-        self.published_val_correct = dict(zip(val_seqs, published["correct_b"]))
         return export_weights(self.ensemble, self.normaliser, self.version, self.last_seq, self.cfg.random_response)
 
     def scorer(self) -> RewardScorer:
@@ -320,8 +326,6 @@ class RewardTrainer:
                 "counters": {"step": self.step, "version": self.version, "last_seq": self.last_seq,
                              "prefs_trained": self.prefs_trained, "budget": self.budget,
                              "steps_at_publish": self.steps_at_publish, "pretrained": self.pretrained},
-                "published_val_loss": [[int(k), float(v)] for k, v in self.published_val_loss.items()],
-                "published_val_correct": [[int(k), float(v)] for k, v in self.published_val_correct.items()],
                 **self.ensemble.describe()}   # arch, arch_kwargs, ensemble_size, form: the net this checkpoint holds
 
     def load_state_dict(self, state: dict) -> None:
@@ -338,5 +342,4 @@ class RewardTrainer:
         self.normaliser_step = int(state["counters"]["step"])
         for key, value in state["counters"].items():
             setattr(self, key, int(value))
-        self.published_val_loss = {int(k): float(v) for k, v in state.get("published_val_loss", [])}
-        self.published_val_correct = {int(k): float(v) for k, v in state.get("published_val_correct", [])}
+        self.published = None   # a restarted service re-serves these weights (export_weights(new_version=False))

@@ -265,9 +265,9 @@ def test_bad_reward_settings_fail_naming_the_setting():
         RewardTrainer(bad_arch, net_kwargs(bad_arch))
 
 
-def test_a_model_published_before_any_validation_pair_is_replaced_at_the_first_validation():
-    """The first weights go out after min_prefs labels, before any pair is held out; with no pairs to judge
-    them by, the gate must not leave them published until publish_every steps have passed."""
+def test_a_model_published_before_any_validation_pair_is_judged_at_the_first_validation_with_pairs():
+    """The first weights go out after min_prefs labels, before any pair is held out; with no pairs to judge by
+    nothing is published, and once held-out pairs exist both models are scored on them."""
     cfg = tiny_cfg(val_fraction=0.5, eval_max_pairs=8, eval_every=10_000, publish_every=10_000, steps_per_pref=0)
     trainer = RewardTrainer(cfg, net_kwargs(cfg), seed=0)
     samples = known_reward_preferences(120, segment_len=4, side=16, seed=4)
@@ -278,7 +278,7 @@ def test_a_model_published_before_any_validation_pair_is_replaced_at_the_first_v
     trainer.train_some(2)
     assert "val_loss" not in trainer.evaluate() and trainer.should_publish()   # version 0 goes out unjudged
     trainer.export_weights()
-    assert trainer.version == 1 and trainer.published_val_loss == {}
+    assert trainer.version == 1 and trainer.published is not None
     trainer.budget = 3
     trainer.train_some(3)
     trainer.evaluate()
@@ -290,17 +290,11 @@ def test_a_model_published_before_any_validation_pair_is_replaced_at_the_first_v
     trainer.budget = 3
     trainer.train_some(3)
     ev = trainer.evaluate()
-    assert "val_loss" in ev and "gate_loss" not in ev and trainer.should_publish()
-    trainer.export_weights()
-    assert trainer.version == 2 and len(trainer.published_val_loss) == 8
-    trainer.budget = 1
-    trainer.train_some(1)
-    trainer.evaluate()
-    assert "gate_loss" in trainer.last_eval                     # from now on the gate judges on those pairs
+    assert ev["gate_n"] == 8 and ev["gate_loss"] == pytest.approx(ev["val_loss"])   # the same newest pairs
 
 
 def _trainer_with_a_published_model(eval_max_pairs: int, preferences: int, steps: int):
-    """A trainer on known-reward preferences, trained ``steps`` and its first model published (the gate's set)."""
+    """A trainer on known-reward preferences, trained ``steps`` and its first model published (the gate's rival)."""
     cfg = tiny_cfg(val_fraction=0.5, eval_max_pairs=eval_max_pairs, eval_every=10_000, publish_every=10_000,
                    steps_per_pref=0)
     trainer = RewardTrainer(cfg, net_kwargs(cfg), seed=0)
@@ -314,71 +308,49 @@ def _trainer_with_a_published_model(eval_max_pairs: int, preferences: int, steps
     return cfg, trainer
 
 
-def test_publishing_gate_compares_on_the_published_models_own_validation_pairs():
-    """The newest-pairs validation window moves: hard new pairs make its loss higher although the model got
-    better on the pairs it was judged on. The gate must compare like with like and publish the better model."""
-    cfg, trainer = _trainer_with_a_published_model(eval_max_pairs=8, preferences=120, steps=20)
-    assert trainer.version == 1 and len(trainer.published_val_loss) == 8
-    # new held-out pairs labelled against the known reward (a labeller's systematic mistakes): hard to fit
-    hard = [s for s in known_reward_preferences(400, seed=5, first_seq=1000)
-            if is_validation(trainer.seed, s.seq, cfg.val_fraction) and s.mu != 0.5][:8]
-    for sample in hard:
-        sample.mu = 1.0 - sample.mu
-        trainer.add(sample)
+def test_the_gate_scores_the_published_weights_on_the_newest_held_out_pairs_beside_the_new_ones():
+    """Both models are judged on the same pairs, and on the newest ones (the clips the policy makes now), not on
+    the pairs held out when the published model went out: a model kept out by those old pairs left the policy on
+    weights of a few hundred labels for the rest of a run."""
+    cfg, trainer = _trainer_with_a_published_model(eval_max_pairs=8, preferences=120, steps=2)
+    first = RewardTrainer(cfg, net_kwargs(cfg), seed=0)
+    first.load_state_dict(trainer.state_dict())                 # the weights that went out, held apart
     trainer.budget = 150
-    trainer.train_some(150)                                     # more training on the (correct) training pairs
+    trainer.train_some(150)
+    newer = [s for s in known_reward_preferences(400, segment_len=4, side=16, seed=5, first_seq=1000)
+             if is_validation(trainer.seed, s.seq, cfg.val_fraction)][:8]
+    for sample in newer:                                        # new held-out pairs: the window moves onto them
+        trainer.add(sample)
+        first.add(sample)
     ev = trainer.evaluate()
-    assert ev["gate_n"] == 8 and ev["gate_loss"] < ev["gate_published_loss"]      # better on the same pairs
-    published_window_loss = float(np.mean(list(trainer.published_val_loss.values())))
-    assert ev["val_loss"] > published_window_loss, (ev, published_window_loss)  # the moved window looks worse
-    assert trainer.should_publish()
+    seqs = [s.seq for s in newer]
+    assert trainer.buffer.seqs("val")[-8:] == seqs and ev["gate_n"] == 8
+    assert ev["gate_published_loss"] == pytest.approx(float(np.mean(first._eval_split(seqs)["loss_b"])))
+    assert ev["gate_loss"] == pytest.approx(float(np.mean(trainer._eval_split(seqs)["loss_b"])))
+    assert ev["gate_acc"] > ev["gate_published_acc"] and trainer.should_publish()   # 150 steps more: it won
     trainer.export_weights()
-    assert trainer.version == 2 and set(trainer.published_val_loss) == {s.seq for s in hard}
+    ev = trainer.evaluate()                                     # the copy is the weights that went out now
+    assert trainer.version == 2 and ev["gate_loss"] == pytest.approx(ev["gate_published_loss"])
     restored = RewardTrainer(cfg, net_kwargs(cfg), seed=0)
     restored.load_state_dict(trainer.state_dict())
-    assert restored.published_val_loss == pytest.approx(trainer.published_val_loss)
+    assert restored.published is None                           # a restart re-serves the checkpointed weights ...
+    restored.export_weights(new_version=False)
+    for name, tensor in restored.ensemble.state_dict().items():   # ... and judges the next model against them
+        assert torch.equal(restored.published.state_dict()[name], tensor)
 
 
 def test_the_gate_publishes_the_model_that_orders_more_pairs_right_and_the_loss_decides_only_ties():
     """The learner rescales r̂ to a fixed std, so a model's confidence is thrown away: a near-constant published
     model (loss ≈ ln 2 on every pair) must not keep out one that orders more held-out pairs right but is
     overconfident on a few (a higher loss)."""
-    cfg, trainer = _trainer_with_a_published_model(eval_max_pairs=16, preferences=160, steps=60)
-    trainer.budget = 1
-    trainer.train_some(1)                                       # a step past the published one: the gate is asked
-    seqs = list(trainer.published_val_loss)
-    now = trainer._eval_split(seqs)
-    right = [i for i, c in enumerate(now["correct_b"]) if c == 1.0]
-    wrong = [i for i, c in enumerate(now["correct_b"]) if c == 0.0]
-    assert right and wrong                                      # both kinds, to move the published count by one
-
-    def gate_with_published(correct_b, loss_shift):
-        trainer.published_val_correct = dict(zip(seqs, correct_b))
-        trainer.published_val_loss = {s: loss + loss_shift for s, loss in zip(seqs, now["loss_b"])}
-        ev = trainer.evaluate()
-        return ev, trainer.should_publish()
-    one_fewer = list(now["correct_b"])
-    one_fewer[right[0]] = 0.0                                    # the published model got one pair fewer right
-    ev, publish = gate_with_published(one_fewer, -0.5)           # ... at a far lower loss
-    assert ev["gate_acc"] > ev["gate_published_acc"] and ev["gate_loss"] > ev["gate_published_loss"] and publish
-    one_more = list(now["correct_b"])
-    one_more[wrong[0]] = 1.0                                     # it got one more right, at a far higher loss
-    ev, publish = gate_with_published(one_more, +0.5)
-    assert ev["gate_acc"] < ev["gate_published_acc"] and ev["gate_loss"] < ev["gate_published_loss"]
-    assert not publish
-    ev, publish = gate_with_published(now["correct_b"], +0.5)   # as many right: the lower loss wins
-    assert ev["gate_acc"] == pytest.approx(ev["gate_published_acc"]) and publish
-    ev, publish = gate_with_published(now["correct_b"], -0.5)
-    assert not publish
-    few = seqs[:RewardTrainer.MIN_GATE_PAIRS - 1]                # too few pairs to judge by: the new model goes out
-    trainer.published_val_loss = {s: trainer.published_val_loss[s] for s in few}
-    trainer.published_val_correct = {s: trainer.published_val_correct[s] for s in few}
-    ev = trainer.evaluate()
-    assert ev["gate_n"] == len(few) and ev["gate_loss"] > ev["gate_published_loss"] and trainer.should_publish()
-    restored = RewardTrainer(cfg, net_kwargs(cfg), seed=0)
-    restored.load_state_dict(trainer.state_dict())
-    assert restored.published_val_correct == trainer.published_val_correct
-
+    def passed(acc, published_acc, loss, published_loss, n=16):
+        return RewardTrainer._gate_passed({"gate_acc": acc, "gate_published_acc": published_acc, "gate_loss": loss,
+                                           "gate_published_loss": published_loss, "gate_n": n})
+    assert passed(0.75, 0.70, 0.9, 0.69)           # one pair more right, at a far higher loss: out it goes
+    assert not passed(0.70, 0.75, 0.5, 0.69)       # one fewer right, at a far lower loss: kept out
+    assert passed(0.75, 0.75, 0.60, 0.69) and not passed(0.75, 0.75, 0.70, 0.69)   # as many right: the loss
+    assert passed(float("nan"), 0.75, 0.60, 0.69) and not passed(0.7, float("nan"), 0.70, 0.69)   # no strict pair
+    assert passed(0.5, 0.75, 0.9, 0.69, n=RewardTrainer.MIN_GATE_PAIRS - 1)   # too few pairs to judge by
 
 def test_sparsity_pulls_the_steps_no_label_needs_to_zero_and_keeps_the_events():
     """reward.sparsity = λ: training adds λ·Σ_t |r̂_t| over a pair's steps — hand-checked on one batch — and a
