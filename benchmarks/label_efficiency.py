@@ -327,6 +327,9 @@ def by_seed(results: list[dict], name: str, random_score: dict) -> tuple[dict, f
         ratio = (r["mean_return"] - low) / (high - low)
         ratios[r.get("seed")] = round(ratio, 3)
         n = r.get("episodes") or random_score.get("episodes")
+        if name == "true-reward":   # its own reference: 1 by construction
+            ses[r.get("seed")] = 0.0
+            continue
         stds = (r.get("std_return"), ref.get("std_return"), random_score.get("std_return"))
         if n and None not in stds:
             se_a, se_b, se_c = (s / math.sqrt(n) for s in stds)

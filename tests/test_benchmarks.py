@@ -206,6 +206,7 @@ def test_label_efficiency_ratio_per_seed_against_that_seeds_true_reward_with_its
     ratios, se = le.by_seed(results[:1] + results[2:3], "oracle-100-disagreement", random_score)
     assert ratios == {0: 0.5}
     assert se == round(math.sqrt(0.3 ** 2 + (0.5 * 0.4) ** 2 + (0.5 * 0.2) ** 2) / 2, 3)
+    assert le.by_seed(results[:1], "true-reward", random_score) == ({0: 1.0}, 0.0)   # its own reference
     table = le.summarise(results, random_score, [100])["table"]
     assert table["oracle-100-disagreement"]["normalised_by_seed"] == {0: 0.5, 1: 0.75}
     assert table["true-reward"]["normalised_by_seed"] == {0: 1.0, 1: 1.0} and table["true-reward"]["normalised_se"] == 0.0
