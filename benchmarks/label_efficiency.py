@@ -312,33 +312,31 @@ def _round(x: float, digits: int | None):
 def by_seed(results: list[dict], name: str, random_score: dict) -> tuple[dict, float | None]:
     """Per seed, the arm's normalised ratio against that seed's true-reward arm (the pooled one where a seed has
     none), and the ratio's standard error: across seeds where there are two or more (run-to-run spread, the larger
-    noise here), else from the one run's evaluation episodes by the delta method on r = (a − c) ÷ (b − c):
-    se_r² · (b − c)² = se_a² + r² · se_b² + (1 − r)² · se_c², with se = std ÷ √episodes of each mean."""
+    noise here), else from the one run's evaluation episodes (:func:`eval_se`)."""
     low, pooled = random_score["mean_return"], _mean(results, "true-reward")
     truth = {r.get("seed"): r for r in results if r["arm"] == "true-reward"}
-    ratios, ses = {}, {}
+    ratios, one_run_se = {}, None
     for r in results:
-        if r["arm"] != name:
-            continue
         ref = truth.get(r.get("seed"), {"mean_return": pooled})
-        high = ref["mean_return"]
-        if high == low:
+        if r["arm"] != name or ref["mean_return"] == low:
             continue
-        ratio = (r["mean_return"] - low) / (high - low)
+        ratio = (r["mean_return"] - low) / (ref["mean_return"] - low)
         ratios[r.get("seed")] = round(ratio, 3)
-        n = r.get("episodes") or random_score.get("episodes")
-        if name == "true-reward":   # its own reference: 1 by construction
-            ses[r.get("seed")] = 0.0
-            continue
-        stds = (r.get("std_return"), ref.get("std_return"), random_score.get("std_return"))
-        if n and None not in stds:
-            se_a, se_b, se_c = (s / math.sqrt(n) for s in stds)
-            ses[r.get("seed")] = math.sqrt(se_a ** 2 + (ratio * se_b) ** 2 + ((1 - ratio) * se_c) ** 2) / abs(high - low)
-    if len(ratios) >= 2:
-        se = statistics.stdev(ratios.values()) / math.sqrt(len(ratios))
-    else:
-        se = next(iter(ses.values()), None)
+        one_run_se = 0.0 if name == "true-reward" else eval_se(r, ref, random_score, ratio)   # its own reference
+    se = statistics.stdev(ratios.values()) / math.sqrt(len(ratios)) if len(ratios) >= 2 else one_run_se
     return ratios, None if se is None else round(se, 3)
+
+
+def eval_se(arm: dict, truth: dict, random_score: dict, ratio: float) -> float | None:
+    """Standard error of one run's ratio r = (a − c) ÷ (b − c) from its evaluation episodes, by the delta method:
+    se_r² · (b − c)² = se_a² + r² · se_b² + (1 − r)² · se_c², with se = std ÷ √episodes of each mean."""
+    n = arm.get("episodes") or random_score.get("episodes")
+    stds = (arm.get("std_return"), truth.get("std_return"), random_score.get("std_return"))
+    if not n or None in stds:
+        return None
+    se_a, se_b, se_c = (s / math.sqrt(n) for s in stds)
+    gain = abs(truth["mean_return"] - random_score["mean_return"])
+    return math.sqrt(se_a ** 2 + (ratio * se_b) ** 2 + ((1 - ratio) * se_c) ** 2) / gain
 
 
 def summarise(results: list[dict], random_score: dict, labels: list[int], tag: str = "") -> dict:

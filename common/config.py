@@ -312,7 +312,8 @@ class RewardConfig:
     min_prefs: int = 4           # no training before this many training preferences
     eval_every: int = 50         # training steps between validations (and normalisation refits)
     eval_max_pairs: int = 64     # validate on at most this many of the newest validation pairs (and train pairs)
-    publish_every: int = 200     # publish weights at least every N steps, else when it beats the published weights on the newest held-out pairs
+    publish_every: int = 200     # publish weights at least every N steps, else when they beat the published
+                                 # weights on the newest held-out pairs (both scored at each validation)
     norm_segments: int = 200     # rewards are normalised over frames of the most recent N segments
     norm_max_frames: int = 2048  # at most this many frames for the normalisation statistics
     norm_target_std: float = 1.0  # std of normalised rewards on recent segments (mean 0)
