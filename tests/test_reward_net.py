@@ -95,3 +95,39 @@ def test_hud_stream_sees_the_bottom_rows_per_cell_and_bad_settings_are_refused()
     for bad in (dict(hud_rows=17), dict(hud_rows=4, hud_cells=[0, 4]), dict(hud_rows=4, hud_cells=[4])):
         with pytest.raises(ValueError, match="hud_rows"):
             SmallRewardNet(input_hw=16, channels=[4, 8], **bad)
+
+
+def test_hud_only_net_reads_nothing_above_the_hud_band():
+    from common.models.reward_net import SmallRewardNet
+    torch.manual_seed(0)
+    net = SmallRewardNet(input_hw=16, channels=[], hud_rows=4, hud_cells=[1, 4], hud_channels=3).eval()
+    assert net.features is None and net.head[1].in_features == 3 * 1 * 4
+    frame = torch.randint(0, 256, (2, 16, 16, 3), dtype=torch.uint8)
+    world_moved, hud_moved = frame.clone(), frame.clone()
+    world_moved[:, :12] = 255 - world_moved[:, :12]                 # everything above the band changes
+    hud_moved[:, 13, 9] = 255 - hud_moved[:, 13, 9]
+    assert torch.equal(net(frame), net(world_moved))
+    assert not torch.equal(net(frame), net(hud_moved))
+    with pytest.raises(ValueError, match="needs hud_rows"):
+        SmallRewardNet(input_hw=16, channels=[])
+
+
+def test_still_zero_pays_nothing_for_a_step_that_changes_nothing_also_in_training():
+    from common.models.reward_net import SmallRewardNet
+    torch.manual_seed(0)
+    net = SmallRewardNet(input_hw=16, channels=[4, 8], in_channels=6, hud_rows=4, hud_cells=[1, 4],
+                         hud_channels=3, dropout=0.5, still_zero=True).train()
+    before = torch.randint(0, 256, (3, 16, 16, 3), dtype=torch.uint8)
+    after = before.clone()
+    after[:, 13, 9] = 255 - after[:, 13, 9]
+    still_r = net(torch.cat([before, before], -1))                   # dropout on: 0 up to float rounding
+    assert still_r.abs().max() < 1e-6
+    moved = net.eval()(torch.cat([before, after], -1))
+    assert moved.abs().min() > 0
+    with torch.no_grad():   # r̂ = w · (h(o_t, o_{t+1}) − h(o_t, o_t)): the plain head's output less its still twin's
+        x = torch.cat([before, after], -1).permute(0, 3, 1, 2).float() / 255 - 0.5
+        still = torch.cat([x[:, :3], x[:, :3]], 1)
+        expected = (net.head[3:](net._hidden(x)) - net.head[3:](net._hidden(still))).view(-1)
+    assert torch.allclose(moved, expected, atol=1e-6)
+    with pytest.raises(ValueError, match="still_zero needs"):
+        SmallRewardNet(input_hw=16, still_zero=True)

@@ -62,9 +62,13 @@ class SmallRewardNet(nn.Module):
     def __init__(self, input_hw: int = 64, channels: tuple[int, ...] | list[int] = (16, 32, 32, 32),
                  hidden: int = 128, dropout: float = 0.2, in_channels: int = 3,
                  strides: tuple[int, ...] | list[int] | None = None, hud_rows: int = 0,
-                 hud_cells: tuple[int, int] | list[int] = (2, 9), hud_channels: int = 16):
+                 hud_cells: tuple[int, int] | list[int] = (2, 9), hud_channels: int = 16, still_zero: bool = False):
         super().__init__()
         self.input_hw, self.in_channels = input_hw, in_channels
+        if still_zero and in_channels != 6:
+            raise ValueError("still_zero needs the two stacked frames of reward.form=transition (6 channels)")
+        # still_zero: g(o_t, o_{t+1}) − g(o_t, o_t), so a step that changes nothing the net sees pays exactly 0
+        self.still_zero = bool(still_zero)
         if not 0 <= hud_rows <= input_hw or len(hud_cells) != 2 or min(hud_cells) < 1 or hud_channels < 1:
             raise ValueError(f"hud_rows {hud_rows} (0..{input_hw}), hud_cells {list(hud_cells)} (rows, columns >= 1), "
                              f"hud_channels {hud_channels} (>= 1)")
@@ -76,6 +80,8 @@ class SmallRewardNet(nn.Module):
                                  nn.Conv2d(hud_channels, hud_channels, 3, padding=1), nn.ReLU(),
                                  nn.AdaptiveMaxPool2d(self.hud_cells)) if hud_rows else None
         hud_features = hud_channels * self.hud_cells[0] * self.hud_cells[1] if hud_rows else 0
+        if not channels and not hud_rows:
+            raise ValueError("channels [] (no trunk) needs hud_rows > 0: the net would see nothing")
         strides = [2] * len(channels) if strides is None else list(strides)
         if len(strides) != len(channels) or any(s not in (1, 2) for s in strides):
             raise ValueError(f"strides {strides}: one stride of 1 or 2 per conv layer {list(channels)}")
@@ -84,16 +90,26 @@ class SmallRewardNet(nn.Module):
         for out_ch, stride in zip(channels, strides):   # stride 1 first: a 64×64 frame's few-pixel icons intact
             layers += [nn.Conv2d(in_ch, out_ch, kernel_size=3, stride=stride, padding=1), nn.ReLU()]
             in_ch, side = out_ch, (side + stride - 1) // stride
-        self.features = nn.Sequential(*layers)
-        self.head = nn.Sequential(nn.Flatten(), nn.Linear(in_ch * side * side + hud_features, hidden), nn.ReLU(),
+        # channels [] leaves the HUD stream alone: the reward reads only what the inventory shows
+        self.features = nn.Sequential(*layers) if channels else None
+        trunk_features = in_ch * side * side if channels else 0
+        self.head = nn.Sequential(nn.Flatten(), nn.Linear(trunk_features + hud_features, hidden), nn.ReLU(),
                                   nn.Dropout(dropout), nn.Linear(hidden, 1))
+
+    def _hidden(self, x_nchw: torch.Tensor) -> torch.Tensor:
+        parts = [] if self.features is None else [self.features(x_nchw).flatten(1)]
+        if self.hud is not None:
+            parts.append(self.hud(x_nchw[:, :, -self.hud_rows:]).flatten(1))
+        return self.head[:3](torch.cat(parts, 1))   # Flatten, Linear, ReLU
 
     def forward(self, frames_nhwc: torch.Tensor) -> torch.Tensor:
         x = _frames_to_input(frames_nhwc, self.input_hw, self.in_channels) - 0.5
-        features = self.features(x).flatten(1)
-        if self.hud is not None:
-            features = torch.cat([features, self.hud(x[:, :, -self.hud_rows:]).flatten(1)], 1)
-        return self.head(features).view(-1)
+        if not self.still_zero:
+            return self.head[3:](self._hidden(x)).view(-1)
+        still = torch.cat([x[:, :3], x[:, :3]], 1)        # o_t paired with itself: the step that changes nothing
+        hidden_moved, hidden_still = self._hidden(torch.cat([x, still])).chunk(2)
+        # one dropout mask on the difference and no output bias, so identical frames give 0 in training too
+        return F.linear(self.head[3](hidden_moved - hidden_still), self.head[4].weight).view(-1)
 
 
 REWARD_NETS: dict[str, type[nn.Module]] = {"thesis": ThesisRewardNet, "small": SmallRewardNet}
