@@ -21,15 +21,17 @@ import torch.nn.functional as F
 from torch import nn
 
 
-def _frames_to_input(frames_nhwc: torch.Tensor, input_hw: int, channels: int = 3) -> torch.Tensor:
-    """uint8 [N,H,W,C] -> float [N,C,input_hw,input_hw] in [0, 1] (resized only when the size differs); C is 3, or
-    6 for two frames stacked (reward.form=transition)."""
+def _frames_to_input(frames_nhwc: torch.Tensor, input_hw: int, channels: int = 3,
+                     width: int | None = None) -> torch.Tensor:
+    """uint8 [N,H,W,C] -> float [N,C,input_hw,width or input_hw] in [0, 1] (resized only when the size differs); C
+    is 3, or 6 for two frames stacked (reward.form=transition)."""
     if frames_nhwc.dim() != 4 or frames_nhwc.shape[-1] != channels:
         raise ValueError(f"reward net expects frames [N,H,W,{channels}], got shape {tuple(frames_nhwc.shape)}")
     x_nchw = frames_nhwc.permute(0, 3, 1, 2).float().div_(255.0)
-    if x_nchw.shape[-2:] != (input_hw, input_hw):
-        x_nchw = F.interpolate(x_nchw, size=(input_hw, input_hw), mode="bilinear", align_corners=False,
-                               antialias=x_nchw.shape[-1] > input_hw)
+    size = (input_hw, input_hw if width is None else width)
+    if x_nchw.shape[-2:] != size:
+        x_nchw = F.interpolate(x_nchw, size=size, mode="bilinear", align_corners=False,
+                               antialias=x_nchw.shape[-1] > size[1])
     return x_nchw
 
 
@@ -103,7 +105,11 @@ class SmallRewardNet(nn.Module):
         return self.head[:3](torch.cat(parts, 1))   # Flatten, Linear, ReLU
 
     def forward(self, frames_nhwc: torch.Tensor) -> torch.Tensor:
-        x = _frames_to_input(frames_nhwc, self.input_hw, self.in_channels) - 0.5
+        if self.features is None and frames_nhwc.dim() == 4 and frames_nhwc.shape[1:3] == (self.input_hw,) * 2:
+            frames_nhwc = frames_nhwc[:, -self.hud_rows:]   # no trunk: the rest of the frame is never read
+            x = _frames_to_input(frames_nhwc, self.hud_rows, self.in_channels, width=self.input_hw) - 0.5
+        else:
+            x = _frames_to_input(frames_nhwc, self.input_hw, self.in_channels) - 0.5
         if not self.still_zero:
             return self.head[3:](self._hidden(x)).view(-1)
         still = torch.cat([x[:, :3], x[:, :3]], 1)        # o_t paired with itself: the step that changes nothing
