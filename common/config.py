@@ -278,7 +278,8 @@ REWARD_FORMS = ("frame", "potential", "potential-state", "transition", "change")
 
 @dataclass
 class RewardConfig:
-    arch: str = "small"          # reward network: small (for the env's resolution) | thesis (§3.3.3, 256×256)
+    arch: str = "small"          # reward network: small (for the env's resolution) | inventory (the inventory
+                                 # band alone) | thesis (§3.3.3, 256×256); common/models/reward_net.py
     arch_kwargs: str = ""        # JSON object overriding the network's defaults, e.g. {"channels": [32, 64, 64, 64]}
     form: str = "transition"     # Crafter's default (docs/label-efficiency.md; the VPT preset: frame, the thesis)
                                  # frame: r̂_t = f(o_t), R = Σ_t f (eq. 3.10) | potential: r̂_t = φ(o_{t+1}) − φ(o_t),
@@ -332,8 +333,8 @@ class RewardConfig:
     threads: int = 1             # torch CPU threads of the reward service
 
     def validate(self) -> None:
-        if self.arch not in ("small", "thesis"):
-            raise ConfigError(f"reward.arch: expected small|thesis, got {self.arch!r}")
+        if self.arch not in ("small", "inventory", "thesis"):
+            raise ConfigError(f"reward.arch: expected small|inventory|thesis, got {self.arch!r}")
         if self.form not in REWARD_FORMS:
             raise ConfigError(f"reward.form: expected {'|'.join(REWARD_FORMS)}, got {self.form!r}")
         for name in ("ensemble_size", "buffer_size", "batch_size", "eval_every", "publish_every", "score_batch"):
@@ -369,6 +370,8 @@ class PreferenceConfig:
     max_disk_mb: float = 2048.0  # hard cap on clip files: oldest never-paired evicted, then new ones refused
     double_label_fraction: float = 0.0  # share of new pairs sent to two labellers (agreement statistics)
     oversample: int = 10         # disagreement: candidates ranked per pair made (Christiano et al.: 10x)
+    random_share: float = 0.0    # disagreement: chance each pair made is a random candidate instead (the ensemble
+                                 # never asks about what all members pay alike, right or wrong)
     pairs_per_batch: int = 4     # disagreement: pairs made per ranking (reward weights change slowly)
     max_pairs_per_segment: int = 4  # once no segment is unpaired, reuse each in at most this many pairs (0 = no cap)
     clip_fps: float = 10.0       # frame rate of the viewing clips
@@ -378,6 +381,8 @@ class PreferenceConfig:
     def validate(self) -> None:
         if self.selection not in ("random", "disagreement"):
             raise ConfigError(f"preference.selection: expected random|disagreement, got {self.selection!r}")
+        if not 0.0 <= self.random_share <= 1.0:
+            raise ConfigError(f"preference.random_share must be in [0, 1], got {self.random_share}")
         if not 0.0 <= self.double_label_fraction <= 1.0:
             raise ConfigError(f"preference.double_label_fraction must be in [0, 1], got {self.double_label_fraction}")
         for name in ("lease_s", "max_disk_mb", "clip_fps", "max_segment_mb"):

@@ -182,13 +182,14 @@ class PreferenceCore:
                 return self._offer(req, pair, lease, now)
             candidates = self._draw_candidates(self.cfg.pairs_per_batch * self.cfg.oversample)
             files = {sid: self.store.segment(sid).obs_file for pair_ids in candidates for sid in pair_ids}
-        ranked = self._rank(ranker, candidates, files) if candidates else None   # outside the lock
+        ranked = self._rank(ranker, candidates, files) if candidates else []   # outside the lock
         with self._lock:
             now = self.clock()
             with self.store.transaction():
                 pair, lease = self._lease_in_txn(labeller, now)   # someone may have made pairs meanwhile
                 if pair is None and ranked:
-                    self._insert_pairs(*ranked, now)
+                    for chosen, method in ranked:
+                        self._insert_pairs(chosen, method, now)
                     pair, lease = self._lease_in_txn(labeller, now)
             return self._offer(req, pair, lease, now)
 
@@ -255,18 +256,25 @@ class PreferenceCore:
         return candidates
 
     def _rank(self, ranker: PairRanker, candidates: list[tuple[str, str]],
-              files: dict[str, str]) -> tuple[list[tuple[str, str]], str]:
-        """The ``pairs_per_batch`` candidates the ranker puts first, or the first ones at random on failure."""
+              files: dict[str, str]) -> list[tuple[list[tuple[str, str]], str]]:
+        """[(pairs, method)]: of ``pairs_per_batch`` pairs, each at random with chance ``preference.random_share``
+        (candidates are drawn at random) and the rest those the ranker puts first; all at random on failure."""
         want = self.cfg.pairs_per_batch
+        n_random = int(self.rng.binomial(want, self.cfg.random_share)) if self.cfg.random_share else 0
         try:
             frames = [(self.clips.read_obs(files[a]), self.clips.read_obs(files[b])) for a, b in candidates]
             order = [int(i) for i in ranker(frames)]
-            return [candidates[i] for i in order[:want]], "disagreement"
         except Exception as exc:   # a bad scorer (or an evicted file) must not stop labelling
             with self._lock:
                 self.counters["ranker_errors"] += 1
             log.warning("disagreement ranking failed, pairing at random: %s", exc)
-            return candidates[:want], "random"
+            return [(candidates[:want], "random")]
+        top = order[:want - n_random]
+        # the ensemble never disagrees about what it is sure of, right or wrong (a repeated event it pays as the
+        # first): a share of random pairs keeps asking about the clips the policy makes most. Candidates come in
+        # random order, so the first ones the ranking left are a random draw.
+        unranked = [i for i in range(len(candidates)) if i not in set(top)][:n_random]
+        return [([candidates[i] for i in top], "disagreement"), ([candidates[i] for i in unranked], "random")]
 
     def _insert_pairs(self, chosen: list[tuple[str, str]], method: str, now: float) -> int:
         """Insert new pairs (inside the caller's transaction), skipping any whose segments went or that exist."""

@@ -8,7 +8,7 @@ import zlib
 import numpy as np
 import pytest
 
-from common.config import PreferenceConfig
+from common.config import ConfigError, PreferenceConfig
 from common.video import encode_webm
 from common.wire import LabelSubmit, PairRequest, Segment, WireError, decode, encode, Preference
 from preference_service.core import LabelImportError, PreferenceCore, new_id
@@ -268,6 +268,35 @@ def test_disagreement_picks_the_top_ranked_candidate(tmp_path):
     left, right = (core._obs(offer.left_segment_id), core._obs(offer.right_segment_id))
     assert abs(float(left.mean()) - float(right.mean())) == pytest.approx(seen[0][0])
     assert core.counters["pairs_made_disagreement"] == 2      # a batch of the two best
+
+
+def test_random_share_makes_that_share_of_pairs_at_random_and_the_rest_by_the_ranking(tmp_path):
+    core = make_core(tmp_path, selection="disagreement", pairs_per_batch=4, oversample=5, random_share=0.5)
+    for i in range(60):
+        core.add_segment(make_segment(f"s{i}", fill=(i * 4) % 250))
+    top_gaps = []
+
+    def ranker(frames):   # most different brightness first
+        gaps = [abs(float(a.mean()) - float(b.mean())) for a, b in frames]
+        order = list(np.argsort(gaps)[::-1])
+        top_gaps.append({round(gaps[i], 3) for i in order[:4]})
+        return order
+
+    core.ranker = ranker
+    methods = []
+    for _ in range(24):   # every fourth request finds the pool empty and makes a batch of 4
+        offer = core.next_pair(PairRequest(labeller="ann"))
+        pair = core.store.pair(offer.pair_id)
+        gap = round(abs(float(core._obs(pair.left_id).mean()) - float(core._obs(pair.right_id).mean())), 3)
+        methods.append(pair.method)
+        if pair.method == "disagreement":   # a ranked pair is one the ranker put in its batch's top 4
+            assert gap in top_gaps[-1]
+        core.submit_label(label_for(offer, "ann"))
+    assert len(top_gaps) == 6 and len(methods) == 24
+    made_random, made_ranked = core.counters["pairs_made_random"], core.counters["pairs_made_disagreement"]
+    assert made_random + made_ranked == 24 and 6 <= made_random <= 18          # Binomial(24, ½): 99.3 %
+    with pytest.raises(ConfigError, match="preference.random_share"):
+        PreferenceConfig(random_share=1.5).validate()
 
 
 def test_segment_with_inconsistent_lengths_or_no_webm_clip_is_rejected(tmp_path):

@@ -131,3 +131,27 @@ def test_still_zero_pays_nothing_for_a_step_that_changes_nothing_also_in_trainin
     assert torch.allclose(moved, expected, atol=1e-6)
     with pytest.raises(ValueError, match="still_zero needs"):
         SmallRewardNet(input_hw=16, still_zero=True)
+
+
+def test_inventory_net_reads_crafters_inventory_band_and_pays_a_still_step_nothing():
+    from common.models.reward_net import build_reward_net
+    net = build_reward_net("inventory", in_channels=6).eval()          # what the transition form builds
+    assert net.hud_rows == 15 and net.features is None and net.still_zero      # 64 − 7·7 rows below the view
+    torch.manual_seed(0)
+    before = torch.randint(0, 256, (2, 64, 64, 3), dtype=torch.uint8)
+    world_moved, item_gained = before.clone(), before.clone()
+    world_moved[:, :49] = 255 - world_moved[:, :49]                # the local view changes, the inventory does not
+    item_gained[:, 52:55, 30:33] = 255                             # an icon appears in the inventory
+    with torch.no_grad():
+        assert net(torch.cat([before, world_moved], -1)).abs().max() < 1e-6
+        assert net(torch.cat([before, item_gained], -1)).abs().min() > 0
+    assert build_reward_net("inventory", input_hw=128).hud_rows == 128 - 7 * 14
+
+
+def test_inventory_arch_is_a_reward_arch_and_still_zero_only_where_both_frames_are_seen():
+    from common.config import ConfigError, RewardConfig
+    from common.models.reward_net import build_reward_net
+    RewardConfig(arch="inventory", form="frame").validate()
+    assert not build_reward_net("inventory").still_zero                   # frame form: one frame, a state reward
+    with pytest.raises(ConfigError, match="small\\|inventory\\|thesis"):
+        RewardConfig(arch="big").validate()

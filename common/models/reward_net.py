@@ -1,14 +1,16 @@
 """Reward networks: one scalar reward per frame, r̂(o), from uint8 RGB frames [N,H,W,C].
 
-Two architectures, chosen by ``reward.arch``:
+Three architectures, chosen by ``reward.arch``:
 
 * ``thesis`` — the thesis' ``RewardPredictorCore`` (§3.3.3; exact layers in vpt-notes §3.4): four convolutions,
   each followed by BatchNorm2d, Dropout2d(0.5) and ReLU, on 256×256 input, then Linear(20736 → 64) → ReLU →
   Linear(64 → 1).  Frames of any size are resized to 256×256 inside the model.
-* ``small`` (the default) — a network suited to 64×64 Crafter frames: four stride-2 3×3 convolutions
-  (64 → 32 → 16 → 8 → 4; no BatchNorm, so a frame's reward never depends on the rest of its batch and train /
-  eval behave alike), then an MLP head with dropout.  On one CPU thread it scores ~3.7k frames/s per member
-  (the thesis' net at 256×256: ~200) and trains ~1.3k frames/s; widen it with ``reward.arch_kwargs``.
+* ``small`` — a network suited to 64×64 frames: four stride-2 3×3 convolutions (64 → 32 → 16 → 8 → 4; no
+  BatchNorm, so a frame's reward never depends on the rest of its batch and train / eval behave alike), then an
+  MLP head with dropout; optionally a HUD stream beside it (``hud_rows``), or that stream alone (``channels``
+  []), and ``still_zero``.  Widen it with ``reward.arch_kwargs``.
+* ``inventory`` (Crafter's default) — ``small`` with only the HUD stream, on Crafter's inventory band, and
+  ``still_zero``: the reward reads what the inventory shows change, and a step that changes nothing pays 0.
 
 Both are ordinary ``nn.Module``s; callers must put them in ``eval()`` mode for inference (the thesis never did,
 so its rewards were stochastic — vpt-notes §3.7 bug 5).  Every network is rebuilt from ``(arch, kwargs)``
@@ -69,7 +71,7 @@ class SmallRewardNet(nn.Module):
         self.input_hw, self.in_channels = input_hw, in_channels
         if still_zero and in_channels != 6:
             raise ValueError("still_zero needs the two stacked frames of reward.form=transition (6 channels)")
-        # still_zero: g(o_t, o_{t+1}) − g(o_t, o_t), so a step that changes nothing the net sees pays exactly 0
+        # still_zero: g(o_t, o_{t+1}) − g(o_t, o_t), so a step that changes nothing the net sees pays 0
         self.still_zero = bool(still_zero)
         if not 0 <= hud_rows <= input_hw or len(hud_cells) != 2 or min(hud_cells) < 1 or hud_channels < 1:
             raise ValueError(f"hud_rows {hud_rows} (0..{input_hw}), hud_cells {list(hud_cells)} (rows, columns >= 1), "
@@ -118,11 +120,31 @@ class SmallRewardNet(nn.Module):
         return F.linear(self.head[3](hidden_moved - hidden_still), self.head[4].weight).view(-1)
 
 
-REWARD_NETS: dict[str, type[nn.Module]] = {"thesis": ThesisRewardNet, "small": SmallRewardNet}
+class InventoryRewardNet(SmallRewardNet):
+    """Crafter's default (``reward.arch=inventory``): the small net with no trunk, only the HUD stream on the
+    inventory band (the bottom 2 of the 9 grid rows Crafter draws a frame in: 15 of 64 rows), and, in the forms
+    that show it both frames of a step (transition), ``still_zero``. Every Crafter event the reward pays but waking up and defeating a creature shows there as an
+    icon or a digit that changes, and a step that changes none pays 0, as a step in which nothing happens does
+    in Crafter's reward. Seeing the world too, the nets explained a health point lost by the zombie or the
+    night beside it and paid every wake-up (the whole frame brightening) most (docs/label-efficiency.md)."""
+
+    def __init__(self, input_hw: int = 64, in_channels: int = 3, hud_rows: int | None = None,
+                 hud_channels: int = 4, hidden: int = 64, still_zero: bool | None = None, **kwargs):
+        if hud_rows is None:
+            hud_rows = input_hw - 7 * (input_hw // 9)    # below Crafter's 9 × 7-unit local view
+        if still_zero is None:                            # where the form shows the net both frames of a step
+            still_zero = in_channels == 6
+        super().__init__(input_hw=input_hw, channels=[], in_channels=in_channels, hud_rows=hud_rows,
+                         hud_channels=hud_channels, hidden=hidden, still_zero=still_zero, **kwargs)
+
+
+REWARD_NETS: dict[str, type[nn.Module]] = {"thesis": ThesisRewardNet, "small": SmallRewardNet,
+                                           "inventory": InventoryRewardNet}
 
 
 def build_reward_net(arch: str, **kwargs) -> nn.Module:
-    """The reward network ``arch`` (``thesis`` | ``small``) built with ``kwargs``; ValueError names a bad arch."""
+    """The reward network ``arch`` (``thesis`` | ``small`` | ``inventory``) built with ``kwargs``; ValueError names a
+    bad arch."""
     if arch not in REWARD_NETS:
         raise ValueError(f"reward.arch: unknown reward network {arch!r}; choose one of {sorted(REWARD_NETS)}")
     try:
