@@ -35,7 +35,7 @@ from reward_service.scoring import RewardScorer, export_weights
 def net_kwargs(cfg: RewardConfig, frame_size: int | None = None) -> dict:
     """The network kwargs: ``reward.arch_kwargs`` JSON, with the small net's input size defaulting to the env's."""
     kwargs = json.loads(cfg.arch_kwargs) if cfg.arch_kwargs else {}
-    if cfg.arch == "small" and frame_size and "input_hw" not in kwargs:
+    if cfg.arch in ("small", "inventory") and frame_size and "input_hw" not in kwargs:
         kwargs["input_hw"] = int(frame_size)
     return kwargs
 

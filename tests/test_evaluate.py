@@ -149,7 +149,8 @@ def test_the_reward_model_is_rebuilt_as_its_checkpoint_records_it_not_as_todays_
     from learner.eval_report import newest_reward_scorer
     from reward_service.trainer import RewardTrainer, net_kwargs
     trained = Config()
-    trained.reward.ensemble_size, trained.reward.arch_kwargs = 2, json.dumps({"channels": [4, 8], "hidden": 16})
+    trained.reward.ensemble_size, trained.reward.arch = 2, "small"
+    trained.reward.arch_kwargs = json.dumps({"channels": [4, 8], "hidden": 16})
     trainer = RewardTrainer(trained.reward, net_kwargs(trained.reward, trained.env.size))
     (tmp_path / "reward").mkdir()
     torch.save(trainer.state_dict(), tmp_path / "reward" / "checkpoint.pt")

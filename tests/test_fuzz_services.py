@@ -38,7 +38,8 @@ def configure(bus) -> None:
     pc = cfg.policy
     pc.impala_chans, pc.cnn_outsize, pc.hidsize, pc.n_blocks, pc.heads, pc.memory_len = [8, 8, 8], 32, 32, 1, 2, 16
     cfg.learner.batch_chunks, cfg.learner.minibatch_chunks, cfg.learner.aux_every = 2, 1, 2
-    cfg.reward.arch_kwargs = json.dumps({"input_hw": 64, "channels": [8, 16], "hidden": 32, "dropout": 0.0})
+    cfg.reward.arch, cfg.reward.arch_kwargs = "small", json.dumps({"input_hw": 64, "channels": [8, 16], "hidden": 32,
+                                                                 "dropout": 0.0})
     cfg.preference.selection = "disagreement"          # the preference service also follows weights/reward
 
 

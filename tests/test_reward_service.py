@@ -65,7 +65,7 @@ class PreferenceSide:
 
 def configure(bus):
     rc = bus.cfg.reward
-    rc.arch_kwargs = json.dumps({"input_hw": 16, "channels": [8, 16], "hidden": 32, "dropout": 0.0})
+    rc.arch, rc.arch_kwargs = "small", json.dumps({"input_hw": 16, "channels": [8, 16], "hidden": 32, "dropout": 0.0})
     rc.batch_size, rc.eval_every, rc.publish_every, rc.steps_per_pref = 8, 5, 10, 2
     rc.min_prefs, rc.val_fraction, rc.checkpoint_every_s, rc.figure_every = 4, 0.2, 0.3, 1
     bus.cfg.env.size = 16
