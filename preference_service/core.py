@@ -273,7 +273,8 @@ class PreferenceCore:
         # the ensemble never disagrees about what it is sure of, right or wrong (a repeated event it pays as the
         # first): a share of random pairs keeps asking about the clips the policy makes most. Candidates come in
         # random order, so the first ones the ranking left are a random draw.
-        unranked = [i for i in range(len(candidates)) if i not in set(top)][:n_random]
+        ranked = set(top)
+        unranked = [i for i in range(len(candidates)) if i not in ranked][:n_random]
         return [([candidates[i] for i in top], "disagreement"), ([candidates[i] for i in unranked], "random")]
 
     def _insert_pairs(self, chosen: list[tuple[str, str]], method: str, now: float) -> int:

@@ -12,7 +12,7 @@ Three architectures, chosen by ``reward.arch``:
 * ``inventory`` (Crafter's default) — ``small`` with only the HUD stream, on Crafter's inventory band, and
   ``still_zero``: the reward reads what the inventory shows change, and a step that changes nothing pays 0.
 
-Both are ordinary ``nn.Module``s; callers must put them in ``eval()`` mode for inference (the thesis never did,
+All are ordinary ``nn.Module``s; callers must put them in ``eval()`` mode for inference (the thesis never did,
 so its rewards were stochastic — vpt-notes §3.7 bug 5).  Every network is rebuilt from ``(arch, kwargs)``
 alone: :func:`build_reward_net` is what the weights blob's metadata feeds.
 """
@@ -123,10 +123,11 @@ class SmallRewardNet(nn.Module):
 class InventoryRewardNet(SmallRewardNet):
     """Crafter's default (``reward.arch=inventory``): the small net with no trunk, only the HUD stream on the
     inventory band (the bottom 2 of the 9 grid rows Crafter draws a frame in: 15 of 64 rows), and, in the forms
-    that show it both frames of a step (transition), ``still_zero``. Every Crafter event the reward pays but waking up and defeating a creature shows there as an
-    icon or a digit that changes, and a step that changes none pays 0, as a step in which nothing happens does
-    in Crafter's reward. Seeing the world too, the nets explained a health point lost by the zombie or the
-    night beside it and paid every wake-up (the whole frame brightening) most (docs/label-efficiency.md)."""
+    that show it both frames of a step (transition), ``still_zero``. Every Crafter event the reward pays but
+    waking up and defeating a creature shows there as an icon or a digit that changes, and a step that changes
+    none pays 0, as a step in which nothing happens does in Crafter's reward. Seeing the world too, the nets
+    explained a health point lost by the zombie or the night beside it and paid every wake-up (the whole frame
+    brightening) most (docs/label-efficiency.md)."""
 
     def __init__(self, input_hw: int = 64, in_channels: int = 3, hud_rows: int | None = None,
                  hud_channels: int = 4, hidden: int = 64, still_zero: bool | None = None, **kwargs):
