@@ -371,8 +371,8 @@ class PreferenceConfig:
     max_disk_mb: float = 2048.0  # hard cap on clip files: oldest never-paired evicted, then new ones refused
     double_label_fraction: float = 0.0  # share of new pairs sent to two labellers (agreement statistics)
     oversample: int = 10         # disagreement: candidates ranked per pair made (Christiano et al.: 10x)
-    random_share: float = 0.0    # disagreement: chance each pair made is a random candidate instead (the ensemble
-                                 # never asks about what all members pay alike, right or wrong)
+    random_share: float = 0.25   # disagreement: chance each pair made is a random candidate instead (the ensemble
+                                 # never asks about what all members pay alike, right or wrong; docs/label-efficiency.md)
     pairs_per_batch: int = 4     # disagreement: pairs made per ranking (reward weights change slowly)
     max_pairs_per_segment: int = 4  # once no segment is unpaired, reuse each in at most this many pairs (0 = no cap)
     clip_fps: float = 10.0       # frame rate of the viewing clips

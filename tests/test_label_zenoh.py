@@ -178,7 +178,7 @@ def test_disagreement_selection_uses_the_newest_reward_weights(bus):
     ensemble = RewardEnsemble("small", {"input_hw": 64, "channels": [4], "hidden": 4, "dropout": 0.0}, 3)
     WeightsPublisher(node, "reward").publish(1, export_weights(ensemble, RewardNormaliser(3), 1, 0))
     bus.start_service("--set", "preference.selection=disagreement", "--set", "preference.pairs_per_batch=1",
-                      "--set", "preference.oversample=10")
+                      "--set", "preference.oversample=10", "--set", "preference.random_share=0")
     bus.wait_ready(node)
     bus.publish_segments(node, 12)
     link = LabelLink(node, "ann", query_timeout_s=10.0)

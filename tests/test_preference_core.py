@@ -226,7 +226,7 @@ def test_export_import_json_lines(tmp_path):
 
 
 def test_disagreement_uses_the_ranker_and_falls_back_to_random(tmp_path):
-    core = make_core(tmp_path, selection="disagreement", pairs_per_batch=1, oversample=10)
+    core = make_core(tmp_path, selection="disagreement", pairs_per_batch=1, oversample=10, random_share=0.0)
     for i in range(8):
         core.add_segment(make_segment(f"s{i}", fill=i * 30))
     calls = []
@@ -253,7 +253,7 @@ def test_disagreement_uses_the_ranker_and_falls_back_to_random(tmp_path):
 
 
 def test_disagreement_picks_the_top_ranked_candidate(tmp_path):
-    core = make_core(tmp_path, selection="disagreement", pairs_per_batch=2, oversample=10)
+    core = make_core(tmp_path, selection="disagreement", pairs_per_batch=2, oversample=10, random_share=0.0)
     for i in range(10):
         core.add_segment(make_segment(f"s{i}", fill=i * 25))
     seen = []
