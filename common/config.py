@@ -281,7 +281,8 @@ class RewardConfig:
     arch: str = "inventory"      # reward network: inventory (Crafter's default: the inventory band alone, a step
                                  # that changes nothing there pays 0) | small (any 64×64 frames) | thesis (§3.3.3,
                                  # 256×256); common/models/reward_net.py
-    arch_kwargs: str = ""        # JSON object overriding the network's defaults, e.g. {"channels": [32, 64, 64, 64]}
+    arch_kwargs: str = ""        # JSON object overriding the network's defaults, e.g. {"hud_channels": 6}
+                                 # (inventory) or {"channels": [32, 64, 64, 64]} (small)
     form: str = "transition"     # Crafter's default (docs/label-efficiency.md; the VPT preset: frame, the thesis)
                                  # frame: r̂_t = f(o_t), R = Σ_t f (eq. 3.10) | potential: r̂_t = φ(o_{t+1}) − φ(o_t),
                                  # R = φ(last) − φ(first): what changed in the clip | potential-state: R as
