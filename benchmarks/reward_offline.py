@@ -123,7 +123,7 @@ def main(argv: list[str] | None = None) -> None:
         parser.error(f"env.spec: the events are Crafter's, got {cfg.env.spec!r}")
     torch.set_num_threads(max(1, cfg.reward.threads))
     prefs = stored_preferences(Path(cfg.run.run_dir), cfg)
-    trainer = RewardTrainer(cfg.reward, net_kwargs(cfg.reward, cfg.env.size), seed=cfg.run.seed)
+    trainer = RewardTrainer(cfg.reward, net_kwargs(cfg.reward, cfg.env.size, cfg.env.obs_channels), seed=cfg.run.seed)
     for pref in prefs:
         trainer.add(to_sample(pref))
     started = time.monotonic()

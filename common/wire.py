@@ -30,7 +30,7 @@ WEIGHTS_PART_BYTES = 8 << 20          # weights travel in pieces of this size (a
 PREFS_PAGE = 32                      # preferences per reply batch of prefs/since/<n> (~20 MB at 25×64×64)
 _ID_RE = re.compile(r"^[A-Za-z0-9_.\-]{1,128}$")
 _DIM_CAPS = {"T": MAX_STEPS, "L": MAX_STEPS, "LB": MAX_STEPS, "H": MAX_FRAME_SIDE, "W": MAX_FRAME_SIDE,
-             "VH": MAX_FRAME_SIDE, "VW": MAX_FRAME_SIDE, "C": 4, "A": 16}
+             "VH": MAX_FRAME_SIDE, "VW": MAX_FRAME_SIDE, "C": 8, "A": 16}
 
 
 class WireError(ValueError):

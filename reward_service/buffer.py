@@ -19,6 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from reward_service.ensemble import bootstrap_counts, is_validation
+from reward_service.reward_form import FRAME_CHANNELS
 
 
 @dataclass
@@ -38,9 +39,9 @@ class PreferenceSample:
     def validate(self) -> None:
         for name in ("obs_a_thwc", "obs_b_thwc"):
             arr = getattr(self, name)
-            if not isinstance(arr, np.ndarray) or arr.dtype != np.uint8 or arr.ndim != 4 or arr.shape[-1] != 3 \
+            if not isinstance(arr, np.ndarray) or arr.dtype != np.uint8 or arr.ndim != 4 or arr.shape[-1] not in FRAME_CHANNELS \
                     or arr.shape[0] < 1:
-                raise ValueError(f"preference {self.seq}: {name} must be uint8 [L,H,W,3], got "
+                raise ValueError(f"preference {self.seq}: {name} must be uint8 [L,H,W,3 or 5], got "
                                  f"{getattr(arr, 'dtype', type(arr))} {getattr(arr, 'shape', '')}")
         if self.obs_a_thwc.shape[1:] != self.obs_b_thwc.shape[1:]:
             raise ValueError(f"preference {self.seq}: frame sizes differ {self.obs_a_thwc.shape} vs "

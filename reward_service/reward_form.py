@@ -38,7 +38,10 @@ import numpy as np
 import torch
 
 from common.config import REWARD_FORMS as FORMS
+from common.envs.event_memory import MEMORY_CHANNELS
+
 PAIRED_FORMS = ("transition", "change")   # a step's reward is read from o_t and o_{t+1}
+FRAME_CHANNELS = (3, 3 + MEMORY_CHANNELS)  # an RGB frame, or one with env.event_memory's channels
 
 
 def check_form(form: str) -> str:
@@ -47,9 +50,10 @@ def check_form(form: str) -> str:
     return form
 
 
-def input_channels(form: str) -> int:
-    """Channels of the reward net's input in ``form``: an RGB frame (or a difference of two), or two stacked."""
-    return 6 if check_form(form) == "transition" else 3
+def input_channels(form: str, frame_channels: int = 3) -> int:
+    """Channels of the reward net's input in ``form``: a frame of ``frame_channels`` (RGB, and env.event_memory's
+    two) or a difference of two, or two frames stacked."""
+    return 2 * frame_channels if check_form(form) == "transition" else frame_channels
 
 
 def net_input(frames_nhwc, lengths: list[int] | None, form: str):

@@ -20,7 +20,7 @@ from common.weights_blob import WeightsBlobError, pack_state, unpack_state
 from common.models.reward_net import build_reward_net
 from reward_service.ensemble import RewardEnsemble
 from reward_service.normalise import RewardNormaliser
-from reward_service.reward_form import PAIRED_FORMS, check_form, net_input, segment_returns, step_rewards
+from reward_service.reward_form import FRAME_CHANNELS, PAIRED_FORMS, check_form, net_input, segment_returns, step_rewards
 
 WEIGHTS_FORMAT = "hppg-reward/1"
 
@@ -160,7 +160,7 @@ def _check_sizes(arch: str, arch_kwargs: dict, n_members: int, tensors: dict[str
 
 def _check_frames(frames_nhwc) -> np.ndarray:
     if not isinstance(frames_nhwc, np.ndarray) or frames_nhwc.dtype != np.uint8 or frames_nhwc.ndim != 4 \
-            or frames_nhwc.shape[-1] != 3:
-        raise ValueError(f"score expects uint8 frames [N,H,W,3], got {getattr(frames_nhwc, 'dtype', None)} "
+            or frames_nhwc.shape[-1] not in FRAME_CHANNELS:
+        raise ValueError(f"score expects uint8 frames [N,H,W,3 or 5], got {getattr(frames_nhwc, 'dtype', None)} "
                          f"{getattr(frames_nhwc, 'shape', None)}")
     return np.ascontiguousarray(frames_nhwc)

@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from reward_service.reward_form import FRAME_CHANNELS
+
 
 def pair_disagreement(scorer, candidates: list[tuple[np.ndarray, np.ndarray]]) -> np.ndarray:
     """Variance across members of P(σ1 ≻ σ2) for each candidate -> float64 [K].
@@ -23,8 +25,8 @@ def pair_disagreement(scorer, candidates: list[tuple[np.ndarray, np.ndarray]]) -
         if len(pair) != 2:
             raise ValueError(f"candidate {k}: expected a pair of segments, got {len(pair)} items")
         for seg in pair:
-            if not isinstance(seg, np.ndarray) or seg.dtype != np.uint8 or seg.ndim != 4 or seg.shape[-1] != 3:
-                raise ValueError(f"candidate {k}: segments must be uint8 [L,H,W,3], got "
+            if not isinstance(seg, np.ndarray) or seg.dtype != np.uint8 or seg.ndim != 4 or seg.shape[-1] not in FRAME_CHANNELS:
+                raise ValueError(f"candidate {k}: segments must be uint8 [L,H,W,3 or 5], got "
                                  f"{getattr(seg, 'dtype', type(seg))} {getattr(seg, 'shape', '')}")
             segments.append(seg)
     returns_ms = scorer.member_segment_returns(segments)   # R in the ensemble's form (reward_service.reward_form)

@@ -292,7 +292,7 @@ def main(argv: list[str]) -> int:
     save_resolved(cfg, run_dir, "reward")
 
     def new_trainer() -> RewardTrainer:
-        return RewardTrainer(cfg.reward, net_kwargs(cfg.reward, cfg.env.size), seed=cfg.run.seed)
+        return RewardTrainer(cfg.reward, net_kwargs(cfg.reward, cfg.env.size, cfg.env.obs_channels), seed=cfg.run.seed)
 
     try:
         trainer = new_trainer()

@@ -25,18 +25,21 @@ import torch
 from common.config import RewardConfig
 from reward_service.augment import shift_segments
 from reward_service.bt_loss import bradley_terry_loss, preference_prob
-from reward_service.reward_form import PAIRED_FORMS, segment_returns, step_rewards
+from reward_service.reward_form import PAIRED_FORMS, input_channels, segment_returns, step_rewards
 from reward_service.buffer import PairBatch, PreferenceBuffer, PreferenceSample
 from reward_service.ensemble import AdaptiveL2, RewardEnsemble
 from reward_service.normalise import RewardNormaliser
 from reward_service.scoring import RewardScorer, export_weights
 
 
-def net_kwargs(cfg: RewardConfig, frame_size: int | None = None) -> dict:
-    """The network kwargs: ``reward.arch_kwargs`` JSON, with the small net's input size defaulting to the env's."""
+def net_kwargs(cfg: RewardConfig, frame_size: int | None = None, frame_channels: int = 3) -> dict:
+    """The network kwargs: ``reward.arch_kwargs`` JSON, with the small net's input size defaulting to the env's,
+    and its input channels to those of the env's frames in ``reward.form`` where they are more than RGB."""
     kwargs = json.loads(cfg.arch_kwargs) if cfg.arch_kwargs else {}
     if cfg.arch in ("small", "inventory") and frame_size and "input_hw" not in kwargs:
         kwargs["input_hw"] = int(frame_size)
+    if frame_channels != 3:
+        kwargs.setdefault("in_channels", input_channels(cfg.form, frame_channels))
     return kwargs
 
 

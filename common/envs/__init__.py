@@ -1,6 +1,7 @@
 """``make_env(spec)``: every environment HPPG runs, as a gymnasium env with pixel observations.
 
-- ``crafter``: the embedded default (64×64 observations, clips rendered larger for people).
+- ``crafter``: the embedded default (64×64 observations, clips rendered larger for people; ``env.event_memory``
+  appends the inventory band's changes so far this episode as two channels, ``event_memory.py``).
 - ``minerl:<BASALT id>``: needs minerl 1.x and a JDK (``pip install 'hppg[minerl]'``).
 - any other gymnasium id with image observations, resized to ``env.size``.
 
@@ -49,7 +50,9 @@ def make_env(spec: str | EnvConfig, seed: int | None = None) -> gym.Env:
     cfg = spec if isinstance(spec, EnvConfig) else EnvConfig(spec=spec)
     if cfg.spec == "crafter":
         from common.envs.crafter_env import CrafterEnv
-        return CrafterEnv(size=cfg.size, view_size=cfg.view_size, max_episode_steps=cfg.max_episode_steps, seed=seed)
+        from common.envs.event_memory import EventMemory, crafter_band_rows
+        env = CrafterEnv(size=cfg.size, view_size=cfg.view_size, max_episode_steps=cfg.max_episode_steps, seed=seed)
+        return EventMemory(env, crafter_band_rows(cfg.size)) if cfg.event_memory else env
     if cfg.spec.startswith("minerl:"):
         from common.envs.minerl_env import make_minerl_env
         return make_minerl_env(cfg.spec.split(":", 1)[1], cfg)

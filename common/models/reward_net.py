@@ -26,7 +26,7 @@ from torch import nn
 def _frames_to_input(frames_nhwc: torch.Tensor, input_hw: int, channels: int = 3,
                      width: int | None = None) -> torch.Tensor:
     """uint8 [N,H,W,C] -> float [N,C,input_hw,width or input_hw] in [0, 1] (resized only when the size differs); C
-    is 3, or 6 for two frames stacked (reward.form=transition)."""
+    is 3, or 6 for two frames stacked (reward.form=transition); 5 and 10 with env.event_memory's channels."""
     if frames_nhwc.dim() != 4 or frames_nhwc.shape[-1] != channels:
         raise ValueError(f"reward net expects frames [N,H,W,{channels}], got shape {tuple(frames_nhwc.shape)}")
     x_nchw = frames_nhwc.permute(0, 3, 1, 2).float().div_(255.0)
@@ -69,8 +69,8 @@ class SmallRewardNet(nn.Module):
                  hud_cells: tuple[int, int] | list[int] = (2, 9), hud_channels: int = 16, still_zero: bool = False):
         super().__init__()
         self.input_hw, self.in_channels = input_hw, in_channels
-        if still_zero and in_channels != 6:
-            raise ValueError("still_zero needs the two stacked frames of reward.form=transition (6 channels)")
+        if still_zero and (in_channels < 6 or in_channels % 2):
+            raise ValueError("still_zero needs the two stacked frames of reward.form=transition (6 or 10 channels)")
         # still_zero: g(o_t, o_{t+1}) − g(o_t, o_t), so a step that changes nothing the net sees pays 0
         self.still_zero = bool(still_zero)
         if not 0 <= hud_rows <= input_hw or len(hud_cells) != 2 or min(hud_cells) < 1 or hud_channels < 1:
@@ -114,7 +114,8 @@ class SmallRewardNet(nn.Module):
             x = _frames_to_input(frames_nhwc, self.input_hw, self.in_channels) - 0.5
         if not self.still_zero:
             return self.head[3:](self._hidden(x)).view(-1)
-        still = torch.cat([x[:, :3], x[:, :3]], 1)        # o_t paired with itself: the step that changes nothing
+        frame = x[:, :self.in_channels // 2]
+        still = torch.cat([frame, frame], 1)               # o_t paired with itself: the step that changes nothing
         hidden_moved, hidden_still = self._hidden(torch.cat([x, still])).chunk(2)
         # one dropout mask on the difference and no output bias, so identical frames give 0 in training too
         return F.linear(self.head[3](hidden_moved - hidden_still), self.head[4].weight).view(-1)
@@ -134,7 +135,7 @@ class InventoryRewardNet(SmallRewardNet):
         if hud_rows is None:
             hud_rows = input_hw - 7 * (input_hw // 9)    # below Crafter's 9 × 7-unit local view
         if still_zero is None:                            # where the form shows the net both frames of a step
-            still_zero = in_channels == 6
+            still_zero = in_channels >= 6 and in_channels % 2 == 0
         super().__init__(input_hw=input_hw, channels=[], in_channels=in_channels, hud_rows=hud_rows,
                          hud_channels=hud_channels, hidden=hidden, still_zero=still_zero, **kwargs)
 

@@ -151,9 +151,12 @@ class VPTPolicy(nn.Module):
 
     def forward(self, frames_bthwc: torch.Tensor, first_bt: torch.Tensor, state):
         frames_bthwc, first_bt = torch.as_tensor(frames_bthwc), torch.as_tensor(first_bt)
-        if frames_bthwc.ndim != 5 or tuple(frames_bthwc.shape[2:]) != self.img_shape:
+        if (frames_bthwc.ndim != 5 or tuple(frames_bthwc.shape[2:4]) != self.img_shape[:2]
+                or frames_bthwc.shape[-1] < self.img_shape[2]):
             raise ValueError(f"frames must be [B,T,{','.join(map(str, self.img_shape))}], "
                              f"got {tuple(frames_bthwc.shape)}")
+        # channels beyond the image's (env.event_memory's, for the reward net) are not the policy's to read
+        frames_bthwc = frames_bthwc[..., :self.img_shape[2]]
         if tuple(first_bt.shape) != tuple(frames_bthwc.shape[:2]):
             raise ValueError(f"first must be [B,T]={tuple(frames_bthwc.shape[:2])}, got {tuple(first_bt.shape)}")
         latent_bte, state = self.net(frames_bthwc, first_bt.to(torch.bool), state)

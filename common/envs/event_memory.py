@@ -1,0 +1,58 @@
+"""Event memory: what an episode has already changed in a HUD band, as two more frame channels.
+
+Crafter pays an achievement the first time in an episode only, and a step's frames cannot tell a first sapling
+collected or planted from the fifth: the icon appears or goes the same way. This wrapper appends to every frame
+two uint8 channels over the bottom ``rows`` rows (the inventory band; 0 above it): per pixel, the largest rise
+and the largest fall of its brightest RGB channel between consecutive frames so far this episode, up to and
+including the step into this frame. A reward net that sees o_t's memory beside the step o_t → o_{t+1} can read
+whether this slot's icon has appeared (or gone) before. The policy reads only the RGB channels.
+"""
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+
+MEMORY_CHANNELS = 2   # rise, fall
+
+
+def crafter_band_rows(size: int) -> int:
+    """Rows of Crafter's inventory band in a ``size`` frame: those below its 9 × 7-unit local view."""
+    return size - 7 * (size // 9)
+
+
+class EventMemory(gym.Wrapper):
+    """Frames [H,W,3] -> [H,W,5]: RGB, then the episode's running max rise and fall over the bottom ``rows``."""
+
+    def __init__(self, env: gym.Env, rows: int):
+        super().__init__(env)
+        h, w, c = env.observation_space.shape
+        if c != 3 or not 0 < rows <= h:
+            raise ValueError(f"event memory: needs RGB frames and 0 < rows <= {h}, got channels {c}, rows {rows}")
+        self.rows = int(rows)
+        self.observation_space = gym.spaces.Box(0, 255, (h, w, 3 + MEMORY_CHANNELS), np.uint8)
+        self.task_text = getattr(env, "task_text", "")
+        self._band_prev = None
+        self._memory_hwk = np.zeros((h, w, MEMORY_CHANNELS), np.uint8)
+
+    def _with_memory(self, frame_hwc: np.ndarray) -> np.ndarray:
+        band_hwc = frame_hwc[-self.rows:].astype(np.int16)
+        if self._band_prev is not None:
+            delta_hwc = band_hwc - self._band_prev
+            memory = self._memory_hwk[-self.rows:]
+            np.maximum(memory[..., 0], delta_hwc.max(-1).clip(0, 255).astype(np.uint8), out=memory[..., 0])
+            np.maximum(memory[..., 1], (-delta_hwc).max(-1).clip(0, 255).astype(np.uint8), out=memory[..., 1])
+        self._band_prev = band_hwc
+        return np.concatenate([frame_hwc, self._memory_hwk], -1)
+
+    def reset(self, **kwargs):
+        frame_hwc, info = self.env.reset(**kwargs)
+        self._band_prev = None
+        self._memory_hwk[:] = 0
+        return self._with_memory(frame_hwc), info
+
+    def step(self, action):
+        frame_hwc, reward, terminated, truncated, info = self.env.step(action)
+        return self._with_memory(frame_hwc), reward, terminated, truncated, info
+
+    def view(self) -> np.ndarray:
+        return self.env.view()
