@@ -155,3 +155,12 @@ def test_inventory_arch_is_a_reward_arch_and_still_zero_only_where_both_frames_a
     assert not build_reward_net("inventory").still_zero                   # frame form: one frame, a state reward
     with pytest.raises(ConfigError, match="small\\|inventory\\|thesis"):
         RewardConfig(arch="big").validate()
+
+
+def test_inventory_net_refuses_a_whole_frame_setting_with_an_error_that_names_the_arch():
+    from common.models.reward_net import build_reward_net
+    with pytest.raises(ValueError, match="reward network 'inventory': bad arguments .*channels"):
+        build_reward_net("inventory", channels=[16, 32])
+    with pytest.raises(ValueError, match="still_zero needs"):
+        build_reward_net("inventory", in_channels=5, still_zero=True)   # one frame with its memory: no pair
+    assert build_reward_net("inventory", in_channels=10).still_zero     # a pair of frames with their memory

@@ -66,9 +66,13 @@ class SmallRewardNet(nn.Module):
     def __init__(self, input_hw: int = 64, channels: tuple[int, ...] | list[int] = (16, 32, 32, 32),
                  hidden: int = 128, dropout: float = 0.2, in_channels: int = 3,
                  strides: tuple[int, ...] | list[int] | None = None, hud_rows: int = 0,
-                 hud_cells: tuple[int, int] | list[int] = (2, 9), hud_channels: int = 16, still_zero: bool = False):
+                 hud_cells: tuple[int, int] | list[int] = (2, 9), hud_channels: int = 16, still_zero: bool = False,
+                 view_saturation: bool = False):
         super().__init__()
         self.input_hw, self.in_channels = input_hw, in_channels
+        # frames stacked in the input: two (the transition form: 6, or 10 with env.event_memory) or one, whose
+        # first 3 channels are RGB
+        self.n_frames = 2 if in_channels >= 6 and in_channels % 2 == 0 else 1
         if still_zero and (in_channels < 6 or in_channels % 2):
             raise ValueError("still_zero needs the two stacked frames of reward.form=transition (6 or 10 channels)")
         # still_zero: g(o_t, o_{t+1}) − g(o_t, o_t), so a step that changes nothing the net sees pays 0
@@ -97,26 +101,48 @@ class SmallRewardNet(nn.Module):
         # channels [] leaves the HUD stream alone: the reward reads only what the inventory shows
         self.features = nn.Sequential(*layers) if channels else None
         trunk_features = in_ch * side * side if channels else 0
-        self.head = nn.Sequential(nn.Flatten(), nn.Linear(trunk_features + hud_features, hidden), nn.ReLU(),
+        # view_saturation: one number per frame beside them, the mean colour saturation of the rows above the HUD
+        # band. Crafter greys its view while the player sleeps, so waking up (an achievement) is a jump in it
+        self.view_saturation = bool(view_saturation)
+        self.head = nn.Sequential(nn.Flatten(), nn.Linear(trunk_features + hud_features + self.view_saturation
+                                                          * self.n_frames, hidden), nn.ReLU(),
                                   nn.Dropout(dropout), nn.Linear(hidden, 1))
 
-    def _hidden(self, x_nchw: torch.Tensor) -> torch.Tensor:
+    def _saturation(self, frames_nhwc: torch.Tensor) -> torch.Tensor:
+        """Mean (max − min of RGB) over the view (every other row and column), per stacked frame -> [N, n_frames],
+        ×4 to about [0, 2]."""
+        view = frames_nhwc[:, :frames_nhwc.shape[1] - self.hud_rows:2, ::2]
+        size = self.in_channels // self.n_frames
+        spreads = []
+        for k in range(self.n_frames):
+            r, g, b = (view[..., k * size + c] for c in range(3))
+            spread = torch.maximum(torch.maximum(r, g), b) - torch.minimum(torch.minimum(r, g), b)   # uint8, >= 0
+            spreads.append(spread.sum((-2, -1), dtype=torch.float32))
+        return torch.stack(spreads, 1).mul_(4.0 / (255.0 * view.shape[1] * view.shape[2]))
+
+    def _hidden(self, x_nchw: torch.Tensor, saturation_nf: torch.Tensor | None = None) -> torch.Tensor:
         parts = [] if self.features is None else [self.features(x_nchw).flatten(1)]
         if self.hud is not None:
             parts.append(self.hud(x_nchw[:, :, -self.hud_rows:]).flatten(1))
+        if saturation_nf is not None:
+            parts.append(saturation_nf)
         return self.head[:3](torch.cat(parts, 1))   # Flatten, Linear, ReLU
 
     def forward(self, frames_nhwc: torch.Tensor) -> torch.Tensor:
+        saturation_nf = None
+        if self.view_saturation and frames_nhwc.dim() == 4 and frames_nhwc.shape[-1] == self.in_channels:
+            saturation_nf = self._saturation(frames_nhwc)
         if self.features is None and frames_nhwc.dim() == 4 and frames_nhwc.shape[1:3] == (self.input_hw,) * 2:
             frames_nhwc = frames_nhwc[:, -self.hud_rows:]   # no trunk: the rest of the frame is never read
             x = _frames_to_input(frames_nhwc, self.hud_rows, self.in_channels, width=self.input_hw) - 0.5
         else:
             x = _frames_to_input(frames_nhwc, self.input_hw, self.in_channels) - 0.5
         if not self.still_zero:
-            return self.head[3:](self._hidden(x)).view(-1)
+            return self.head[3:](self._hidden(x, saturation_nf)).view(-1)
         frame = x[:, :self.in_channels // 2]
         still = torch.cat([frame, frame], 1)               # o_t paired with itself: the step that changes nothing
-        hidden_moved, hidden_still = self._hidden(torch.cat([x, still])).chunk(2)
+        both_saturation = None if saturation_nf is None else torch.cat([saturation_nf, saturation_nf[:, :1].repeat(1, 2)])
+        hidden_moved, hidden_still = self._hidden(torch.cat([x, still]), both_saturation).chunk(2)
         # one dropout mask on the difference and no output bias, so identical frames give 0 in training too
         return F.linear(self.head[3](hidden_moved - hidden_still), self.head[4].weight).view(-1)
 

@@ -1,0 +1,152 @@
+"""env.event_memory: the inventory band's rises and falls so far this episode, as two frame channels, so a reward
+net can tell an event's first time in an episode (what Crafter pays) from a repeat."""
+import json
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+from common.config import ConfigError, EnvConfig, PolicyConfig, RewardConfig
+from common.envs import make_env
+from common.envs.event_memory import EventMemory, crafter_band_rows
+from common.models.factory import make_policy
+from reward_service.buffer import PreferenceSample
+from reward_service.reward_form import segment_returns
+from reward_service.trainer import RewardTrainer, net_kwargs
+
+SIDE, BAND = 16, 4
+SLOTS = (0, 8)   # two item slots in the band, 4 columns each
+
+
+class ScriptedFrames(gym.Env):
+    """Plays a fixed list of frames, one per step (a real gymnasium env whose frames the test chooses)."""
+    observation_space = gym.spaces.Box(0, 255, (SIDE, SIDE, 3), np.uint8)
+    action_space = gym.spaces.Discrete(1)
+
+    def __init__(self, frames_thwc: np.ndarray):
+        self.frames_thwc, self.t = frames_thwc, 0
+
+    def reset(self, *, seed=None, options=None):
+        self.t = 0
+        return self.frames_thwc[0], {}
+
+    def step(self, action):
+        self.t += 1
+        return self.frames_thwc[self.t], 0.0, False, self.t == len(self.frames_thwc) - 1, {}
+
+    def view(self):
+        return self.frames_thwc[self.t]
+
+
+def _frames(held_t: list[set[int]], rng: np.random.Generator) -> np.ndarray:
+    """Frames whose world (above the band) is noise and whose band shows an icon in each slot held at step t."""
+    frames_thwc = np.zeros((len(held_t), SIDE, SIDE, 3), np.uint8)
+    frames_thwc[:, :-BAND] = rng.integers(0, 256, (len(held_t), SIDE - BAND, SIDE, 3), dtype=np.uint8)
+    for t, held in enumerate(held_t):
+        for slot in held:
+            frames_thwc[t, -3:-1, SLOTS[slot] + 1:SLOTS[slot] + 3] = (200, 120 + 60 * slot, 40)
+    return frames_thwc
+
+
+def _play(frames_thwc: np.ndarray) -> np.ndarray:
+    env = EventMemory(ScriptedFrames(frames_thwc), BAND)
+    obs, _ = env.reset()
+    out = [obs]
+    for _ in range(len(frames_thwc) - 1):
+        out.append(env.step(0)[0])
+    return np.stack(out)
+
+
+def test_memory_channels_hold_the_bands_largest_rise_and_fall_so_far_and_a_reset_clears_them():
+    rng = np.random.default_rng(0)
+    frames_thwc = _frames([set(), {0}, set(), set(), {1}], rng)
+    obs_thwc = _play(frames_thwc)
+    assert obs_thwc.shape == (5, SIDE, SIDE, 5) and np.array_equal(obs_thwc[..., :3], frames_thwc)
+    assert not obs_thwc[:, :-BAND, :, 3:].any()                       # only the band is remembered
+    assert not obs_thwc[0, ..., 3:].any()                              # nothing has changed yet
+    icon0 = (slice(-3, -1), slice(1, 3))
+    assert (obs_thwc[1][icon0][..., 3] == 200).all() and not obs_thwc[1, ..., 4].any()   # slot 0 rose by 200
+    assert (obs_thwc[2][icon0][..., 4] == 200).all()                   # then fell: both are remembered
+    assert np.array_equal(obs_thwc[3, ..., 3:], obs_thwc[2, ..., 3:])  # a still step adds nothing
+    icon1 = (slice(-3, -1), slice(9, 11))
+    assert (obs_thwc[4][icon1][..., 3] == 200).all() and (obs_thwc[4][icon0][..., 3] == 200).all()
+    env = EventMemory(ScriptedFrames(frames_thwc), BAND)
+    env.reset()
+    env.step(0)
+    assert not env.reset()[0][..., 3:].any()
+    with pytest.raises(ValueError, match="rows"):
+        EventMemory(ScriptedFrames(frames_thwc), SIDE + 1)
+
+
+def test_crafter_with_event_memory_keeps_its_frames_and_the_policy_reads_only_them():
+    plain, remembering = make_env(EnvConfig(), seed=3), make_env(EnvConfig(event_memory=True), seed=3)
+    assert remembering.observation_space.shape == (64, 64, 5) and crafter_band_rows(64) == 15
+    a, _ = plain.reset(seed=3)
+    b, _ = remembering.reset(seed=3)
+    frames, obs = [a], [b]
+    rng = np.random.default_rng(3)
+    for action in rng.integers(0, 17, 120):
+        frames.append(plain.step(int(action))[0])
+        obs.append(remembering.step(int(action))[0])
+    frames_thwc, obs_thwc = np.stack(frames), np.stack(obs)
+    assert np.array_equal(obs_thwc[..., :3], frames_thwc)
+    assert not obs_thwc[:, :-15, :, 3:].any() and obs_thwc[-1, -15:, :, 3:].any()   # food, drink ran down
+    policy = make_policy(PolicyConfig(), plain.action_space).eval()
+    first_bt = torch.zeros(1, 8, dtype=torch.bool)
+    with torch.no_grad():
+        out_rgb, _ = policy(torch.from_numpy(frames_thwc[None, -8:]), first_bt, policy.initial_state(1))
+        out_mem, _ = policy(torch.from_numpy(obs_thwc[None, -8:]), first_bt, policy.initial_state(1))
+    assert all(torch.equal(out_rgb.logp[k], out_mem.logp[k]) for k in out_rgb.logp)
+    assert torch.equal(out_rgb.value, out_mem.value)
+    with pytest.raises(ConfigError, match="env.event_memory"):
+        EnvConfig(spec="CartPole-v1", event_memory=True).validate()
+    assert EnvConfig(event_memory=True).obs_channels == 5 and EnvConfig().obs_channels == 3
+
+
+def _episode_clips(memory: bool, rng: np.random.Generator) -> dict[str, tuple[np.ndarray, float]]:
+    """3-step clips of an episode where a slot's icon appears, goes, and appears again, with the teacher's return:
+    an icon's first appearance in the episode pays 1, a repeat 0, a clip where nothing changes 0."""
+    slot = int(rng.integers(2))
+    held_t = [set(), set(), {slot}, {slot}, set(), set(), {slot}, {slot}, set(), set()]
+    obs_thwc = _play(_frames(held_t, rng))
+    if not memory:
+        obs_thwc = obs_thwc[..., :3]
+    return {"first": (obs_thwc[1:4], 1.0), "repeat": (obs_thwc[5:8], 0.0), "still": (obs_thwc[8:10], 0.0)}
+
+
+def _return(trainer: RewardTrainer, obs_thwc: np.ndarray) -> float:
+    with torch.no_grad():
+        rewards_mn = trainer.ensemble.member_rewards(torch.from_numpy(obs_thwc), [len(obs_thwc)])
+        return float(segment_returns(rewards_mn, [len(obs_thwc)], "transition"))
+
+
+@pytest.mark.parametrize("memory", [True, False])
+def test_a_reward_net_with_event_memory_tells_a_first_time_from_a_repeat_and_one_without_cannot(memory):
+    torch.manual_seed(0)
+    torch.set_num_threads(1)
+    cfg = RewardConfig(arch="inventory", form="transition", ensemble_size=1, batch_size=16, min_prefs=4,
+                       random_response=0.0, arch_kwargs=json.dumps({"hud_rows": BAND, "hud_cells": [1, 2]}))
+    kwargs = net_kwargs(cfg, SIDE, 5 if memory else 3)
+    assert kwargs.get("in_channels") == (10 if memory else None)   # 6, the RGB pair, is the ensemble's default
+    trainer = RewardTrainer(cfg, kwargs, seed=0)
+    rng = np.random.default_rng(1)
+    for seq in range(1, 201):
+        clips = _episode_clips(memory, rng)
+        a, b = rng.choice(list(clips), 2, replace=False)
+        (obs_a, ret_a), (obs_b, ret_b) = clips[a], clips[b]
+        trainer.add(PreferenceSample(seq=seq, obs_a_thwc=obs_a, obs_b_thwc=obs_b,
+                                     mu=0.5 if ret_a == ret_b else float(ret_a > ret_b),
+                                     true_return_a=ret_a, true_return_b=ret_b))
+    for _ in range(300):
+        trainer.train_step()
+    trainer.ensemble.eval()
+    rng = np.random.default_rng(2)
+    first_minus_repeat = []
+    for _ in range(40):
+        clips = _episode_clips(memory, rng)
+        first_minus_repeat.append(_return(trainer, clips["first"][0]) - _return(trainer, clips["repeat"][0]))
+    if memory:   # the repeat's frames show the icon's earlier rise, so the net pays it less
+        assert min(first_minus_repeat) > 0.5, first_minus_repeat
+    else:        # the same icon appearing on the same band: the same return, whatever the net learned
+        assert max(map(abs, first_minus_repeat)) < 1e-5, first_minus_repeat
