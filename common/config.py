@@ -75,20 +75,26 @@ class EnvConfig:
     size: int = 64          # model-input frame side (crafter: 64)
     view_size: int = 256    # side of frames rendered for people (segments' viewing clips)
     max_episode_steps: int = 10000  # episode cap (crafter's own default)
-    event_memory: bool = False  # crafter: 2 more frame channels, where the inventory band has brightened and darkened
-                                # so far this episode (common/envs/event_memory.py), for the reward net; the policy
-                                # reads the RGB channels only
+    event_memory: str = "off"   # on | off | auto (on for crafter): 2 more frame channels, where crafter's inventory
+                                # band has brightened and darkened so far this episode (common/envs/event_memory.py),
+                                # for the reward net; the policy reads the RGB channels only
 
     def validate(self) -> None:
         if self.size < 8 or self.view_size < 8:
             raise ConfigError("env.size / env.view_size must be >= 8")
-        if self.event_memory and self.spec != "crafter":
+        if self.event_memory not in ("on", "off", "auto"):
+            raise ConfigError(f"env.event_memory: expected on|off|auto, got {self.event_memory!r}")
+        if self.event_memory == "on" and self.spec != "crafter":
             raise ConfigError(f"env.event_memory: only crafter has an inventory band to remember, not {self.spec!r}")
+
+    @property
+    def remembers_events(self) -> bool:
+        return self.spec == "crafter" and self.event_memory in ("on", "auto")
 
     @property
     def obs_channels(self) -> int:
         """Channels of the model-input frames: RGB, and the event memory's two where it is on."""
-        return 3 + 2 * bool(self.event_memory)
+        return 3 + 2 * self.remembers_events
 
 
 @dataclass

@@ -80,7 +80,7 @@ def test_memory_channels_hold_the_bands_largest_rise_and_fall_so_far_and_a_reset
 
 
 def test_crafter_with_event_memory_keeps_its_frames_and_the_policy_reads_only_them():
-    plain, remembering = make_env(EnvConfig(), seed=3), make_env(EnvConfig(event_memory=True), seed=3)
+    plain, remembering = make_env(EnvConfig(), seed=3), make_env(EnvConfig(event_memory="on"), seed=3)
     assert remembering.observation_space.shape == (64, 64, 5) and crafter_band_rows(64) == 15
     a, _ = plain.reset(seed=3)
     b, _ = remembering.reset(seed=3)
@@ -99,9 +99,14 @@ def test_crafter_with_event_memory_keeps_its_frames_and_the_policy_reads_only_th
         out_mem, _ = policy(torch.from_numpy(obs_thwc[None, -8:]), first_bt, policy.initial_state(1))
     assert all(torch.equal(out_rgb.logp[k], out_mem.logp[k]) for k in out_rgb.logp)
     assert torch.equal(out_rgb.value, out_mem.value)
-    with pytest.raises(ConfigError, match="env.event_memory"):
-        EnvConfig(spec="CartPole-v1", event_memory=True).validate()
-    assert EnvConfig(event_memory=True).obs_channels == 5 and EnvConfig().obs_channels == 3
+    with pytest.raises(ConfigError, match="env.event_memory: only crafter"):
+        EnvConfig(spec="CartPole-v1", event_memory="on").validate()
+    with pytest.raises(ConfigError, match="env.event_memory: expected on\\|off\\|auto"):
+        EnvConfig(event_memory="yes").validate()
+    EnvConfig(spec="CartPole-v1", event_memory="auto").validate()
+    assert EnvConfig(spec="CartPole-v1", event_memory="auto").obs_channels == 3
+    assert EnvConfig(event_memory="on").obs_channels == EnvConfig(event_memory="auto").obs_channels == 5
+    assert EnvConfig(event_memory="off").obs_channels == 3
 
 
 def _episode_clips(memory: bool, rng: np.random.Generator) -> dict[str, tuple[np.ndarray, float]]:

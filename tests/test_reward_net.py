@@ -164,3 +164,32 @@ def test_inventory_net_refuses_a_whole_frame_setting_with_an_error_that_names_th
     with pytest.raises(ValueError, match="still_zero needs"):
         build_reward_net("inventory", in_channels=5, still_zero=True)   # one frame with its memory: no pair
     assert build_reward_net("inventory", in_channels=10).still_zero     # a pair of frames with their memory
+
+
+def test_view_saturation_sees_crafters_sleep_and_pays_a_wake_up_that_the_band_does_not_show():
+    from common.config import EnvConfig
+    from common.envs import make_env
+    from common.models.reward_net import build_reward_net
+    env = make_env(EnvConfig(), seed=0)
+    awake, _ = env.reset(seed=0)
+    player = env.unwrapped._env._player
+    player.inventory["energy"] = 3                      # tired enough to sleep
+    asleep = env.step(6)[0]                             # sleep: Crafter greys the view
+    player.inventory["energy"] = 9
+    woken, _, _, _, info = env.step(0)                  # full energy: the player wakes (an achievement)
+    assert player.achievements["wake_up"] == 1
+    net = build_reward_net("inventory", in_channels=6, view_saturation=True).eval()
+    saturation = net._saturation(torch.from_numpy(np.stack([np.concatenate([asleep, woken], -1),
+                                                            np.concatenate([awake, awake], -1)])))
+    assert saturation[0, 0] < 0.2 and saturation[0, 1] > 0.5 and saturation[1, 0] > 0.5
+    torch.manual_seed(0)
+    grey = torch.randint(0, 256, (2, 64, 64, 3), dtype=torch.uint8)
+    grey[:, :49] = grey[:, :49, :, :1]                  # a grey view above an unchanged band
+    colour = grey.clone()
+    colour[:, :49, :, 0] = 255 - colour[:, :49, :, 0]
+    plain = build_reward_net("inventory", in_channels=6).eval()
+    with torch.no_grad():
+        assert plain(torch.cat([grey, colour], -1)).abs().max() < 1e-6      # the band alone: nothing happened
+        assert net(torch.cat([grey, colour], -1)).abs().min() > 0           # the view's colour came back
+        assert net(torch.cat([colour, colour], -1)).abs().max() < 1e-6      # still step: 0 as ever
+    assert net.head[1].in_features == plain.head[1].in_features + 2       # o_t's and o_{t+1}'s
