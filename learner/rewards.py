@@ -123,9 +123,9 @@ class ChunkRewards:
 class RewardSource(ChunkRewards):
     """The shell: follows ``weights/reward`` (``reward=model``) and swaps in a scorer per new version."""
 
-    def __init__(self, node: Node, mode: str, device: str, disagreement_coef: float = 0.0):
+    def __init__(self, node: Node, mode: str, device: str, disagreement_coef: float = 0.0, frame_channels: int = 3):
         super().__init__(mode, disagreement_coef)
-        self.node, self.device = node, device
+        self.node, self.device, self.frame_channels = node, device, frame_channels
         self._follower = WeightsFollower(node, "reward") if mode == "model" else None
         self._last_query = -float("inf")
 
@@ -137,10 +137,13 @@ class RewardSource(ChunkRewards):
             force = True
         if force:
             self._last_query = time.monotonic()
-        from reward_service.scoring import RewardScorer
+        from reward_service.scoring import RewardScorer, RewardWeightsError
 
         def load(blob) -> RewardScorer:   # RewardWeightsError: refused by the follower, counted
             scorer = RewardScorer.from_weights(blob.blob, device=self.device)
+            if scorer.ensemble.frame_channels != self.frame_channels:
+                raise RewardWeightsError(f"reward weights: nets for frames of {scorer.ensemble.frame_channels} "
+                                         f"channels, the env's have {self.frame_channels} (env.event_memory)")
             scorer.version = blob.version
             return scorer
         scorer = self._follower.poll(force_query=force, timeout=2.0, load=load)

@@ -195,7 +195,7 @@ class LearnerShell:
         inbox = node.subscribe(node.keys.traj_all(), TrajChunk, capacity=max(8, 2 * lc.batch_chunks),
                                when_full="block")           # BLOCK: nothing lost before the learner sees it
         self.weights = WeightsPublisher(node, "policy")
-        self.rewards = RewardSource(node, lc.reward, lc.device, lc.reward_disagreement_coef)
+        self.rewards = RewardSource(node, lc.reward, lc.device, lc.reward_disagreement_coef, cfg.env.obs_channels)
         self.seed_gate = SeedGate(lc.wait_for_labels) if lc.wait_for_labels > 0 else None
         self.publish()
         self.rewards.refresh(force=True)

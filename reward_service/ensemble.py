@@ -52,6 +52,12 @@ class RewardEnsemble(nn.Module):
     def n_members(self) -> int:
         return len(self.members)
 
+    @property
+    def frame_channels(self) -> int:
+        """Channels of the frames the nets score: 3 (RGB), or 5 with env.event_memory's."""
+        in_channels = int(self.arch_kwargs.get("in_channels", input_channels(self.form)))
+        return in_channels // 2 if self.form == "transition" else in_channels
+
     def member_rewards(self, frames_nhwc: torch.Tensor, lengths: list[int] | None = None) -> torch.Tensor:
         """Raw per-frame rewards of every member -> [M, N]; ``lengths`` cut the frames into runs of consecutive
         frames (the transition form pairs each frame with the next one of its run; None = one run)."""

@@ -73,7 +73,14 @@ class RewardTrainer:
     # ------------------------------------------------------------------ data
     def add(self, sample: PreferenceSample) -> None:
         """Add one preference (in sequence order).  One at or below ``last_seq`` (a replay refilling the buffer
-        after a restart) is buffered but neither counts as new nor earns training steps."""
+        after a restart) is buffered but neither counts as new nor earns training steps. ValueError for frames
+        the nets do not take (another frame size: the buffer's check; other channels, e.g. with and without
+        env.event_memory: this one)."""
+        channels = self.ensemble.frame_channels
+        for frames in (sample.obs_a_thwc, sample.obs_b_thwc):
+            if getattr(frames, "ndim", 0) == 4 and frames.shape[-1] != channels:
+                raise ValueError(f"preference {sample.seq}: frames of {frames.shape[-1]} channels, the reward nets "
+                                 f"take {channels} (env.event_memory must agree across services)")
         self.buffer.add(sample)
         if sample.seq > self.last_seq:
             self.last_seq = sample.seq

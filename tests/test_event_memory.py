@@ -155,3 +155,16 @@ def test_a_reward_net_with_event_memory_tells_a_first_time_from_a_repeat_and_one
         assert min(first_minus_repeat) > 0.5, first_minus_repeat
     else:        # the same icon appearing on the same band: the same return, whatever the net learned
         assert max(map(abs, first_minus_repeat)) < 1e-5, first_minus_repeat
+
+
+def test_a_reward_trainer_refuses_frames_of_other_channels_than_its_nets_take():
+    cfg = RewardConfig(arch="inventory", form="transition", ensemble_size=1,
+                       arch_kwargs=json.dumps({"hud_rows": BAND, "hud_cells": [1, 2]}))
+    remembering, plain = RewardTrainer(cfg, net_kwargs(cfg, SIDE, 5)), RewardTrainer(cfg, net_kwargs(cfg, SIDE))
+    assert remembering.ensemble.frame_channels == 5 and plain.ensemble.frame_channels == 3
+    clips = _episode_clips(True, np.random.default_rng(0))
+    sample = PreferenceSample(seq=1, obs_a_thwc=clips["first"][0], obs_b_thwc=clips["repeat"][0], mu=1.0)
+    with pytest.raises(ValueError, match="5 channels, the reward nets take 3"):
+        plain.add(sample)
+    remembering.add(sample)
+    assert len(plain.buffer) == 0 and len(remembering.buffer) == 1

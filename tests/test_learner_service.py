@@ -196,6 +196,10 @@ def test_reward_source_scores_with_the_newest_reward_weights(bus):
         np.testing.assert_allclose(got, expected, rtol=1e-5, atol=1e-5)
         assert not np.allclose(got, 7.0)                          # the env reward is never used in model mode
     assert [r.tolist() for r in RewardSource(learner_node, "env", "cpu").rewards(chunks)] == [[7.0] * 4] * 2
+    remembering = RewardSource(learner_node, "model", "cpu", frame_channels=5)   # env.event_memory's frames
+    remembering.refresh(force=True)                          # nets for RGB frames: refused, nothing scored wrongly
+    assert remembering.version == 0 and not remembering.ready
+    assert any(k.endswith("/weights_unusable") for k in learner_node.counters.snapshot())
 
 
 def _publish_reward(publisher, version: int, pref_seq: int) -> None:
