@@ -155,7 +155,7 @@ def record(env, policy, out_dir: Path, episodes: int, max_steps: int, seed: int,
         ret, wood, info = 0.0, 0, {}
         for t in range(max_steps):
             action = policy.act(env, obs) if isinstance(policy, CheckpointPolicy) else policy.act(env)
-            writer.add(obs, action)
+            writer.add(obs[..., :3], action)   # the RGB frame (env.event_memory's channels are the reward net's)
             obs, reward, terminated, truncated, info = env.step(action)
             ret += reward
             wood = max(wood, int(info.get("inventory", {}).get("wood", 0)))

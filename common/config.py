@@ -75,7 +75,7 @@ class EnvConfig:
     size: int = 64          # model-input frame side (crafter: 64)
     view_size: int = 256    # side of frames rendered for people (segments' viewing clips)
     max_episode_steps: int = 10000  # episode cap (crafter's own default)
-    event_memory: str = "off"   # on | off | auto (on for crafter): 2 more frame channels, where crafter's inventory
+    event_memory: str = "auto"  # on | off | auto (on for crafter): 2 more frame channels, where crafter's inventory
                                 # band has brightened and darkened so far this episode (common/envs/event_memory.py),
                                 # for the reward net; the policy reads the RGB channels only
 

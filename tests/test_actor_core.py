@@ -31,7 +31,7 @@ def test_segments_start_anywhere_in_an_episode_at_the_configured_mean_rate(worke
         chunks, segments = core.collect_chunk()
         starts += [s.start_step for s in segments]
         assert all(s.obs_thwc.shape[0] == 8 and s.view_thwc.shape == (8, 256, 256, 3) for s in segments)
-        assert [c.obs_thwc.shape for c in chunks] == [(64, 64, 64, 3)] * 2
+        assert [c.obs_thwc.shape for c in chunks] == [(64, 64, 64, 5)] * 2     # RGB + env.event_memory's 2
     assert core.episodes.returns and len(core.episodes.returns) == len(core.episodes.lengths)   # ends reset
     core.envs.close()
     steps_per_env = 8 * 64

@@ -33,7 +33,7 @@ def test_actor_streams_chunks_and_follows_weights(bus):
     first = chunks.get(timeout=60)
     assert first is not None, bus.log("actor")
     key, chunk = first
-    assert key == "traj/actor-7" and chunk.policy_version == 2 and chunk.obs_thwc.shape == (16, 64, 64, 3)
+    assert key == "traj/actor-7" and chunk.policy_version == 2 and chunk.obs_thwc.shape == (16, 64, 64, 5)
     assert chunk.first_t[0] and chunk.state_arrays and chunk.action_heads == ["action"]
     assert np.all(chunk.behaviour_logp_t <= 0)
     weights.publish(3, pack_state(state_dict, {"version": "3"}))
@@ -46,7 +46,7 @@ def test_actor_streams_chunks_and_follows_weights(bus):
             break
     assert 3 in versions
     seg = segments.get(timeout=30)
-    assert seg is not None and seg[1].obs_thwc.shape == (5, 64, 64, 3)
+    assert seg is not None and seg[1].obs_thwc.shape == (5, 64, 64, 5)
     assert decode_webm(seg[1].view_webm).shape == (5, 256, 256, 3)      # the clip, encoded by the actor
     assert np.isclose(seg[1].true_return, seg[1].env_reward_t.sum())
     assert _wait_counter(stats, "policy_version", 3)

@@ -27,7 +27,7 @@ def test_tree_chopper_collects_wood_and_files_read_back(tmp_path):
     assert len(reader) == rows[0]["steps"]
     steps = list(reader)
     first_obs, _ = make_env("crafter", seed=0).reset(seed=3 * 100_000)
-    assert np.array_equal(steps[0][0], first_obs)                      # lossless: the pixels the policy saw
+    assert np.array_equal(steps[0][0], first_obs[..., :3])   # lossless: the RGB pixels the policy saw
     actions = [a["action"] for _, a in steps]
     assert actions.count(record.DO) >= 1 and set(actions) <= {0, 1, 2, 3, 4, 5}
 

@@ -80,7 +80,7 @@ def test_memory_channels_hold_the_bands_largest_rise_and_fall_so_far_and_a_reset
 
 
 def test_crafter_with_event_memory_keeps_its_frames_and_the_policy_reads_only_them():
-    plain, remembering = make_env(EnvConfig(), seed=3), make_env(EnvConfig(event_memory="on"), seed=3)
+    plain, remembering = make_env(EnvConfig(event_memory="off"), seed=3), make_env(EnvConfig(), seed=3)
     assert remembering.observation_space.shape == (64, 64, 5) and crafter_band_rows(64) == 15
     a, _ = plain.reset(seed=3)
     b, _ = remembering.reset(seed=3)

@@ -170,7 +170,7 @@ def test_view_saturation_sees_crafters_sleep_and_pays_a_wake_up_that_the_band_do
     from common.config import EnvConfig
     from common.envs import make_env
     from common.models.reward_net import build_reward_net
-    env = make_env(EnvConfig(), seed=0)
+    env = make_env(EnvConfig(event_memory="off"), seed=0)     # RGB frames: the net's pair is 6 channels
     awake, _ = env.reset(seed=0)
     player = env.unwrapped._env._player
     player.inventory["energy"] = 3                      # tired enough to sleep

@@ -69,6 +69,7 @@ def configure(bus):
     rc.batch_size, rc.eval_every, rc.publish_every, rc.steps_per_pref = 8, 5, 10, 2
     rc.min_prefs, rc.val_fraction, rc.checkpoint_every_s, rc.figure_every = 4, 0.2, 0.3, 1
     bus.cfg.env.size = 16
+    bus.cfg.env.event_memory = "off"   # the known-reward task's RGB frames
 
 
 def test_kill9_and_restart_lose_no_preference(bus):
