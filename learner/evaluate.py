@@ -64,6 +64,12 @@ def main(argv: list[str]) -> int:
         scorer = newest_reward_scorer(cfg.run.run_dir, cfg)
     except Exception as exc:   # a reward checkpoint of another architecture, or a damaged file
         parser.error(f"{Path(cfg.run.run_dir) / 'reward' / 'checkpoint.pt'}: cannot load the reward model: {exc}")
+    # a model of RGB frames (trained without env.event_memory) scores the RGB channels; one that reads the memory
+    # needs it from the env
+    channels = scorer.ensemble.frame_channels if scorer is not None else 0
+    if channels > cfg.env.obs_channels:
+        parser.error(f"the reward model reads frames of {channels} channels (env.event_memory's), the env here gives "
+                     f"{cfg.env.obs_channels}: set env.event_memory=auto")
     torch.set_num_threads(1)   # one frame at a time, as the actors step: more threads only contend (3x slower here)
     env = make_env(cfg.env, seed=args.seed)
     spec = "random" if args.random else (args.checkpoint or cfg.run.run_dir)
@@ -83,7 +89,7 @@ def main(argv: list[str]) -> int:
         ep = rollout(env, agent, args.seed + k, cfg.env.max_episode_steps, on_view=writer.write if writer else None)
         if writer:
             writer.close()
-        pred_t = scorer.score_episode(ep.obs_thwc) if scorer is not None else None
+        pred_t = scorer.score_episode(ep.obs_thwc[..., :channels]) if scorer is not None else None
         entry = episode_entry(k, ep, video, pred_t)
         if pred_t is not None:
             predicted.append(pred_t)

@@ -36,7 +36,7 @@ def test_workers_step_every_env_render_views_where_asked_and_reset_where_an_epis
             assert len(steps) == 3
             assert steps[0].view_hwc is None and steps[2].view_hwc is None
             assert steps[1].view_hwc.shape == (cfg.view_size, cfg.view_size, 3)
-            assert all(s.obs_hwc.shape == (cfg.size, cfg.size, 3) and s.obs_hwc.dtype == np.uint8 for s in steps)
+            assert all(s.obs_hwc.shape == (cfg.size, cfg.size, cfg.obs_channels) and s.obs_hwc.dtype == np.uint8 for s in steps)
             ended = [s.truncated for s in steps]
             assert ended == [t == 19] * 3, (t, ended)
             if t == 19:

@@ -69,7 +69,7 @@ def test_crafter_score_on_hand_made_success_rates():
         success_rates([["fly"]])
 
 
-def _tiny_run(tmp_path, reward_version: int | None = None):
+def _tiny_run(tmp_path, reward_version: int | None = None, reward_frame_channels: int = 3):
     cfg = Config()
     cfg.policy.hidsize, cfg.policy.n_blocks, cfg.policy.heads, cfg.policy.memory_len = 32, 1, 2, 8
     cfg.policy.impala_chans, cfg.policy.cnn_outsize = [4, 8, 8], 32
@@ -81,7 +81,8 @@ def _tiny_run(tmp_path, reward_version: int | None = None):
     save_checkpoint(tmp_path, {"learner": {"policy": policy.state_dict()}}, version=3)
     if reward_version is not None:
         from reward_service.trainer import RewardTrainer, net_kwargs
-        trainer = RewardTrainer(cfg.reward, net_kwargs(cfg.reward, cfg.env.size))
+        # 3: a model of RGB frames, as runs trained before env.event_memory (on here) have
+        trainer = RewardTrainer(cfg.reward, net_kwargs(cfg.reward, cfg.env.size, reward_frame_channels))
         trainer.version = reward_version
         (tmp_path / "reward").mkdir()
         torch.save(trainer.state_dict(), tmp_path / "reward" / "checkpoint.pt")
@@ -141,6 +142,13 @@ def test_eval_with_a_damaged_reward_checkpoint_fails_naming_it(tmp_path):
                            "--episodes", "1"], capture_output=True, text=True, timeout=300, cwd=ROOT)
     assert done.returncode == 2 and "cannot load the reward model" in done.stderr
     assert str(tmp_path / "reward" / "checkpoint.pt") in done.stderr
+
+
+def test_a_reward_model_of_event_memory_frames_needs_them_from_the_env(tmp_path):
+    _tiny_run(tmp_path, reward_version=1, reward_frame_channels=5)
+    done = subprocess.run([sys.executable, str(ROOT / "launch.py"), "eval", "--run-dir", str(tmp_path), "--episodes",
+                           "1", "--set", "env.event_memory=off"], capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert done.returncode == 2 and "frames of 5 channels" in done.stderr and "env.event_memory" in done.stderr
 
 
 def test_the_reward_model_is_rebuilt_as_its_checkpoint_records_it_not_as_todays_config(tmp_path):

@@ -118,8 +118,8 @@ def test_the_learner_shell_scores_chunks_as_they_arrive(bus):
     inbox = node.subscribe(node.keys.traj_all(), TrajChunk, capacity=8, when_full="block")
     actor = InProcessActor(bus)
     rng = np.random.default_rng(4)
-    scorer = _scorer(1, 0, rng.integers(0, 256, (32, *obs_shape), np.uint8), kwargs={"channels": [8, 8],
-                                                                                     "hidden": 16})
+    scorer = _scorer(1, 0, rng.integers(0, 256, (32, *obs_shape), np.uint8),
+                     kwargs={"channels": [8, 8], "hidden": 16, "in_channels": obs_shape[-1]})   # the env's frames
     rewards = ChunkRewards("model")
     rewards.set_scorer(scorer)
     pool = ChunkPool(node, inbox, intake, BatchSelector(learner.cfg.max_policy_lag),

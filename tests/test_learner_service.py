@@ -202,11 +202,12 @@ def test_reward_source_scores_with_the_newest_reward_weights(bus):
     assert any(k.endswith("/weights_unusable") for k in learner_node.counters.snapshot())
 
 
-def _publish_reward(publisher, version: int, pref_seq: int) -> None:
+def _publish_reward(publisher, version: int, pref_seq: int, frame_channels: int = 3) -> None:
     from reward_service.ensemble import RewardEnsemble
     from reward_service.normalise import RewardNormaliser
     from reward_service.scoring import export_weights
-    ensemble = RewardEnsemble("small", {"input_hw": 64, "channels": [4, 4], "hidden": 8}, 1, seed=version)
+    ensemble = RewardEnsemble("small", {"input_hw": 64, "channels": [4, 4], "hidden": 8, "in_channels": frame_channels},
+                              1, seed=version)
     publisher.publish(version, export_weights(ensemble, RewardNormaliser(1), version, pref_seq=pref_seq))
 
 
@@ -265,7 +266,7 @@ def test_learner_trains_nothing_until_the_first_reward_model(bus):
     assert actor.versions == [0] and not (metrics_file.exists() and metrics_file.read_text()), bus.log("learner-wait")
 
     publisher = WeightsPublisher(bus.node("reward", "r0"), "reward")
-    _publish_reward(publisher, 1, pref_seq=5)
+    _publish_reward(publisher, 1, pref_seq=5, frame_channels=bus.cfg.env.obs_channels)   # the env's frames
     assert _wait(lambda: actor.versions[-1] >= 2, 60, actor.send_chunk), bus.log("learner-wait")
     learner.terminate()
     assert learner.wait(timeout=30) == 0, bus.log("learner-wait")
