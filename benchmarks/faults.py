@@ -77,6 +77,7 @@ class Probe:
         self.db_path = Path(cfg.run.run_dir) / "preference" / "preferences.sqlite"
         self._acked: dict[str, float] = {}            # labeller incarnation -> labels_acked
         self._learner_seen: list[tuple[str, float]] = []   # (incarnation, env_steps) in arrival order
+        self._incarnation: dict[str, str] = {}             # service -> incarnation of its newest stats
         self.session.declare_subscriber(self.keys.stats_all(), self._on_stats)
 
     def _on_stats(self, sample) -> None:
@@ -86,6 +87,7 @@ class Probe:
         except WireError:
             return
         incarnation = msg.text.get("incarnation", "")
+        self._incarnation[msg.service] = incarnation
         if msg.service == "label":
             self._acked[incarnation] = max(self._acked.get(incarnation, 0.0), msg.counters.get("labels_acked", 0.0))
         if msg.service == "learner":
@@ -96,6 +98,9 @@ class Probe:
 
     def acked(self) -> int:
         return int(sum(self._acked.values()))
+
+    def incarnation(self, service: str) -> str:
+        return self._incarnation.get(service, "")
 
     def learner_incarnation(self) -> str:
         return self._learner_seen[-1][0] if self._learner_seen else ""
@@ -153,14 +158,17 @@ def warm(probe: Probe, timeout: float) -> bool:
 def one_fault(name: str, probe: Probe, kill, expect_alive: list[str], timeout: float, after: float) -> dict:
     steps_before = probe.value("learner", "env_steps")
     labels_before, seq_before = probe.db()
-    learner_inc = probe.learner_incarnation()
+    learner_inc, reward_inc = probe.learner_incarnation(), probe.incarnation("reward")
     killed_at = time.monotonic()
     kill()
 
     def recovered() -> bool:
         alive = probe.alive()
+        # a killed reward service's last stats still stand until its successor reports: read the successor's
+        reward_restarted = name != "reward" or probe.incarnation("reward") != reward_inc
         return (all(ALIVE[s] in alive for s in expect_alive) and probe.value("learner", "env_steps") > steps_before
-                and probe.db()[0] > labels_before and probe.value("reward", "last_seq") >= seq_before)
+                and probe.db()[0] > labels_before and reward_restarted
+                and probe.value("reward", "last_seq") >= seq_before)
     ok = wait_for(recovered, timeout, interval=0.5)
     seconds = time.monotonic() - killed_at
     reward_steps, reward_prefs = probe.value("reward", "train_steps"), probe.value("reward", "prefs_trained")
