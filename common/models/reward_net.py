@@ -37,6 +37,12 @@ def _frames_to_input(frames_nhwc: torch.Tensor, input_hw: int, channels: int = 3
     return x_nchw
 
 
+def stacked_frames(in_channels: int) -> int:
+    """Frames stacked in a net input of ``in_channels``: two (the transition form: 6, or 10 with env.event_memory's
+    channels), else one; each frame's first 3 channels are RGB."""
+    return 2 if in_channels >= 6 and in_channels % 2 == 0 else 1
+
+
 class ThesisRewardNet(nn.Module):
     """The thesis' reward predictor (§3.3.3), layer for layer (vpt-notes §3.4)."""
 
@@ -70,10 +76,8 @@ class SmallRewardNet(nn.Module):
                  view_saturation: bool = False):
         super().__init__()
         self.input_hw, self.in_channels = input_hw, in_channels
-        # frames stacked in the input: two (the transition form: 6, or 10 with env.event_memory) or one, whose
-        # first 3 channels are RGB
-        self.n_frames = 2 if in_channels >= 6 and in_channels % 2 == 0 else 1
-        if still_zero and (in_channels < 6 or in_channels % 2):
+        self.n_frames = stacked_frames(in_channels)
+        if still_zero and self.n_frames != 2:
             raise ValueError("still_zero needs the two stacked frames of reward.form=transition (6 or 10 channels)")
         # still_zero: g(o_t, o_{t+1}) − g(o_t, o_t), so a step that changes nothing the net sees pays 0
         self.still_zero = bool(still_zero)
@@ -163,7 +167,7 @@ class InventoryRewardNet(SmallRewardNet):
         if hud_rows is None:
             hud_rows = input_hw - 7 * (input_hw // 9)    # below Crafter's 9 × 7-unit local view
         if still_zero is None:                            # where the form shows the net both frames of a step
-            still_zero = in_channels >= 6 and in_channels % 2 == 0
+            still_zero = stacked_frames(in_channels) == 2
         super().__init__(input_hw=input_hw, channels=[], in_channels=in_channels, hud_rows=hud_rows,
                          hud_channels=hud_channels, hidden=hidden, still_zero=still_zero, **kwargs)
 
