@@ -305,6 +305,19 @@ def _mean(results: list[dict], name: str, key: str = "mean_return") -> float:
     return sum(values) / len(values) if values else math.nan
 
 
+def _seeds(results: list[dict], name: str) -> set:
+    return {r.get("seed") for r in results if r["arm"] == name}
+
+
+def _mean_at_seeds(results: list[dict], name: str, seeds: set) -> float:
+    """``name``'s mean over the runs at ``seeds``, each seed it lacks standing in at its mean over all its runs:
+    an arm is judged against true-reward PPG at the seeds it ran at, not at seeds only PPG ran at."""
+    everywhere = _mean(results, name)
+    values = [_mean([r for r in results if r.get("seed") == seed], name) for seed in seeds]
+    values = [everywhere if math.isnan(v) else v for v in values]
+    return sum(values) / len(values) if values else everywhere
+
+
 def _round(x: float, digits: int | None):
     return None if math.isnan(x) else round(x, digits)
 
@@ -343,11 +356,12 @@ def summarise(results: list[dict], random_score: dict, labels: list[int], tag: s
     """The result line's fields: per arm its means over seeds and its normalised ratio (arm − random) ÷
     (true-reward − random), per seed and with its standard error (``by_seed``); the headline ratio (oracle,
     largest budget, disagreement); disagreement ≥ random."""
-    low, high = random_score["mean_return"], _mean(results, "true-reward")
+    low = random_score["mean_return"]
     names = sorted({r["arm"] for r in results}, key=[r["arm"] for r in results].index)
     table = {}
     for name in names:
         ratios, se = by_seed(results, name, random_score)
+        high = _mean_at_seeds(results, "true-reward", _seeds(results, name))   # PPG at the arm's own seeds
         table[name] = {"mean_return": _round(_mean(results, name), 3),
                        "crafter_score": _round(_mean(results, name, "crafter_score"), 3),
                        "labels_stored": _round(_mean(results, name, "labels_stored"), None),
@@ -357,9 +371,12 @@ def summarise(results: list[dict], random_score: dict, labels: list[int], tag: s
                        "normalised_by_seed": ratios, "normalised_se": se}
     top, suffix = max(labels), f"+{tag}" if tag else ""
     headline = table.get(f"oracle-{top}-disagreement{suffix}", {}).get("normalised")
-    dis_vs_random = {n: table[f"oracle-{n}-disagreement{suffix}"]["mean_return"] >=
-                     table[f"oracle-{n}-random{suffix}"]["mean_return"] for n in labels
-                     if f"oracle-{n}-disagreement{suffix}" in table and f"oracle-{n}-random{suffix}" in table}
+    dis_vs_random = {}
+    for n in labels:   # at the seeds where both ran
+        dis, rnd = f"oracle-{n}-disagreement{suffix}", f"oracle-{n}-random{suffix}"
+        both = _seeds(results, dis) & _seeds(results, rnd)
+        if both:
+            dis_vs_random[n] = _mean_at_seeds(results, dis, both) >= _mean_at_seeds(results, rnd, both)
     return {"ratio": headline if headline is not None else math.nan, "disagreement_ge_random": dis_vs_random,
             "random_return": low, "random_crafter_score": random_score.get("crafter_score"), "table": table}
 

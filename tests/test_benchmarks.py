@@ -212,6 +212,22 @@ def test_label_efficiency_ratio_per_seed_against_that_seeds_true_reward_with_its
     assert table["true-reward"]["normalised_by_seed"] == {0: 1.0, 1: 1.0} and table["true-reward"]["normalised_se"] == 0.0
 
 
+def test_label_efficiency_judges_an_arm_at_the_seeds_it_ran_at():
+    """An arm run at fewer seeds than true-reward PPG is normalised against PPG at its seeds, and disagreement is
+    set against random selection at the seeds both ran at, not at means over different seeds."""
+    import label_efficiency as le
+    results = [{"arm": "true-reward", "seed": 0, "mean_return": 3.0},
+               {"arm": "true-reward", "seed": 1, "mean_return": 5.0},
+               {"arm": "oracle-100-disagreement", "seed": 0, "mean_return": 2.0},
+               {"arm": "oracle-100-disagreement", "seed": 1, "mean_return": 4.0},
+               {"arm": "oracle-100-random", "seed": 1, "mean_return": 3.5},
+               {"arm": "oracle-50-disagreement", "seed": 0, "mean_return": 2.0}]
+    got = le.summarise(results, {"mean_return": 1.0}, [50, 100])
+    assert got["table"]["oracle-50-disagreement"]["normalised"] == 0.5      # (2 − 1) / (3 − 1), not / (4 − 1)
+    assert got["table"]["oracle-100-disagreement"]["normalised"] == round(2 / 3, 3)   # (3 − 1) / (4 − 1)
+    assert got["disagreement_ge_random"] == {100: True}   # 4.0 ≥ 3.5 at seed 1 (over all its seeds 3.0 < 3.5)
+
+
 def test_label_efficiency_curve_weights_each_iteration_by_its_episodes(tmp_path):
     import json
     import label_efficiency as le
