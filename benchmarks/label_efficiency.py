@@ -23,7 +23,8 @@ so about N/1.5 segments arise, which pair into at most 4/2 × N/1.5 ≈ 1.3 N pa
 (``label.max_labels``). Every arm's newest checkpoint plays ``--episodes`` episodes on the same seeds
 (``launch.py eval``): mean and std of the true return, and the Crafter score (geometric mean of achievement
 success rates). One JSON line per arm as it ends, then the result line; ``--keep DIR`` also writes
-``DIR/arms.jsonl`` and ``DIR/return_vs_steps.png`` (training return against env steps, every arm).
+``DIR/arms.jsonl`` (every arm done there) and ``DIR/return_vs_steps.png`` (training return against env steps,
+each arm averaged over its seeds: the arms ``--arms`` names, else every arm done).
 
 An arm whose run and evaluation are already in ``--keep DIR`` is read, not run again, so a stopped run goes on
 where it stopped (``--arms`` picks arms by name; ``--summarise`` reports the arms done so far and runs nothing). Full run: 102 400 env steps (100 learner iterations) per arm,
@@ -193,20 +194,35 @@ def arms_done(base: Path) -> list[dict]:
     return [{**reward_training(p.parent), **json.loads(p.read_text())} for p in done]
 
 
+def mean_curves(results: list[dict]) -> dict[str, tuple[list[int], list[float], list]]:
+    """Per arm, in the order the arms first ended: its training curve averaged over its seeds, bin by bin (a bin
+    only where every seed has one), and the seeds."""
+    by_arm: dict[str, list[dict]] = {}
+    for r in results:
+        if r.get("curve"):
+            by_arm.setdefault(r["arm"], []).append(r)
+    out = {}
+    for name, runs in by_arm.items():
+        bins = [dict((round(x, -3), y) for x, y in r["curve"]) for r in runs]
+        xs = sorted(set.intersection(*(set(b) for b in bins)))
+        out[name] = (xs, [sum(b[x] for b in bins) / len(bins) for x in xs], [r.get("seed") for r in runs])
+    return out
+
+
 def plot(path: Path, results: list[dict], random_return: float) -> None:
+    """Training return against env steps: one line per arm, averaged over the seeds it ran at."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    teacher = {r["arm"]: r.get("teacher") for r in results}
     fig, ax = plt.subplots(figsize=(8, 5))
-    for r in results:
-        if r["curve"]:
-            xs, ys = zip(*r["curve"])
-            baseline = r["teacher"] in ("env", "env-sign", "survival")   # no teacher: drawn thick
-            ax.plot(xs, ys, label=f"{r['arm']} (s{r['seed']})", lw=2 if baseline else 1.2,
-                    ls={"env-sign": ":", "survival": "-."}.get(r["teacher"], "-"))
+    for name, (xs, ys, seeds) in mean_curves(results).items():
+        baseline = teacher[name] in ("env", "env-sign", "survival")   # no teacher: drawn thick
+        ax.plot(xs, ys, label=f"{name} (seeds {','.join(str(x) for x in seeds)})", lw=2 if baseline else 1.2,
+                ls={"env-sign": ":", "survival": "-."}.get(teacher[name], "-"))
     ax.axhline(random_return, color="grey", ls="--", label="random actions")
     ax.set_xlabel("env steps")
-    ax.set_ylabel("true return of training episodes")
+    ax.set_ylabel("true return of training episodes (mean over seeds)")
     ax.set_title("Crafter: HPPG with simulated teachers vs true-reward PPG")
     ax.legend(fontsize=7)
     fig.tight_layout()
@@ -293,10 +309,12 @@ def main(argv: list[str] | None = None) -> None:
                 shared = args.tag and not arm.teacher and not arm.frozen_from
                 results.append(run_arm(arm, base, args.steps, seed, episodes, [] if shared else extra))
                 print(json.dumps({k: v for k, v in results[-1].items() if k != "curve"}), flush=True)
-        if args.keep:   # the file and the plot cover every arm done in DIR, from earlier invocations too
-            everything = arms_done(base)
+        if args.keep:   # the file covers every arm done in DIR, from earlier invocations too; the plot those
+            everything = arms_done(base)   # --arms names (with true-reward), or all of them
             (base / "arms.jsonl").write_text("".join(json.dumps(r) + "\n" for r in everything))
-            plot(base / "return_vs_steps.png", everything, random_score["mean_return"])
+            shown = {a.name for a in args.plan} if args.arms else {r["arm"] for r in everything}
+            plot(base / "return_vs_steps.png", [r for r in everything if r["arm"] in shown],
+                 random_score["mean_return"])
     finish(results, random_score, args)
 
 

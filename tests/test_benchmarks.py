@@ -266,6 +266,19 @@ def test_label_efficiency_plots_every_arm_done_in_the_keep_dir_not_only_this_inv
     assert done[0]["reward_val_acc"] is None and done[0]["curve"] == [[1, 2.0]]       # no reward model there
 
 
+def test_label_efficiency_plot_averages_each_arms_curve_over_its_seeds_where_every_seed_has_the_bin(tmp_path):
+    import label_efficiency as le
+    results = [{"arm": "true-reward", "seed": 3, "teacher": "env", "curve": [[5120, 1.0], [10240, 3.0]]},
+               {"arm": "oracle-1000-disagreement", "seed": 3, "teacher": "oracle", "curve": [[5120, 0.5]]},
+               {"arm": "true-reward", "seed": 4, "teacher": "env", "curve": [[5068, 2.0], [10136, 5.0], [15204, 1.0]]},
+               {"arm": "random-free", "seed": 4, "teacher": "oracle", "curve": []}]
+    curves = le.mean_curves(results)
+    assert curves == {"true-reward": ([5000, 10000], [1.5, 4.0], [3, 4]),   # 15k: only seed 4 has it
+                      "oracle-1000-disagreement": ([5000], [0.5], [3])}
+    le.plot(tmp_path / "p.png", results, 1.4)
+    assert (tmp_path / "p.png").stat().st_size > 1000
+
+
 @pytest.mark.parametrize("argv, setting", [(["--labels", "0"], "--labels"), (["--labels", "many"], "--labels"),
                                            (["--noisy", "grumpy"], "--noisy"), (["--arms", "oracle-7-random"], "--arms"),
                                            (["--steps", "10"], "--steps"), (["--summarise"], "--summarise")])
