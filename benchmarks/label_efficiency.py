@@ -145,10 +145,11 @@ def r_hat_by_achievement(episodes: list[dict]) -> dict[str, float]:
     return {name: round(float(np.mean(values)), 3) for name, values in sorted(steps.items())}
 
 
-def reward_training(run_dir: Path) -> dict:
-    """How far the reward model trained (its steps, the last validation accuracy on held-out labels) and how well
-    its final version tracks the task: the correlation of predicted and true episode returns in the evaluation,
-    and its mean step reward by kind of event (:func:`r_hat_by_event`)."""
+def run_diagnostics(run_dir: Path) -> dict:
+    """How far the reward model trained (its steps, the last validation accuracy on held-out labels), how well
+    its final version tracks the task (the correlation of predicted and true episode returns in the evaluation,
+    its mean step reward by kind of event: :func:`r_hat_by_event`), and the achievements the evaluated policy
+    unlocked (% of episodes, those above 0)."""
     path = run_dir / "metrics" / "reward.jsonl"
     rows = [json.loads(line) for line in path.read_text().splitlines()] if path.is_file() else []
     evals = [r for r in rows if r.get("kind") == "eval"]
@@ -158,7 +159,8 @@ def reward_training(run_dir: Path) -> dict:
     return {"reward_train_steps": max((r.get("step", 0) for r in rows), default=0),
             "reward_val_acc": round(evals[-1]["val_acc"], 3) if evals else None,
             "r_hat_return_corr": round(corr, 3) if corr is not None else None,
-            "r_hat_by_event": r_hat_by_event(evaluation.get("per_episode", []))}
+            "r_hat_by_event": r_hat_by_event(evaluation.get("per_episode", [])),
+            "success_rates": {k: v for k, v in evaluation.get("success_rates", {}).items() if v}}
 
 
 def run_arm(arm: Arm, base: Path, steps: int, seed: int, episodes: str, extra: list[str]) -> dict:
@@ -182,7 +184,7 @@ def run_arm(arm: Arm, base: Path, steps: int, seed: int, episodes: str, extra: l
               "selection": arm.selection, "labels_stored": summary["labels_stored"],
               "env_steps": summary["env_steps"], "mean_return": score["mean_return"],
               "std_return": score["std_return"], "episodes": int(episodes), "crafter_score": score.get("crafter_score"),
-              "train_wall_seconds": round(time.monotonic() - started, 1), **reward_training(run_dir),
+              "train_wall_seconds": round(time.monotonic() - started, 1), **run_diagnostics(run_dir),
               "curve": training_curve(run_dir)}
     result_file.write_text(json.dumps(result))
     return result
@@ -191,7 +193,7 @@ def run_arm(arm: Arm, base: Path, steps: int, seed: int, episodes: str, extra: l
 def arms_done(base: Path) -> list[dict]:
     """Every arm done in ``base`` (tagged variants included), in the order they finished."""
     done = sorted(base.glob("*/arm.json"), key=lambda p: p.stat().st_mtime)
-    return [{**reward_training(p.parent), **json.loads(p.read_text())} for p in done]
+    return [{**run_diagnostics(p.parent), **json.loads(p.read_text())} for p in done]
 
 
 def mean_curves(results: list[dict]) -> dict[str, tuple[list[int], list[float], list]]:
@@ -370,6 +372,12 @@ def eval_se(arm: dict, truth: dict, random_score: dict, ratio: float) -> float |
     return math.sqrt(se_a ** 2 + (ratio * se_b) ** 2 + ((1 - ratio) * se_c) ** 2) / gain
 
 
+def mean_success_rates(runs: list[dict]) -> dict[str, float]:
+    """Each achievement's % of evaluation episodes, averaged over the runs (a run without it counts 0)."""
+    names = sorted({k for r in runs for k in r.get("success_rates") or {}})
+    return {k: round(sum((r.get("success_rates") or {}).get(k, 0.0) for r in runs) / len(runs), 1) for k in names}
+
+
 def summarise(results: list[dict], random_score: dict, labels: list[int], tag: str = "") -> dict:
     """The result line's fields: per arm its means over seeds and its normalised ratio (arm − random) ÷
     (true-reward − random), per seed and with its standard error (``by_seed``); the headline ratio (oracle,
@@ -385,6 +393,7 @@ def summarise(results: list[dict], random_score: dict, labels: list[int], tag: s
                        "labels_stored": _round(_mean(results, name, "labels_stored"), None),
                        "reward_train_steps": _round(_mean(results, name, "reward_train_steps"), None),
                        "r_hat_return_corr": _round(_mean(results, name, "r_hat_return_corr"), 3),
+                       "success_rates": mean_success_rates([r for r in results if r["arm"] == name]),
                        "normalised": round((_mean(results, name) - low) / (high - low), 3) if high != low else None,
                        "normalised_by_seed": ratios, "normalised_se": se}
     top, suffix = max(labels), f"+{tag}" if tag else ""

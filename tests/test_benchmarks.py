@@ -179,12 +179,15 @@ def test_label_efficiency_plans_the_claims_arms_first_and_spreads_each_budget_ov
 def test_label_efficiency_normalises_each_arm_between_random_and_true_reward():
     import label_efficiency as le
     results = [{"arm": "true-reward", "mean_return": 5.0, "crafter_score": 4.0, "labels_stored": 0},
-               {"arm": "oracle-100-disagreement", "mean_return": 4.0, "crafter_score": 3.0, "labels_stored": 100},
-               {"arm": "oracle-100-disagreement", "mean_return": 3.0, "crafter_score": 2.0, "labels_stored": 98},
+               {"arm": "oracle-100-disagreement", "mean_return": 4.0, "crafter_score": 3.0, "labels_stored": 100,
+                "success_rates": {"wake_up": 60.0, "place_plant": 45.0}},   # the other run never woke up
+               {"arm": "oracle-100-disagreement", "mean_return": 3.0, "crafter_score": 2.0, "labels_stored": 98,
+                "success_rates": {"place_plant": 55.0}},
                {"arm": "oracle-100-random", "mean_return": 3.6, "crafter_score": 2.5, "labels_stored": 100}]
     got = le.summarise(results, {"mean_return": 1.0, "crafter_score": 0.5}, [100])
     assert got["table"]["oracle-100-disagreement"] == {"mean_return": 3.5, "crafter_score": 2.5, "labels_stored": 99,
                                                        "reward_train_steps": None, "r_hat_return_corr": None,
+                                                       "success_rates": {"wake_up": 30.0, "place_plant": 50.0},
                                                        "normalised": 0.625,    # (3.5 − 1) / (5 − 1), seeds averaged
                                                        "normalised_by_seed": {None: 0.5}, "normalised_se": None}
     assert got["ratio"] == 0.625 and got["disagreement_ge_random"] == {100: False}
@@ -226,6 +229,17 @@ def test_label_efficiency_judges_an_arm_at_the_seeds_it_ran_at():
     assert got["table"]["oracle-50-disagreement"]["normalised"] == 0.5      # (2 − 1) / (3 − 1), not / (4 − 1)
     assert got["table"]["oracle-100-disagreement"]["normalised"] == round(2 / 3, 3)   # (3 − 1) / (4 − 1)
     assert got["disagreement_ge_random"] == {100: True}   # 4.0 ≥ 3.5 at seed 1 (over all its seeds 3.0 < 3.5)
+
+
+def test_label_efficiency_reads_the_achievements_its_newest_evaluation_unlocked(tmp_path):
+    import json
+    import label_efficiency as le
+    for stamp, rate in (("20260101-000000", 10.0), ("20260102-000000", 95.0)):   # the newer evaluation counts
+        (tmp_path / "eval" / stamp).mkdir(parents=True)
+        (tmp_path / "eval" / stamp / "eval.json").write_text(json.dumps(
+            {"success_rates": {"wake_up": rate, "collect_diamond": 0.0}, "per_episode": []}))
+    got = le.run_diagnostics(tmp_path)
+    assert got["success_rates"] == {"wake_up": 95.0} and got["reward_train_steps"] == 0
 
 
 def test_label_efficiency_curve_weights_each_iteration_by_its_episodes(tmp_path):
