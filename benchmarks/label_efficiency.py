@@ -249,7 +249,8 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--steps", type=int, default=None, help="env steps per arm (default 102400; quick 12000)")
     parser.add_argument("--labels", default=None, help="label budgets, comma-separated (default 250,500,1000)")
     parser.add_argument("--noisy", default=None, help="noisy teachers at the largest budget (default mistake,equal)")
-    parser.add_argument("--seeds", default="0", help="run seeds, comma-separated (each arm runs once per seed)")
+    parser.add_argument("--seeds", default="", help="run seeds, comma-separated (each arm runs once per seed; "
+                                                    "default 0); with --summarise, report only these seeds' arms")
     parser.add_argument("--arms", default="", help="run only these arms (comma-separated names; true-reward always)")
     parser.add_argument("--episodes", type=int, default=None, help="eval episodes per policy (default 20; quick 5)")
     parser.add_argument("--keep", metavar="DIR", help="keep every run under DIR (and resume from it)")
@@ -266,7 +267,7 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
     args = parser.parse_args(argv)
     args.steps = args.steps or (12_000 if args.quick else 102_400)
     args.labels = _ints(parser, args.labels or ("60" if args.quick else "250,500,1000"), "--labels")
-    args.seeds = _ints(parser, args.seeds, "--seeds")
+    args.seeds = _ints(parser, args.seeds, "--seeds") if args.seeds else ([] if args.summarise else [0])
     args.noisy = [x for x in (args.noisy if args.noisy is not None else ("" if args.quick else "mistake,equal"))
                   .split(",") if x]
     args.episodes = args.episodes or (5 if args.quick else 20)
@@ -304,7 +305,8 @@ def main(argv: list[str] | None = None) -> None:
             random_file.write_text(json.dumps(evaluate("--random", "--episodes", episodes, "--no-video", "--out",
                                                        str(base / "random-eval"))))
         random_score = json.loads(random_file.read_text())
-        results = arms_done(base) if args.summarise else []
+        wanted = (lambda r: not args.seeds or r.get("seed") in args.seeds) if args.summarise else (lambda r: True)
+        results = [r for r in arms_done(base) if wanted(r)] if args.summarise else []
         for seed in [] if args.summarise else args.seeds:
             for arm in args.plan:
                 # a variant is judged against the defaults' PPG; a frozen arm runs its source arm's reward net
@@ -315,7 +317,7 @@ def main(argv: list[str] | None = None) -> None:
             everything = arms_done(base)   # --arms names (with true-reward), or all of them
             (base / "arms.jsonl").write_text("".join(json.dumps(r) + "\n" for r in everything))
             shown = {a.name for a in args.plan} if args.arms else {r["arm"] for r in everything}
-            plot(base / "return_vs_steps.png", [r for r in everything if r["arm"] in shown],
+            plot(base / "return_vs_steps.png", [r for r in everything if r["arm"] in shown and wanted(r)],
                  random_score["mean_return"])
     finish(results, random_score, args)
 

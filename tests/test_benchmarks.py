@@ -293,6 +293,23 @@ def test_label_efficiency_plot_averages_each_arms_curve_over_its_seeds_where_eve
     assert (tmp_path / "p.png").stat().st_size > 1000
 
 
+def test_label_efficiency_summarise_reports_only_the_seeds_asked_for(tmp_path, capsys):
+    import json
+    import label_efficiency as le
+    (tmp_path / "random.json").write_text(json.dumps({"mean_return": 1.0}))
+    for name, seed, ret in (("true-reward", 3, 3.0), ("true-reward", 4, 5.0), ("oracle-1000-disagreement", 3, 2.0),
+                            ("oracle-1000-disagreement", 4, 5.0)):
+        (tmp_path / f"{name}-s{seed}").mkdir()
+        (tmp_path / f"{name}-s{seed}" / "arm.json").write_text(json.dumps(
+            {"arm": name, "seed": seed, "teacher": "oracle", "mean_return": ret, "curve": [[1000, ret]]}))
+    le.main(["--summarise", "--keep", str(tmp_path), "--seeds", "3"])
+    line = json.loads(capsys.readouterr().out.splitlines()[-1])
+    assert line["ratio"] == 0.5 and line["seeds"] == [3]       # (2 − 1) / (3 − 1): seed 4's arms left out
+    le.main(["--summarise", "--keep", str(tmp_path)])
+    assert json.loads(capsys.readouterr().out.splitlines()[-1])["ratio"] == 0.833   # (3.5 − 1) / (4 − 1)
+    assert (tmp_path / "return_vs_steps.png").is_file()
+
+
 @pytest.mark.parametrize("argv, setting", [(["--labels", "0"], "--labels"), (["--labels", "many"], "--labels"),
                                            (["--noisy", "grumpy"], "--noisy"), (["--arms", "oracle-7-random"], "--arms"),
                                            (["--steps", "10"], "--steps"), (["--summarise"], "--summarise")])
