@@ -197,17 +197,21 @@ def arms_done(base: Path) -> list[dict]:
 
 
 def mean_curves(results: list[dict]) -> dict[str, tuple[list[int], list[float], list]]:
-    """Per arm, in the order the arms first ended: its training curve averaged over its seeds, bin by bin (a bin
-    only where every seed has one), and the seeds."""
+    """Per arm, in the order the arms first ended: its training curve averaged over its seeds (each seed's curve
+    read at the env steps of the seed with the most points, by linear interpolation, where every seed has data),
+    and the seeds."""
     by_arm: dict[str, list[dict]] = {}
     for r in results:
         if r.get("curve"):
             by_arm.setdefault(r["arm"], []).append(r)
     out = {}
     for name, runs in by_arm.items():
-        bins = [dict((round(x, -3), y) for x, y in r["curve"]) for r in runs]
-        xs = sorted(set.intersection(*(set(b) for b in bins)))
-        out[name] = (xs, [sum(b[x] for b in bins) / len(bins) for x in xs], [r.get("seed") for r in runs])
+        curves = [np.asarray(r["curve"], dtype=float) for r in runs]
+        lo, hi = max(c[0, 0] for c in curves), min(c[-1, 0] for c in curves)
+        grid = max(curves, key=len)[:, 0]
+        grid = grid[(grid >= lo) & (grid <= hi)]
+        ys = np.mean([np.interp(grid, c[:, 0], c[:, 1]) for c in curves], axis=0)
+        out[name] = ([int(x) for x in grid], [round(float(y), 6) for y in ys], [r.get("seed") for r in runs])
     return out
 
 
@@ -220,7 +224,8 @@ def plot(path: Path, results: list[dict], random_return: float) -> None:
     fig, ax = plt.subplots(figsize=(8, 5))
     for name, (xs, ys, seeds) in mean_curves(results).items():
         baseline = teacher[name] in ("env", "env-sign", "survival")   # no teacher: drawn thick
-        ax.plot(xs, ys, label=f"{name} (seeds {','.join(str(x) for x in seeds)})", lw=2 if baseline else 1.2,
+        which = f"seed{'s' if len(seeds) > 1 else ''} {','.join(str(x) for x in seeds)}"
+        ax.plot(xs, ys, label=f"{name} ({which})", lw=2 if baseline else 1.2,
                 ls={"env-sign": ":", "survival": "-."}.get(teacher[name], "-"))
     ax.axhline(random_return, color="grey", ls="--", label="random actions")
     ax.set_xlabel("env steps")

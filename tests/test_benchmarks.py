@@ -280,15 +280,17 @@ def test_label_efficiency_plots_every_arm_done_in_the_keep_dir_not_only_this_inv
     assert done[0]["reward_val_acc"] is None and done[0]["curve"] == [[1, 2.0]]       # no reward model there
 
 
-def test_label_efficiency_plot_averages_each_arms_curve_over_its_seeds_where_every_seed_has_the_bin(tmp_path):
+def test_label_efficiency_plot_averages_each_arms_curve_over_its_seeds_where_every_seed_has_data(tmp_path):
     import label_efficiency as le
-    results = [{"arm": "true-reward", "seed": 3, "teacher": "env", "curve": [[5120, 1.0], [10240, 3.0]]},
+    results = [{"arm": "true-reward", "seed": 3, "teacher": "env", "curve": [[5000, 1.0], [15000, 3.0]]},
                {"arm": "oracle-1000-disagreement", "seed": 3, "teacher": "oracle", "curve": [[5120, 0.5]]},
-               {"arm": "true-reward", "seed": 4, "teacher": "env", "curve": [[5068, 2.0], [10136, 5.0], [15204, 1.0]]},
+               {"arm": "true-reward", "seed": 4, "teacher": "env", "curve": [[5000, 2.0], [10000, 5.0], [15000, 1.0],
+                                                                             [20000, 9.0]]},
                {"arm": "random-free", "seed": 4, "teacher": "oracle", "curve": []}]
     curves = le.mean_curves(results)
-    assert curves == {"true-reward": ([5000, 10000], [1.5, 4.0], [3, 4]),   # 15k: only seed 4 has it
-                      "oracle-1000-disagreement": ([5000], [0.5], [3])}
+    # seed 4's steps; seed 3 read between its points (2.0 at 10k); 20k: only seed 4 has data
+    assert curves == {"true-reward": ([5000, 10000, 15000], [1.5, 3.5, 2.0], [3, 4]),
+                      "oracle-1000-disagreement": ([5120], [0.5], [3])}
     le.plot(tmp_path / "p.png", results, 1.4)
     assert (tmp_path / "p.png").stat().st_size > 1000
 
