@@ -310,20 +310,21 @@ def main(argv: list[str] | None = None) -> None:
             random_file.write_text(json.dumps(evaluate("--random", "--episodes", episodes, "--no-video", "--out",
                                                        str(base / "random-eval"))))
         random_score = json.loads(random_file.read_text())
-        wanted = (lambda r: not args.seeds or r.get("seed") in args.seeds) if args.summarise else (lambda r: True)
-        results = [r for r in arms_done(base) if wanted(r)] if args.summarise else []
+        results = []
         for seed in [] if args.summarise else args.seeds:
             for arm in args.plan:
                 # a variant is judged against the defaults' PPG; a frozen arm runs its source arm's reward net
                 shared = args.tag and not arm.teacher and not arm.frozen_from
                 results.append(run_arm(arm, base, args.steps, seed, episodes, [] if shared else extra))
                 print(json.dumps({k: v for k, v in results[-1].items() if k != "curve"}), flush=True)
-        if args.keep:   # the file covers every arm done in DIR, from earlier invocations too; the plot those
-            everything = arms_done(base)   # --arms names (with true-reward), or all of them
+        everything = arms_done(base) if args.keep else []   # from earlier invocations too
+        if args.summarise:   # those of its --seeds, where given
+            results = [r for r in everything if not args.seeds or r.get("seed") in args.seeds]
+        if args.keep:   # the file holds every arm done; the plot the arms --arms names (with true-reward), or all
             (base / "arms.jsonl").write_text("".join(json.dumps(r) + "\n" for r in everything))
             shown = {a.name for a in args.plan} if args.arms else {r["arm"] for r in everything}
-            plot(base / "return_vs_steps.png", [r for r in everything if r["arm"] in shown and wanted(r)],
-                 random_score["mean_return"])
+            plot(base / "return_vs_steps.png", [r for r in (results if args.summarise else everything)
+                                                 if r["arm"] in shown], random_score["mean_return"])
     finish(results, random_score, args)
 
 

@@ -314,7 +314,8 @@ def test_label_efficiency_summarise_reports_only_the_seeds_asked_for(tmp_path, c
 
 @pytest.mark.parametrize("argv, setting", [(["--labels", "0"], "--labels"), (["--labels", "many"], "--labels"),
                                            (["--noisy", "grumpy"], "--noisy"), (["--arms", "oracle-7-random"], "--arms"),
-                                           (["--steps", "10"], "--steps"), (["--summarise"], "--summarise")])
+                                           (["--steps", "10"], "--steps"), (["--summarise"], "--summarise"),
+                                           (["--summarise", "--keep", "x", "--seeds", "3,four"], "--seeds")])
 def test_bad_label_efficiency_settings_fail_at_start_naming_the_setting(argv, setting, capsys):
     import label_efficiency
     with pytest.raises(SystemExit) as exit_info:
