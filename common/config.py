@@ -78,6 +78,8 @@ class EnvConfig:
     event_memory: str = "auto"  # on | off | auto (on for crafter): 2 more frame channels, where crafter's inventory
                                 # band has brightened and darkened so far this episode (common/envs/event_memory.py),
                                 # for the reward net; the policy reads the RGB channels only
+    wake_memory: bool = True    # with event_memory: its bottom band row lights once the player first wakes up this
+                                # episode (the view's grey turns to colour), the one paid event the band never shows
 
     def validate(self) -> None:
         if self.size < 8 or self.view_size < 8:
