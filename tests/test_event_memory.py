@@ -109,6 +109,58 @@ def test_crafter_with_event_memory_keeps_its_frames_and_the_policy_reads_only_th
     assert EnvConfig(event_memory="off").obs_channels == 3
 
 
+
+def _wake_frames(asleep_t: list[bool], hurt_t: list[bool], rng: np.random.Generator) -> np.ndarray:
+    """Frames whose view is colour noise, or sleep's grey (R == G, B a little above) where asleep, and whose band's
+    health cell (its first, 1 × 1 at this side) changes in the steps into the frames marked hurt."""
+    frames_thwc = np.zeros((len(asleep_t), SIDE, SIDE, 3), np.uint8)
+    frames_thwc[:, :-BAND] = rng.integers(0, 256, (len(asleep_t), SIDE - BAND, SIDE, 3), dtype=np.uint8)
+    for t, asleep in enumerate(asleep_t):
+        if asleep:
+            grey_hw = rng.integers(0, 120, (SIDE - BAND, SIDE), dtype=np.uint8)
+            frames_thwc[t, :-BAND] = np.stack([grey_hw, grey_hw, grey_hw + 8], -1)
+    health = np.cumsum(hurt_t) % 2 * 150
+    frames_thwc[:, -BAND, 0] = health[:, None]
+    return frames_thwc
+
+
+def _wake_row_lit(obs_thwc: np.ndarray) -> list[bool]:
+    return [bool((obs[-1, :, 3] == 255).all()) for obs in obs_thwc]
+
+
+def test_the_wake_row_lights_from_the_first_wake_up_not_by_harm_and_a_reset_clears_it():
+    rng = np.random.default_rng(1)
+    asleep_t = [False, True, True, False, False, True, False]
+    obs_thwc = _play(_wake_frames(asleep_t, [False] * 7, rng))
+    assert _wake_row_lit(obs_thwc) == [False, False, False, True, True, True, True]   # the first wake-up, then held
+    assert np.array_equal(obs_thwc[6, ..., 3:], obs_thwc[4, ..., 3:])                # sleep and a second wake add nothing
+    # woken by harm: the health cell changed in the step into the wake or the one before; the later wake lights
+    for hurt_at in (3, 2):
+        hurt_t = [t == hurt_at for t in range(7)]
+        assert _wake_row_lit(_play(_wake_frames(asleep_t, hurt_t, rng))) == [False] * 6 + [True]
+    frames_thwc = _wake_frames(asleep_t, [False] * 7, rng)
+    env = EventMemory(ScriptedFrames(frames_thwc), BAND, wake_row=False)
+    env.reset()
+    assert not any((env.step(0)[0][-1, :, 3] == 255).all() for _ in range(6))
+    env = EventMemory(ScriptedFrames(frames_thwc), BAND)
+    env.reset()
+    assert [bool((env.step(0)[0][-1, :, 3] == 255).all()) for _ in range(4)] == [False, False, True, True]
+    assert not env.reset()[0][..., 3:].any()
+
+
+def test_in_crafter_the_wake_row_lights_at_the_step_that_earns_wake_up():
+    env = make_env(EnvConfig(), seed=4)
+    env.reset(seed=4)
+    lit_t, earned_t = [], []
+    for t in range(120):
+        # awake steps tire the player (energy 9 -> 8 after 30); then sleep until crafter wakes it with energy full
+        obs, _, terminated, truncated, info = env.step(0 if t < 35 else 6)
+        lit_t.append(bool((obs[-1, :, 3] == 255).all()))
+        earned_t.append(info["achievements"]["wake_up"] > 0)
+        assert not (terminated or truncated)
+    assert any(earned_t) and earned_t.index(True) > 40   # slept a while first
+    assert lit_t == earned_t          # dark until the achievement's step, lit from it on
+
 def _episode_clips(memory: bool, rng: np.random.Generator) -> dict[str, tuple[np.ndarray, float]]:
     """3-step clips of an episode where a slot's icon appears, goes, and appears again, with the teacher's return:
     an icon's first appearance in the episode pays 1, a repeat 0, a clip where nothing changes 0."""

@@ -158,7 +158,7 @@ class InventoryRewardNet(SmallRewardNet):
     waking up and defeating a creature shows there as an icon or a digit that changes, and a step that changes
     none pays 0, as a step in which nothing happens does in Crafter's reward. With env.event_memory's channels
     (10 in the transition form) it also sees where the band has changed before in the episode, so a first icon can
-    pay and its repeat not, as Crafter's reward pays each achievement once. Seeing the world too, the nets
+    pay and its repeat not, as Crafter's reward pays each achievement once, and the wake row a first wake-up. Seeing the world too, the nets
     explained a health point lost by the zombie or the night beside it and paid every wake-up (the whole frame
     brightening) most (docs/label-efficiency.md)."""
 
