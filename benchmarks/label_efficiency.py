@@ -27,7 +27,8 @@ success rates). One JSON line per arm as it ends, then the result line; ``--keep
 each arm averaged over its seeds: the arms ``--arms`` names, else every arm done).
 
 An arm whose run and evaluation are already in ``--keep DIR`` is read, not run again, so a stopped run goes on
-where it stopped (``--arms`` picks arms by name; ``--summarise`` reports the arms done so far and runs nothing). Full run: 102 400 env steps (100 learner iterations) per arm,
+where it stopped; one evaluated on fewer than ``--episodes`` episodes (and random actions) plays them again from
+the same checkpoint, so a keep dir can be measured more closely without training anew (``--arms`` picks arms by name; ``--summarise`` reports the arms done so far and runs nothing). Full run: 102 400 env steps (100 learner iterations) per arm,
 10 training arms, about 2 hours on 2 CPU cores. ``--quick``: 12k steps, 60 labels, no noisy arms, 5 episodes, a
 pipeline check where nothing has learned much.
 """
@@ -167,7 +168,13 @@ def run_arm(arm: Arm, base: Path, steps: int, seed: int, episodes: str, extra: l
     run_dir = base / f"{arm.name}-s{seed}"
     result_file = run_dir / "arm.json"
     if result_file.is_file():
-        return json.loads(result_file.read_text())
+        result = json.loads(result_file.read_text())
+        if result.get("episodes", evaluated_episodes(run_dir)) >= int(episodes):
+            return result
+        result.update(scored(evaluate("--run-dir", str(run_dir), "--episodes", episodes, "--no-video"), episodes),
+                      **run_diagnostics(run_dir))   # evaluated on fewer episodes than asked: the same policy again
+        result_file.write_text(json.dumps(result))
+        return result
     started = time.monotonic()
     start = ["--fresh"]
     if arm.frozen_from:   # a run dir holding only the source arm's reward model: --resume makes its service serve it
@@ -182,12 +189,23 @@ def run_arm(arm: Arm, base: Path, steps: int, seed: int, episodes: str, extra: l
     score = evaluate("--run-dir", str(run_dir), "--episodes", episodes, "--no-video")
     result = {"arm": arm.name, "seed": seed, "teacher": arm.teacher or arm.reward, "labels_asked": arm.labels,
               "selection": arm.selection, "labels_stored": summary["labels_stored"],
-              "env_steps": summary["env_steps"], "mean_return": score["mean_return"],
-              "std_return": score["std_return"], "episodes": int(episodes), "crafter_score": score.get("crafter_score"),
+              "env_steps": summary["env_steps"], **scored(score, episodes),
               "train_wall_seconds": round(time.monotonic() - started, 1), **run_diagnostics(run_dir),
               "curve": training_curve(run_dir)}
     result_file.write_text(json.dumps(result))
     return result
+
+
+def scored(score: dict, episodes: str) -> dict:
+    """An arm's line's fields from ``launch.py eval``'s JSON line."""
+    return {"mean_return": score["mean_return"], "std_return": score["std_return"], "episodes": int(episodes),
+            "crafter_score": score.get("crafter_score")}
+
+
+def evaluated_episodes(run_dir: Path) -> int:
+    """Episodes the newest evaluation of ``run_dir`` played (lines written before they carried the count)."""
+    judged = sorted(run_dir.glob("eval/*/eval.json"))
+    return json.loads(judged[-1].read_text()).get("episodes", 0) if judged else 0
 
 
 def arms_done(base: Path) -> list[dict]:
@@ -305,8 +323,8 @@ def main(argv: list[str] | None = None) -> None:
     with tempfile.TemporaryDirectory() as tmp:
         base = Path(args.keep) if args.keep else Path(tmp)
         base.mkdir(parents=True, exist_ok=True)
-        random_file = base / "random.json"
-        if not random_file.is_file():
+        random_file = base / "random.json"   # evaluated again where it played fewer episodes than asked
+        if not random_file.is_file() or json.loads(random_file.read_text()).get("episodes", args.episodes) < args.episodes:
             random_file.write_text(json.dumps(evaluate("--random", "--episodes", episodes, "--no-video", "--out",
                                                        str(base / "random-eval"))))
         random_score = json.loads(random_file.read_text())

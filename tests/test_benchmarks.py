@@ -363,6 +363,33 @@ def test_label_efficiency_frozen_arm_trains_ppg_on_its_source_arms_final_reward_
     assert result["arm"] == "oracle-1000-disagreement+n10+frozen" and result["teacher"] == "model"
 
 
+def test_label_efficiency_evaluates_a_kept_arm_again_only_where_it_played_fewer_episodes_than_asked(tmp_path,
+                                                                                                   monkeypatch):
+    import label_efficiency as le
+    arm = le.Arm("oracle-1000-disagreement", "oracle", 1000, "disagreement")
+    run_dir = tmp_path / "oracle-1000-disagreement-s3"
+    (run_dir / "eval" / "old").mkdir(parents=True)
+    (run_dir / "eval" / "old" / "eval.json").write_text(json.dumps({"episodes": 20}))
+    (run_dir / "arm.json").write_text(json.dumps({"arm": arm.name, "seed": 3, "mean_return": 2.0, "curve": []}))
+    evaluations = []
+
+    def fake_evaluate(*argv):
+        evaluations.append(argv)
+        return {"mean_return": 2.5, "std_return": 1.0, "crafter_score": 2.2}
+    monkeypatch.setattr(le, "evaluate", fake_evaluate)
+    monkeypatch.setattr(le, "launch", lambda *argv: pytest.fail(f"a kept arm was trained again: {argv}"))
+    assert le.run_arm(arm, tmp_path, 100, 3, "20", [])["mean_return"] == 2.0   # its eval.json played 20: read
+    assert not evaluations
+    result = le.run_arm(arm, tmp_path, 100, 3, "100", [])
+    assert evaluations == [("--run-dir", str(run_dir), "--episodes", "100", "--no-video")]
+    assert (result["mean_return"], result["episodes"], result["crafter_score"]) == (2.5, 100, 2.2)
+    assert json.loads((run_dir / "arm.json").read_text())["episodes"] == 100 and result["seed"] == 3
+    assert le.run_arm(arm, tmp_path, 100, 3, "100", [])["episodes"] == 100 and len(evaluations) == 1
+    (tmp_path / "random.json").write_text(json.dumps({"mean_return": 1.0, "episodes": 20}))
+    le.main(["--summarise", "--keep", str(tmp_path), "--episodes", "100"])   # random actions: again at 100
+    assert evaluations[-1][:3] == ("--random", "--episodes", "100")
+    assert json.loads((tmp_path / "random.json").read_text())["mean_return"] == 2.5
+
 def test_reward_offline_names_each_steps_events_and_weighs_achievements_against_health():
     import reward_offline as ro
     before = {"achievements": {"collect_wood": 1}, "health": 9}
