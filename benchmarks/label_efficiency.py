@@ -171,8 +171,9 @@ def run_arm(arm: Arm, base: Path, steps: int, seed: int, episodes: str, extra: l
         result = json.loads(result_file.read_text())
         if result.get("episodes", evaluated_episodes(run_dir)) >= int(episodes):
             return result
-        result.update(scored(evaluate("--run-dir", str(run_dir), "--episodes", episodes, "--no-video"), episodes),
-                      **run_diagnostics(run_dir))   # evaluated on fewer episodes than asked: the same policy again
+        # evaluated on fewer episodes than asked: the same policy again, under the settings it trained with
+        result.update(scored(evaluate("--run-dir", str(run_dir), "--episodes", episodes, "--no-video", *extra),
+                             episodes), **run_diagnostics(run_dir))
         result_file.write_text(json.dumps(result))
         return result
     started = time.monotonic()

@@ -380,8 +380,8 @@ def test_label_efficiency_evaluates_a_kept_arm_again_only_where_it_played_fewer_
     monkeypatch.setattr(le, "launch", lambda *argv: pytest.fail(f"a kept arm was trained again: {argv}"))
     assert le.run_arm(arm, tmp_path, 100, 3, "20", [])["mean_return"] == 2.0   # its eval.json played 20: read
     assert not evaluations
-    result = le.run_arm(arm, tmp_path, 100, 3, "100", [])
-    assert evaluations == [("--run-dir", str(run_dir), "--episodes", "100", "--no-video")]
+    result = le.run_arm(arm, tmp_path, 100, 3, "100", ["--set=env.wake_memory=false"])
+    assert evaluations == [("--run-dir", str(run_dir), "--episodes", "100", "--no-video", "--set=env.wake_memory=false")]
     assert (result["mean_return"], result["episodes"], result["crafter_score"]) == (2.5, 100, 2.2)
     assert json.loads((run_dir / "arm.json").read_text())["episodes"] == 100 and result["seed"] == 3
     assert le.run_arm(arm, tmp_path, 100, 3, "100", [])["episodes"] == 100 and len(evaluations) == 1
