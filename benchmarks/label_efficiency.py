@@ -276,7 +276,8 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--seeds", default="", help="run seeds, comma-separated (each arm runs once per seed; "
                                                     "default 0); with --summarise, report only these seeds' arms")
     parser.add_argument("--arms", default="", help="run only these arms (comma-separated names; true-reward always)")
-    parser.add_argument("--episodes", type=int, default=None, help="eval episodes per policy (default 20; quick 5)")
+    parser.add_argument("--episodes", type=int, default=None, help="eval episodes per policy (default 100: at 20 an arm's "
+                             "ratio moved by ±0.15-0.2 from the episodes alone; quick 5)")
     parser.add_argument("--keep", metavar="DIR", help="keep every run under DIR (and resume from it)")
     parser.add_argument("--summarise", action="store_true",
                         help="run nothing: the table, plot and result line from every arm done in --keep DIR")
@@ -294,7 +295,7 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
     args.seeds = _ints(parser, args.seeds, "--seeds") if args.seeds else ([] if args.summarise else [0])
     args.noisy = [x for x in (args.noisy if args.noisy is not None else ("" if args.quick else "mistake,equal"))
                   .split(",") if x]
-    args.episodes = args.episodes or (5 if args.quick else 20)
+    args.episodes = args.episodes or (5 if args.quick else 100)
     for setting, bad in (("--steps must be >= 1024", args.steps < 1024), ("--episodes must be >= 1", args.episodes < 1),
                          ("--labels must each be >= 1", min(args.labels) < 1)):
         if bad:
