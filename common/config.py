@@ -80,6 +80,8 @@ class EnvConfig:
                                 # for the reward net; the policy reads the RGB channels only
     wake_memory: bool = True    # with event_memory: its bottom band row lights once the player first wakes up this
                                 # episode (the view's grey turns to colour), the one paid event the band never shows
+    stat_memory: bool = False   # with event_memory: a stat row too, health's count and marks for the first meal and
+                                # drink, read from crafter's digits (a digit's rise and fall look alike to the nets)
 
     def validate(self) -> None:
         if self.size < 8 or self.view_size < 8:

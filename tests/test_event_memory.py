@@ -9,7 +9,7 @@ import torch
 
 from common.config import ConfigError, EnvConfig, PolicyConfig, RewardConfig
 from common.envs import make_env
-from common.envs.event_memory import EventMemory, crafter_band_rows
+from common.envs.event_memory import EventMemory, crafter_band_rows, crafter_cell
 from common.models.factory import make_policy
 from reward_service.buffer import PreferenceSample
 from reward_service.reward_form import segment_returns
@@ -119,8 +119,8 @@ def _wake_frames(asleep_t: list[bool], hurt_t: list[bool], rng: np.random.Genera
         if asleep:
             grey_hw = rng.integers(0, 120, (SIDE - BAND, SIDE), dtype=np.uint8)
             frames_thwc[t, :-BAND] = np.stack([grey_hw, grey_hw, grey_hw + 8], -1)
-    health = np.cumsum(hurt_t) % 2 * 150
-    frames_thwc[:, -BAND, 0] = health[:, None]
+    rows, cols = crafter_cell(SIDE, 0)
+    frames_thwc[:, SIDE - BAND + rows.start, cols.start] = (np.cumsum(hurt_t) % 2 * 150)[:, None]
     return frames_thwc
 
 
@@ -160,6 +160,24 @@ def test_in_crafter_the_wake_row_lights_at_the_step_that_earns_wake_up():
         assert not (terminated or truncated)
     assert any(earned_t) and earned_t.index(True) > 40   # slept a while first
     assert lit_t == earned_t          # dark until the achievement's step, lit from it on
+
+def test_the_stat_row_shows_the_health_count_and_lights_at_the_first_meal_and_drink():
+    env = make_env(EnvConfig(stat_memory=True), seed=5)
+    assert not make_env(EnvConfig(), seed=5).reset(seed=5)[0][-1, :, 4].any()   # off by default
+    env.reset(seed=5)
+    cols = [crafter_cell(64, i)[1] for i in range(3)]
+    rng = np.random.default_rng(1)
+    drank = 0
+    for _ in range(1500):
+        obs, _, terminated, truncated, info = env.step(int(rng.integers(0, 17)))
+        stat_row, done = obs[-1, :, 4], info["achievements"]
+        assert (stat_row[cols[0]] == 28 * info["inventory"]["health"]).all()
+        assert (stat_row[cols[1]] == 255).all() == (done["eat_cow"] + done["eat_plant"] > 0)
+        assert (stat_row[cols[2]] == 255).all() == (done["collect_drink"] > 0)
+        drank += done["collect_drink"] > 0
+        if terminated or truncated:
+            env.reset()
+    assert drank > 0   # some episodes drank: the drink mark was seen lit as well as dark
 
 def _episode_clips(memory: bool, rng: np.random.Generator) -> dict[str, tuple[np.ndarray, float]]:
     """3-step clips of an episode where a slot's icon appears, goes, and appears again, with the teacher's return:

@@ -50,9 +50,12 @@ def make_env(spec: str | EnvConfig, seed: int | None = None) -> gym.Env:
     cfg = spec if isinstance(spec, EnvConfig) else EnvConfig(spec=spec)
     if cfg.spec == "crafter":
         from common.envs.crafter_env import CrafterEnv
-        from common.envs.event_memory import EventMemory, crafter_band_rows
+        from common.envs.event_memory import CrafterStats, EventMemory, crafter_band_rows
         env = CrafterEnv(size=cfg.size, view_size=cfg.view_size, max_episode_steps=cfg.max_episode_steps, seed=seed)
-        return EventMemory(env, crafter_band_rows(cfg.size), cfg.wake_memory) if cfg.remembers_events else env
+        if not cfg.remembers_events:
+            return env
+        stats = CrafterStats(cfg.size) if cfg.stat_memory else None
+        return EventMemory(env, crafter_band_rows(cfg.size), cfg.wake_memory, stats)
     if cfg.spec.startswith("minerl:"):
         from common.envs.minerl_env import make_minerl_env
         return make_minerl_env(cfg.spec.split(":", 1)[1], cfg)

@@ -13,6 +13,12 @@ goes from sleep's grey back to colour. With ``wake_row`` the rise channel's bott
 change in the band that only a first wake-up makes, as Crafter pays only the first. A player woken by harm
 earns no achievement and lights nothing: the health cell (the band's first) changed in that step or the one
 before (a creature's blow lands after the player's move, and wakes it the step after).
+
+Drinking and eating raise a digit that thirst and hunger lower all episode, so the pixel memory is lit there
+before the first drink. With ``stats`` (a :class:`CrafterStats`, which reads the counts exactly) the fall
+channel's bottom band row becomes a stat row: under the health cell 28 × the health count (a point gained reads
+brighter, one lost darker), under the food and drink cells 255 from the first frame whose count rose this
+episode (the first meal or drink, which Crafter pays once).
 """
 from __future__ import annotations
 
@@ -28,21 +34,47 @@ def crafter_band_rows(size: int) -> int:
     return size - 7 * (size // 9)
 
 
-def crafter_health_cell(size: int) -> tuple[slice, slice]:
-    """(rows, columns) of the health icon and count within Crafter's inventory band: its first unit cell."""
-    return slice(0, size // 9), slice(0, size // 9)
+def crafter_cell(size: int, index: int) -> tuple[slice, slice]:
+    """(rows, columns) within Crafter's inventory band of its ``index``-th item cell (0 health, 1 food, 2 drink):
+    9 cells a row, one unit square each, offset by the border Crafter centres its 9-unit view with."""
+    unit = size // 9
+    border = (size - 9 * unit) // 2
+    row, col = border + (index // 9) * unit, border + (index % 9) * unit
+    return slice(row, row + unit), slice(col, col + unit)
+
+
+class CrafterStats:
+    """Health, food and drink counts read from a Crafter frame's inventory band: each cell matched against the
+    cells Crafter's own ItemView draws for the counts 0–9 (exact: the band is neither lit nor greyed)."""
+    NAMES = ("health", "food", "drink")   # Crafter's first three inventory cells
+
+    def __init__(self, size: int):
+        from crafter import constants, engine   # the env's own textures and drawing
+        unit = size // 9
+        draw = engine.ItemView(engine.Textures(constants.root / "assets"), [9, 2])
+        self.cells = [crafter_cell(size, i) for i in range(len(self.NAMES))]
+        self._templates_kcvhwc = np.stack([np.stack([   # ItemView's canvas is [x, y, 3]: cell i at x = i * unit
+            draw({n: 0 for n in self.NAMES[:i]} | {name: v}, [unit, unit])[i * unit:(i + 1) * unit, :unit]
+            .transpose(1, 0, 2) for v in range(10)]) for i, name in enumerate(self.NAMES)]).astype(np.int16)
+
+    def read(self, band_hwc: np.ndarray) -> np.ndarray:
+        """The counts [3] (health, food, drink) the band shows: each cell's nearest drawn count."""
+        cells_khwc = np.stack([band_hwc[rows, cols] for rows, cols in self.cells]).astype(np.int16)
+        distance_kv = np.abs(self._templates_kcvhwc - cells_khwc[:, None]).sum((2, 3, 4))
+        return distance_kv.argmin(1)
 
 
 class EventMemory(gym.Wrapper):
     """Frames [H,W,3] -> [H,W,5]: RGB, then the episode's running max rise and fall over the bottom ``rows``."""
 
-    def __init__(self, env: gym.Env, rows: int, wake_row: bool = True):
+    def __init__(self, env: gym.Env, rows: int, wake_row: bool = True, stats: CrafterStats | None = None):
         super().__init__(env)
         h, w, c = env.observation_space.shape
         if c != 3 or not 0 < rows <= h:
             raise ValueError(f"event memory: needs RGB frames and 0 < rows <= {h}, got channels {c}, rows {rows}")
         self.rows, self.wake_row = int(rows), bool(wake_row)
-        self._health_cell = crafter_health_cell(w)
+        self._health_cell, self.stats = crafter_cell(w, 0), stats
+        self._stats_prev = None
         self.observation_space = gym.spaces.Box(0, 255, (h, w, 3 + MEMORY_CHANNELS), np.uint8)
         self.task_text = getattr(env, "task_text", "")
         self._band_prev, self._asleep_prev, self._hurt_prev = None, False, False
@@ -65,12 +97,24 @@ class EventMemory(gym.Wrapper):
             if self._asleep_prev and not asleep and not (hurt or self._hurt_prev):
                 memory[-1, :, 0] = 255   # woken up, not by harm: lit until the episode ends
             self._hurt_prev = hurt
+        if self.stats is not None:
+            self._mark_stats(frame_hwc[-self.rows:])
         self._band_prev, self._asleep_prev = band_hwc, asleep
         return np.concatenate([frame_hwc, self._memory_hwk], -1)
 
+    def _mark_stats(self, band_hwc: np.ndarray) -> None:
+        counts = self.stats.read(band_hwc)
+        stat_row = self._memory_hwk[-1, :, 1]
+        stat_row[self.stats.cells[0][1]] = 28 * counts[0]
+        if self._stats_prev is not None:
+            for k in (1, 2):
+                if counts[k] > self._stats_prev[k]:
+                    stat_row[self.stats.cells[k][1]] = 255   # the first meal / drink: lit until the episode ends
+        self._stats_prev = counts
+
     def reset(self, **kwargs):
         frame_hwc, info = self.env.reset(**kwargs)
-        self._band_prev, self._asleep_prev, self._hurt_prev = None, False, False
+        self._band_prev, self._asleep_prev, self._hurt_prev, self._stats_prev = None, False, False, None
         self._memory_hwk[:] = 0
         return self._with_memory(frame_hwc), info
 
