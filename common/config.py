@@ -78,8 +78,9 @@ class EnvConfig:
     event_memory: str = "auto"  # on | off | auto (on for crafter): 2 more frame channels, where crafter's inventory
                                 # band has brightened and darkened so far this episode (common/envs/event_memory.py),
                                 # for the reward net; the policy reads the RGB channels only
-    wake_memory: bool = True    # with event_memory: its bottom band row lights once the player first wakes up this
-                                # episode (the view's grey turns to colour), the one paid event the band never shows
+    wake_memory: bool = False   # with event_memory: its bottom band row lights once the player first wakes up this
+                                # episode (the view's grey turns to colour), the one paid event the band never shows;
+                                # off: it did not raise the return over 5 seeds (docs/label-efficiency.md)
     stat_memory: bool = False   # with event_memory: a stat row too, health's count and marks for the first meal and
                                 # drink, read from crafter's digits (a digit's rise and fall look alike to the nets)
 

@@ -49,8 +49,8 @@ def _frames(held_t: list[set[int]], rng: np.random.Generator) -> np.ndarray:
     return frames_thwc
 
 
-def _play(frames_thwc: np.ndarray) -> np.ndarray:
-    env = EventMemory(ScriptedFrames(frames_thwc), BAND)
+def _play(frames_thwc: np.ndarray, wake_row: bool = False) -> np.ndarray:
+    env = EventMemory(ScriptedFrames(frames_thwc), BAND, wake_row)
     obs, _ = env.reset()
     out = [obs]
     for _ in range(len(frames_thwc) - 1):
@@ -131,25 +131,25 @@ def _wake_row_lit(obs_thwc: np.ndarray) -> list[bool]:
 def test_the_wake_row_lights_from_the_first_wake_up_not_by_harm_and_a_reset_clears_it():
     rng = np.random.default_rng(1)
     asleep_t = [False, True, True, False, False, True, False]
-    obs_thwc = _play(_wake_frames(asleep_t, [False] * 7, rng))
+    obs_thwc = _play(_wake_frames(asleep_t, [False] * 7, rng), wake_row=True)
     assert _wake_row_lit(obs_thwc) == [False, False, False, True, True, True, True]   # the first wake-up, then held
     assert np.array_equal(obs_thwc[6, ..., 3:], obs_thwc[4, ..., 3:])                # sleep and a second wake add nothing
     # woken by harm: the health cell changed in the step into the wake or the one before; the later wake lights
     for hurt_at in (3, 2):
         hurt_t = [t == hurt_at for t in range(7)]
-        assert _wake_row_lit(_play(_wake_frames(asleep_t, hurt_t, rng))) == [False] * 6 + [True]
+        assert _wake_row_lit(_play(_wake_frames(asleep_t, hurt_t, rng), wake_row=True)) == [False] * 6 + [True]
     frames_thwc = _wake_frames(asleep_t, [False] * 7, rng)
-    env = EventMemory(ScriptedFrames(frames_thwc), BAND, wake_row=False)
+    env = EventMemory(ScriptedFrames(frames_thwc), BAND)   # off by default
     env.reset()
     assert not any((env.step(0)[0][-1, :, 3] == 255).all() for _ in range(6))
-    env = EventMemory(ScriptedFrames(frames_thwc), BAND)
+    env = EventMemory(ScriptedFrames(frames_thwc), BAND, wake_row=True)
     env.reset()
     assert [bool((env.step(0)[0][-1, :, 3] == 255).all()) for _ in range(4)] == [False, False, True, True]
     assert not env.reset()[0][..., 3:].any()
 
 
 def test_in_crafter_the_wake_row_lights_at_the_step_that_earns_wake_up():
-    env = make_env(EnvConfig(), seed=4)
+    env = make_env(EnvConfig(wake_memory=True), seed=4)
     env.reset(seed=4)
     lit_t, earned_t = [], []
     for t in range(120):

@@ -67,7 +67,7 @@ class CrafterStats:
 class EventMemory(gym.Wrapper):
     """Frames [H,W,3] -> [H,W,5]: RGB, then the episode's running max rise and fall over the bottom ``rows``."""
 
-    def __init__(self, env: gym.Env, rows: int, wake_row: bool = True, stats: CrafterStats | None = None):
+    def __init__(self, env: gym.Env, rows: int, wake_row: bool = False, stats: CrafterStats | None = None):
         super().__init__(env)
         h, w, c = env.observation_space.shape
         if c != 3 or not 0 < rows <= h:
