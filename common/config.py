@@ -91,6 +91,10 @@ class EnvConfig:
             raise ConfigError(f"env.event_memory: expected on|off|auto, got {self.event_memory!r}")
         if self.event_memory == "on" and self.spec != "crafter":
             raise ConfigError(f"env.event_memory: only crafter has an inventory band to remember, not {self.spec!r}")
+        for name in ("wake_memory", "stat_memory"):
+            if getattr(self, name) and not self.remembers_events:
+                raise ConfigError(f"env.{name}: marks rows of env.event_memory's channels, which are off here "
+                                  f"(env.event_memory={self.event_memory}, env.spec={self.spec})")
 
     @property
     def remembers_events(self) -> bool:

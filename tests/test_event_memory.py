@@ -104,6 +104,12 @@ def test_crafter_with_event_memory_keeps_its_frames_and_the_policy_reads_only_th
     with pytest.raises(ConfigError, match="env.event_memory: expected on\\|off\\|auto"):
         EnvConfig(event_memory="yes").validate()
     EnvConfig(spec="CartPole-v1", event_memory="auto").validate()
+    for name in ("wake_memory", "stat_memory"):   # rows of channels that are not there
+        with pytest.raises(ConfigError, match=f"env.{name}: marks rows of env.event_memory's channels"):
+            EnvConfig(event_memory="off", **{name: True}).validate()
+        with pytest.raises(ConfigError, match=f"env.{name}"):
+            EnvConfig(spec="CartPole-v1", **{name: True}).validate()
+        EnvConfig(**{name: True}).validate()
     assert EnvConfig(spec="CartPole-v1", event_memory="auto").obs_channels == 3
     assert EnvConfig(event_memory="on").obs_channels == EnvConfig(event_memory="auto").obs_channels == 5
     assert EnvConfig(event_memory="off").obs_channels == 3

@@ -59,7 +59,7 @@ class CrafterStats:
 
     def read(self, band_hwc: np.ndarray) -> np.ndarray:
         """The counts [3] (health, food, drink) the band shows: each cell's nearest drawn count."""
-        cells_khwc = np.stack([band_hwc[rows, cols] for rows, cols in self.cells]).astype(np.int16)
+        cells_khwc = np.stack([band_hwc[rows, cols] for rows, cols in self.cells]).astype(np.int16, copy=False)
         distance_kv = np.abs(self._templates_kcvhwc - cells_khwc[:, None]).sum((2, 3, 4))
         return distance_kv.argmin(1)
 
@@ -93,12 +93,13 @@ class EventMemory(gym.Wrapper):
             memory = self._memory_hwk[-self.rows:]
             np.maximum(memory[..., 0], delta_hwc.max(-1).clip(0, 255).astype(np.uint8), out=memory[..., 0])
             np.maximum(memory[..., 1], (-delta_hwc).max(-1).clip(0, 255).astype(np.uint8), out=memory[..., 1])
-            hurt = bool(delta_hwc[self._health_cell].any())
-            if self._asleep_prev and not asleep and not (hurt or self._hurt_prev):
-                memory[-1, :, 0] = 255   # woken up, not by harm: lit until the episode ends
-            self._hurt_prev = hurt
+            if self.wake_row:
+                hurt = bool(delta_hwc[self._health_cell].any())
+                if self._asleep_prev and not asleep and not (hurt or self._hurt_prev):
+                    memory[-1, :, 0] = 255   # woken up, not by harm: lit until the episode ends
+                self._hurt_prev = hurt
         if self.stats is not None:
-            self._mark_stats(frame_hwc[-self.rows:])
+            self._mark_stats(band_hwc)
         self._band_prev, self._asleep_prev = band_hwc, asleep
         return np.concatenate([frame_hwc, self._memory_hwk], -1)
 
