@@ -1,5 +1,6 @@
 """env.event_memory: the inventory band's rises and falls so far this episode, as two frame channels, so a reward
 net can tell an event's first time in an episode (what Crafter pays) from a repeat."""
+import collections
 import json
 
 import gymnasium as gym
@@ -167,23 +168,28 @@ def test_in_crafter_the_wake_row_lights_at_the_step_that_earns_wake_up():
     assert any(earned_t) and earned_t.index(True) > 40   # slept a while first
     assert lit_t == earned_t          # dark until the achievement's step, lit from it on
 
-def test_the_stat_row_shows_the_health_count_and_lights_at_the_first_meal_and_drink():
+def test_the_stat_row_marks_health_gained_and_lost_and_lights_at_the_first_meal_and_drink():
     env = make_env(EnvConfig(stat_memory=True), seed=5)
     assert not make_env(EnvConfig(), seed=5).reset(seed=5)[0][-1, :, 4].any()   # off by default
     env.reset(seed=5)
-    cols = [crafter_cell(64, i)[1] for i in range(3)]
+    info = {"inventory": {"health": 9}}   # Crafter's player starts at full health
+    cols = [crafter_cell(64, i)[1] for i in range(4)]
     rng = np.random.default_rng(1)
-    drank = 0
+    drank, seen = 0, collections.Counter()
     for _ in range(1500):
+        health_before = info["inventory"]["health"]
         obs, _, terminated, truncated, info = env.step(int(rng.integers(0, 17)))
-        stat_row, done = obs[-1, :, 4], info["achievements"]
-        assert (stat_row[cols[0]] == 28 * info["inventory"]["health"]).all()
+        stat_row, done, health = obs[-1, :, 4], info["achievements"], info["inventory"]["health"]
+        assert (stat_row[cols[0]] == 255 * (health > health_before)).all()   # gained in the step into this frame
+        assert (stat_row[cols[3]] == 255 * (health < health_before)).all()   # lost
         assert (stat_row[cols[1]] == 255).all() == (done["eat_cow"] + done["eat_plant"] > 0)
         assert (stat_row[cols[2]] == 255).all() == (done["collect_drink"] > 0)
         drank += done["collect_drink"] > 0
+        seen[np.sign(health - health_before)] += 1
         if terminated or truncated:
             env.reset()
-    assert drank > 0   # some episodes drank: the drink mark was seen lit as well as dark
+            info = {"inventory": {"health": 9}}
+    assert drank > 0 and seen[1] > 0 and seen[-1] > 0   # every mark was seen lit as well as dark
 
 def _episode_clips(memory: bool, rng: np.random.Generator) -> dict[str, tuple[np.ndarray, float]]:
     """3-step clips of an episode where a slot's icon appears, goes, and appears again, with the teacher's return:

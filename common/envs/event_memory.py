@@ -15,10 +15,12 @@ earns no achievement and lights nothing: the health cell (the band's first) chan
 before (a creature's blow lands after the player's move, and wakes it the step after).
 
 Drinking and eating raise a digit that thirst and hunger lower all episode, so the pixel memory is lit there
-before the first drink. With ``stats`` (a :class:`CrafterStats`, which reads the counts exactly) the fall
-channel's bottom band row becomes a stat row: under the health cell 28 × the health count (a point gained reads
-brighter, one lost darker), under the food and drink cells 255 from the first frame whose count rose this
-episode (the first meal or drink, which Crafter pays once).
+before the first drink; and a health point gained or lost changes the same digit's pixels, so the nets charged
+one gained as they charged one lost. With ``stats`` (a :class:`CrafterStats`, which reads the counts exactly)
+the fall channel's bottom band row becomes a stat row: under the food and drink cells 255 from the first frame
+whose count rose this episode (the first meal or drink, which Crafter pays once); under the health cell 255 in a
+frame whose health count rose from the frame before, under the fourth cell (energy's) 255 where it fell, so a
+point gained and a point lost are different marks.
 """
 from __future__ import annotations
 
@@ -26,6 +28,7 @@ import gymnasium as gym
 import numpy as np
 
 MEMORY_CHANNELS = 2   # rise, fall
+HEALTH_FELL_CELL = 3  # the stat row marks a health point lost under this cell (energy's), one gained under health's
 ASLEEP_GREY_SHARE = 0.9   # a view with R == G in this share of its pixels is sleep's (awake: at most 0.6 measured)
 
 
@@ -74,6 +77,7 @@ class EventMemory(gym.Wrapper):
             raise ValueError(f"event memory: needs RGB frames and 0 < rows <= {h}, got channels {c}, rows {rows}")
         self.rows, self.wake_row = int(rows), bool(wake_row)
         self._health_cell, self.stats = crafter_cell(w, 0), stats
+        self._health_fell_cols = crafter_cell(w, HEALTH_FELL_CELL)[1]
         self._stats_prev = None
         self.observation_space = gym.spaces.Box(0, 255, (h, w, 3 + MEMORY_CHANNELS), np.uint8)
         self.task_text = getattr(env, "task_text", "")
@@ -106,7 +110,10 @@ class EventMemory(gym.Wrapper):
     def _mark_stats(self, band_hwc: np.ndarray) -> None:
         counts = self.stats.read(band_hwc)
         stat_row = self._memory_hwk[-1, :, 1]
-        stat_row[self.stats.cells[0][1]] = 28 * counts[0]
+        rose = self._stats_prev is not None and counts[0] > self._stats_prev[0]
+        fell = self._stats_prev is not None and counts[0] < self._stats_prev[0]
+        stat_row[self.stats.cells[0][1]] = 255 * rose          # this frame only: the step into it gained health
+        stat_row[self._health_fell_cols] = 255 * fell           # ... lost health
         if self._stats_prev is not None:
             for k in (1, 2):
                 if counts[k] > self._stats_prev[k]:
