@@ -81,8 +81,9 @@ class EnvConfig:
     wake_memory: bool = False   # with event_memory: its bottom band row lights once the player first wakes up this
                                 # episode (the view's grey turns to colour), the one paid event the band never shows;
                                 # off: it did not raise the return over 5 seeds (docs/label-efficiency.md)
-    stat_memory: bool = False   # with event_memory: a stat row too, health's count and marks for the first meal and
-                                # drink, read from crafter's digits (a digit's rise and fall look alike to the nets)
+    stat_memory: bool = False   # with event_memory: a stat row too, read from crafter's digits: marks for the first
+                                # meal and drink, and for a health point gained or lost in the step (a digit's rise
+                                # and fall look alike to the nets)
 
     def validate(self) -> None:
         if self.size < 8 or self.view_size < 8:
