@@ -84,6 +84,9 @@ class EnvConfig:
     stat_memory: bool = False   # with event_memory: a stat row too, read from crafter's digits: marks for the first
                                 # meal and drink, and for a health point gained or lost in the step (a digit's rise
                                 # and fall look alike to the nets)
+    item_memory: bool = False   # with event_memory, instead of stat_memory: a mark per inventory item, lit from its
+                                # count's first rise (collect, eat, drink, make) and first fall (place) this episode,
+                                # and health's gain and loss marks (common/envs/event_memory.py)
 
     def validate(self) -> None:
         if self.size < 8 or self.view_size < 8:
@@ -92,7 +95,9 @@ class EnvConfig:
             raise ConfigError(f"env.event_memory: expected on|off|auto, got {self.event_memory!r}")
         if self.event_memory == "on" and self.spec != "crafter":
             raise ConfigError(f"env.event_memory: only crafter has an inventory band to remember, not {self.spec!r}")
-        for name in ("wake_memory", "stat_memory"):
+        if self.stat_memory and self.item_memory:
+            raise ConfigError("env.stat_memory and env.item_memory mark the same row: set one")
+        for name in ("wake_memory", "stat_memory", "item_memory"):
             if getattr(self, name) and not self.remembers_events:
                 raise ConfigError(f"env.{name}: marks rows of env.event_memory's channels, which are off here "
                                   f"(env.event_memory={self.event_memory}, env.spec={self.spec})")

@@ -10,7 +10,8 @@ import torch
 
 from common.config import ConfigError, EnvConfig, PolicyConfig, RewardConfig
 from common.envs import make_env
-from common.envs.event_memory import EventMemory, crafter_band_rows, crafter_cell
+from common.envs.event_memory import (FIRST_FALL_ITEMS, FIRST_RISE_ITEMS, HEALTH_SLOT, WAKE_SLOT, EventMemory,
+                                      crafter_band_rows, crafter_cell, mark_slot)
 from common.models.factory import make_policy
 from reward_service.buffer import PreferenceSample
 from reward_service.reward_form import segment_returns
@@ -105,7 +106,9 @@ def test_crafter_with_event_memory_keeps_its_frames_and_the_policy_reads_only_th
     with pytest.raises(ConfigError, match="env.event_memory: expected on\\|off\\|auto"):
         EnvConfig(event_memory="yes").validate()
     EnvConfig(spec="CartPole-v1", event_memory="auto").validate()
-    for name in ("wake_memory", "stat_memory"):   # rows of channels that are not there
+    with pytest.raises(ConfigError, match="env.stat_memory and env.item_memory"):
+        EnvConfig(stat_memory=True, item_memory=True).validate()
+    for name in ("wake_memory", "stat_memory", "item_memory"):   # rows of channels that are not there
         with pytest.raises(ConfigError, match=f"env.{name}: marks rows of env.event_memory's channels"):
             EnvConfig(event_memory="off", **{name: True}).validate()
         with pytest.raises(ConfigError, match=f"env.{name}"):
@@ -190,6 +193,39 @@ def test_the_stat_row_marks_health_gained_and_lost_and_lights_at_the_first_meal_
             env.reset()
             info = {"inventory": {"health": 9}}
     assert drank > 0 and seen[1] > 0 and seen[-1] > 0   # every mark was seen lit as well as dark
+
+def test_item_marks_light_at_each_items_first_rise_and_fall_and_health_marks_each_step():
+    env = make_env(EnvConfig(item_memory=True, wake_memory=True), seed=2)
+    names = env.stats.names
+    rng = np.random.default_rng(4)
+    slots = [mark_slot(64, k) for k in range(18)]
+    lit_seen = collections.Counter()
+    for episode in range(3):
+        env.reset(seed=20 + episode)
+        before = {n: 9 if n in ("health", "food", "drink", "energy") else 0 for n in names}   # crafter's start
+        rose, fell = set(), set()
+        for _ in range(600):
+            obs, _, terminated, truncated, info = env.step(int(rng.integers(0, 17)))
+            inv, done = info["inventory"], info["achievements"]
+            rose |= {i for i, n in enumerate(names) if inv[n] > before[n]}
+            fell |= {i for i, n in enumerate(names) if inv[n] < before[n]}
+            rise_row, fall_row = obs[-1, :, 3], obs[-1, :, 4]
+            for i in FIRST_RISE_ITEMS:
+                assert (rise_row[slots[i]] == 255 * (i in rose)).all(), names[i]
+            for i in FIRST_FALL_ITEMS:
+                assert (fall_row[slots[i]] == 255 * (i in fell)).all(), names[i]
+            assert (rise_row[slots[HEALTH_SLOT]] == 255 * (inv["health"] > before["health"])).all()
+            assert (fall_row[slots[HEALTH_SLOT]] == 255 * (inv["health"] < before["health"])).all()
+            assert (rise_row[slots[names.index("sapling")]] == 255).all() == (done["collect_sapling"] > 0)
+            assert (fall_row[slots[names.index("sapling")]] == 255).all() == (done["place_plant"] > 0)
+            assert (rise_row[slots[WAKE_SLOT]] == 255).all() <= (done["wake_up"] > 0)
+            lit_seen.update({"sapling": done["collect_sapling"] > 0, "plant": done["place_plant"] > 0,
+                             "gain": inv["health"] > before["health"], "loss": inv["health"] < before["health"]})
+            before = dict(inv)
+            if terminated or truncated:
+                break
+    assert all(lit_seen[k] > 0 for k in ("sapling", "plant", "gain", "loss"))   # each mark seen lit and dark
+
 
 def _episode_clips(memory: bool, rng: np.random.Generator) -> dict[str, tuple[np.ndarray, float]]:
     """3-step clips of an episode where a slot's icon appears, goes, and appears again, with the teacher's return:

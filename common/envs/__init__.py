@@ -54,8 +54,8 @@ def make_env(spec: str | EnvConfig, seed: int | None = None) -> gym.Env:
         env = CrafterEnv(size=cfg.size, view_size=cfg.view_size, max_episode_steps=cfg.max_episode_steps, seed=seed)
         if not cfg.remembers_events:
             return env
-        stats = CrafterStats(cfg.size) if cfg.stat_memory else None
-        return EventMemory(env, crafter_band_rows(cfg.size), cfg.wake_memory, stats)
+        stats = CrafterStats(cfg.size, 16 if cfg.item_memory else 3) if cfg.stat_memory or cfg.item_memory else None
+        return EventMemory(env, crafter_band_rows(cfg.size), cfg.wake_memory, stats, item_marks=cfg.item_memory)
     if cfg.spec.startswith("minerl:"):
         from common.envs.minerl_env import make_minerl_env
         return make_minerl_env(cfg.spec.split(":", 1)[1], cfg)

@@ -21,6 +21,13 @@ the fall channel's bottom band row becomes a stat row: under the food and drink 
 whose count rose this episode (the first meal or drink, which Crafter pays once); under the health cell 255 in a
 frame whose health count rose from the frame before, under the fourth cell (energy's) 255 where it fell, so a
 point gained and a point lost are different marks.
+
+With ``item_marks`` (the stats reader over every inventory cell) the bottom band row of both channels instead
+holds a slot per inventory item: the rise channel's lit from the first frame whose count rose this episode (what
+Crafter's collect, eat, drink and make achievements pay once), the fall channel's from the first whose count
+fell (place plant, table, stone: an item's first use), beside the marks of a health point gained and lost (and
+the wake mark in energy's slot). Each slot is half an item cell wide, under the cell's column: the net pools a
+column's two halves together, and both are firsts, which Crafter pays alike.
 """
 from __future__ import annotations
 
@@ -29,6 +36,10 @@ import numpy as np
 
 MEMORY_CHANNELS = 2   # rise, fall
 HEALTH_FELL_CELL = 3  # the stat row marks a health point lost under this cell (energy's), one gained under health's
+FIRST_RISE_ITEMS = (1, 2) + tuple(range(4, 16))   # item marks: all but health and energy (sleep fills it)
+FIRST_FALL_ITEMS = tuple(range(4, 10))            # sapling .. diamond: placed or used (food, drink: hunger, thirst)
+HEALTH_SLOT, WAKE_SLOT = 0, 3   # item marks: the slots health's and energy's own counts leave free; their column
+                                # partners (diamond, iron pickaxe) are the rarest firsts
 ASLEEP_GREY_SHARE = 0.9   # a view with R == G in this share of its pixels is sleep's (awake: at most 0.6 measured)
 
 
@@ -46,19 +57,29 @@ def crafter_cell(size: int, index: int) -> tuple[slice, slice]:
     return slice(row, row + unit), slice(col, col + unit)
 
 
+def mark_slot(size: int, slot: int) -> slice:
+    """Columns of item-mark ``slot`` (an inventory index, 0–17) in the band's bottom row: the left or right part
+    (first or second grid row's item) of its cell's column, a pixel apart."""
+    cols = crafter_cell(size, slot % 9)[1]
+    width = (cols.stop - cols.start - 1) // 2
+    return slice(cols.start, cols.start + width) if slot < 9 else slice(cols.stop - width, cols.stop)
+
+
 class CrafterStats:
     """Health, food and drink counts read from a Crafter frame's inventory band: each cell matched against the
     cells Crafter's own ItemView draws for the counts 0–9 (exact: the band is neither lit nor greyed)."""
-    NAMES = ("health", "food", "drink")   # Crafter's first three inventory cells
-
-    def __init__(self, size: int):
+    def __init__(self, size: int, cells: int = 3):
+        """Reads the first ``cells`` inventory cells (3: health, food, drink; 16: every item)."""
         from crafter import constants, engine   # the env's own textures and drawing
         unit = size // 9
+        self.names = tuple(constants.items)[:cells]   # the player's inventory order: the band's cells
         draw = engine.ItemView(engine.Textures(constants.root / "assets"), [9, 2])
-        self.cells = [crafter_cell(size, i) for i in range(len(self.NAMES))]
-        self._templates_kcvhwc = np.stack([np.stack([   # ItemView's canvas is [x, y, 3]: cell i at x = i * unit
-            draw({n: 0 for n in self.NAMES[:i]} | {name: v}, [unit, unit])[i * unit:(i + 1) * unit, :unit]
-            .transpose(1, 0, 2) for v in range(10)]) for i, name in enumerate(self.NAMES)]).astype(np.int16)
+        self.cells = [crafter_cell(size, i) for i in range(len(self.names))]
+        at = [(slice(i % 9 * unit, (i % 9 + 1) * unit), slice(i // 9 * unit, (i // 9 + 1) * unit))
+              for i in range(len(self.names))]       # ItemView's canvas is [x, y, 3]
+        self._templates_kcvhwc = np.stack([np.stack([
+            draw({n: 0 for n in self.names[:i]} | {name: v}, [unit, unit])[at[i]].transpose(1, 0, 2)
+            for v in range(10)]) for i, name in enumerate(self.names)]).astype(np.int16)
 
     def read(self, band_hwc: np.ndarray) -> np.ndarray:
         """The counts [3] (health, food, drink) the band shows: each cell's nearest drawn count."""
@@ -70,12 +91,16 @@ class CrafterStats:
 class EventMemory(gym.Wrapper):
     """Frames [H,W,3] -> [H,W,5]: RGB, then the episode's running max rise and fall over the bottom ``rows``."""
 
-    def __init__(self, env: gym.Env, rows: int, wake_row: bool = False, stats: CrafterStats | None = None):
+    def __init__(self, env: gym.Env, rows: int, wake_row: bool = False, stats: CrafterStats | None = None,
+                 item_marks: bool = False):
         super().__init__(env)
         h, w, c = env.observation_space.shape
         if c != 3 or not 0 < rows <= h:
             raise ValueError(f"event memory: needs RGB frames and 0 < rows <= {h}, got channels {c}, rows {rows}")
-        self.rows, self.wake_row = int(rows), bool(wake_row)
+        if item_marks and (stats is None or len(stats.names) < 16):
+            raise ValueError("event memory: item marks need a stats reader over all 16 inventory cells")
+        self.rows, self.wake_row, self.item_marks = int(rows), bool(wake_row), bool(item_marks)
+        self._slots = [mark_slot(w, k) for k in range(18)]
         self._health_cell, self.stats = crafter_cell(w, 0), stats
         self._health_fell_cols = crafter_cell(w, HEALTH_FELL_CELL)[1]
         self._stats_prev = None
@@ -100,15 +125,17 @@ class EventMemory(gym.Wrapper):
             if self.wake_row:
                 hurt = bool(delta_hwc[self._health_cell].any())
                 if self._asleep_prev and not asleep and not (hurt or self._hurt_prev):
-                    memory[-1, :, 0] = 255   # woken up, not by harm: lit until the episode ends
+                    # woken up, not by harm: lit until the episode ends
+                    memory[-1, self._slots[WAKE_SLOT] if self.item_marks else slice(None), 0] = 255
                 self._hurt_prev = hurt
         if self.stats is not None:
-            self._mark_stats(band_hwc)
+            counts = self.stats.read(band_hwc)
+            (self._mark_items if self.item_marks else self._mark_stats)(counts)
+            self._stats_prev = counts
         self._band_prev, self._asleep_prev = band_hwc, asleep
         return np.concatenate([frame_hwc, self._memory_hwk], -1)
 
-    def _mark_stats(self, band_hwc: np.ndarray) -> None:
-        counts = self.stats.read(band_hwc)
+    def _mark_stats(self, counts: np.ndarray) -> None:
         stat_row = self._memory_hwk[-1, :, 1]
         rose = self._stats_prev is not None and counts[0] > self._stats_prev[0]
         fell = self._stats_prev is not None and counts[0] < self._stats_prev[0]
@@ -118,7 +145,18 @@ class EventMemory(gym.Wrapper):
             for k in (1, 2):
                 if counts[k] > self._stats_prev[k]:
                     stat_row[self.stats.cells[k][1]] = 255   # the first meal / drink: lit until the episode ends
-        self._stats_prev = counts
+
+    def _mark_items(self, counts: np.ndarray) -> None:
+        rise_row, fall_row = self._memory_hwk[-1, :, 0], self._memory_hwk[-1, :, 1]
+        prev = counts if self._stats_prev is None else self._stats_prev
+        for i in FIRST_RISE_ITEMS:
+            if counts[i] > prev[i]:
+                rise_row[self._slots[i]] = 255      # the item's first rise this episode: lit until it ends
+        for i in FIRST_FALL_ITEMS:
+            if counts[i] < prev[i]:
+                fall_row[self._slots[i]] = 255      # ... its first fall
+        rise_row[self._slots[HEALTH_SLOT]] = 255 * (counts[0] > prev[0])   # this frame only
+        fall_row[self._slots[HEALTH_SLOT]] = 255 * (counts[0] < prev[0])
 
     def reset(self, **kwargs):
         frame_hwc, info = self.env.reset(**kwargs)
