@@ -66,8 +66,9 @@ def mark_slot(size: int, slot: int) -> slice:
 
 
 class CrafterStats:
-    """Health, food and drink counts read from a Crafter frame's inventory band: each cell matched against the
-    cells Crafter's own ItemView draws for the counts 0–9 (exact: the band is neither lit nor greyed)."""
+    """Inventory counts (health, food, drink, ... in the player's order) read from a Crafter frame's inventory
+    band: each cell matched against the cells Crafter's own ItemView draws for the counts 0–9 (exact: the band is
+    neither lit nor greyed)."""
     def __init__(self, size: int, cells: int = 3):
         """Reads the first ``cells`` inventory cells (3: health, food, drink; 16: every item)."""
         from crafter import constants, engine   # the env's own textures and drawing
@@ -82,7 +83,7 @@ class CrafterStats:
             for v in range(10)]) for i, name in enumerate(self.names)]).astype(np.int16)
 
     def read(self, band_hwc: np.ndarray) -> np.ndarray:
-        """The counts [3] (health, food, drink) the band shows: each cell's nearest drawn count."""
+        """The counts [cells] (in ``names``' order) the band shows: each cell's nearest drawn count."""
         cells_khwc = np.stack([band_hwc[rows, cols] for rows, cols in self.cells]).astype(np.int16, copy=False)
         distance_kv = np.abs(self._templates_kcvhwc - cells_khwc[:, None]).sum((2, 3, 4))
         return distance_kv.argmin(1)
