@@ -3,6 +3,7 @@ net can tell an event's first time in an episode (what Crafter pays) from a repe
 import collections
 import json
 
+import crafter
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -10,8 +11,8 @@ import torch
 
 from common.config import ConfigError, EnvConfig, PolicyConfig, RewardConfig
 from common.envs import make_env
-from common.envs.event_memory import (FIRST_FALL_ITEMS, FIRST_RISE_ITEMS, HEALTH_SLOT, WAKE_SLOT, EventMemory,
-                                      crafter_band_rows, crafter_cell, mark_slot)
+from common.envs.event_memory import (FIRST_FALL_ITEMS, FIRST_RISE_ITEMS, HEALTH_SLOT, INVENTORY_CELLS, WAKE_SLOT,
+                                      EventMemory, crafter_band_rows, crafter_cell, mark_slot)
 from common.models.factory import make_policy
 from reward_service.buffer import PreferenceSample
 from reward_service.reward_form import segment_returns
@@ -79,6 +80,9 @@ def test_memory_channels_hold_the_bands_largest_rise_and_fall_so_far_and_a_reset
     assert not env.reset()[0][..., 3:].any()
     with pytest.raises(ValueError, match="rows"):
         EventMemory(ScriptedFrames(frames_thwc), SIDE + 1)
+    with pytest.raises(ValueError, match="item marks need a stats reader over all 16 inventory cells"):
+        EventMemory(ScriptedFrames(frames_thwc), BAND, item_marks=True)
+    assert INVENTORY_CELLS == len(crafter.constants.items)   # the band's cells, as event_memory counts them
 
 
 def test_crafter_with_event_memory_keeps_its_frames_and_the_policy_reads_only_them():

@@ -50,11 +50,13 @@ def make_env(spec: str | EnvConfig, seed: int | None = None) -> gym.Env:
     cfg = spec if isinstance(spec, EnvConfig) else EnvConfig(spec=spec)
     if cfg.spec == "crafter":
         from common.envs.crafter_env import CrafterEnv
-        from common.envs.event_memory import CrafterStats, EventMemory, crafter_band_rows
+        from common.envs.event_memory import (INVENTORY_CELLS, STAT_CELLS, CrafterStats, EventMemory,
+                                              crafter_band_rows)
         env = CrafterEnv(size=cfg.size, view_size=cfg.view_size, max_episode_steps=cfg.max_episode_steps, seed=seed)
         if not cfg.remembers_events:
             return env
-        stats = CrafterStats(cfg.size, 16 if cfg.item_memory else 3) if cfg.stat_memory or cfg.item_memory else None
+        cells = INVENTORY_CELLS if cfg.item_memory else STAT_CELLS
+        stats = CrafterStats(cfg.size, cells) if cfg.stat_memory or cfg.item_memory else None
         return EventMemory(env, crafter_band_rows(cfg.size), cfg.wake_memory, stats, item_marks=cfg.item_memory)
     if cfg.spec.startswith("minerl:"):
         from common.envs.minerl_env import make_minerl_env

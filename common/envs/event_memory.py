@@ -35,8 +35,11 @@ import gymnasium as gym
 import numpy as np
 
 MEMORY_CHANNELS = 2   # rise, fall
+RISE, FALL = 0, 1     # the memory channels' indices
+INVENTORY_CELLS = 16  # len(crafter.constants.items): health .. iron_sword, the band's cells in the player's order
+STAT_CELLS = 3        # the stat row reads health, food, drink
 HEALTH_FELL_CELL = 3  # the stat row marks a health point lost under this cell (energy's), one gained under health's
-FIRST_RISE_ITEMS = (1, 2) + tuple(range(4, 16))   # item marks: all but health and energy (sleep fills it)
+FIRST_RISE_ITEMS = (1, 2) + tuple(range(4, INVENTORY_CELLS))   # item marks: all but health, energy (sleep fills it)
 FIRST_FALL_ITEMS = tuple(range(4, 10))            # sapling .. diamond: placed or used (food, drink: hunger, thirst)
 HEALTH_SLOT, WAKE_SLOT = 0, 3   # item marks: the slots health's and energy's own counts leave free; their column
                                 # partners (diamond, iron pickaxe) are the rarest firsts
@@ -65,12 +68,31 @@ def mark_slot(size: int, slot: int) -> slice:
     return slice(cols.start, cols.start + width) if slot < 9 else slice(cols.stop - width, cols.stop)
 
 
+# A mark: (inventory index, direction +1 rise / -1 fall, memory channel, band-row columns, sticky). A sticky mark
+# lights at the first such change this episode and stays lit; the others show only the step into this frame.
+Mark = tuple[int, int, int, slice, bool]
+
+
+def count_marks(size: int, item_marks: bool) -> tuple[list[Mark], slice]:
+    """The marks the band's bottom row holds, and the columns of the wake mark (rise channel): the stat row's
+    (first meal and drink, health gained and lost, all in the fall channel; the wake mark across the row) or the
+    item marks' (a slot per item, see :func:`mark_slot`)."""
+    if not item_marks:
+        cols = lambda index: crafter_cell(size, index)[1]
+        return ([(k, +1, FALL, cols(k), True) for k in (1, 2)]
+                + [(0, +1, FALL, cols(0), False), (0, -1, FALL, cols(HEALTH_FELL_CELL), False)], slice(None))
+    health = mark_slot(size, HEALTH_SLOT)
+    return ([(k, +1, RISE, mark_slot(size, k), True) for k in FIRST_RISE_ITEMS]
+            + [(k, -1, FALL, mark_slot(size, k), True) for k in FIRST_FALL_ITEMS]
+            + [(0, +1, RISE, health, False), (0, -1, FALL, health, False)], mark_slot(size, WAKE_SLOT))
+
+
 class CrafterStats:
     """Inventory counts (health, food, drink, ... in the player's order) read from a Crafter frame's inventory
     band: each cell matched against the cells Crafter's own ItemView draws for the counts 0–9 (exact: the band is
     neither lit nor greyed)."""
-    def __init__(self, size: int, cells: int = 3):
-        """Reads the first ``cells`` inventory cells (3: health, food, drink; 16: every item)."""
+    def __init__(self, size: int, cells: int = STAT_CELLS):
+        """Reads the first ``cells`` inventory cells (STAT_CELLS: health, food, drink; INVENTORY_CELLS: all)."""
         from crafter import constants, engine   # the env's own textures and drawing
         unit = size // 9
         self.names = tuple(constants.items)[:cells]   # the player's inventory order: the band's cells
@@ -98,13 +120,14 @@ class EventMemory(gym.Wrapper):
         h, w, c = env.observation_space.shape
         if c != 3 or not 0 < rows <= h:
             raise ValueError(f"event memory: needs RGB frames and 0 < rows <= {h}, got channels {c}, rows {rows}")
-        if item_marks and (stats is None or len(stats.names) < 16):
-            raise ValueError("event memory: item marks need a stats reader over all 16 inventory cells")
-        self.rows, self.wake_row, self.item_marks = int(rows), bool(wake_row), bool(item_marks)
-        self._slots = [mark_slot(w, k) for k in range(18)]
-        self._health_cell, self.stats = crafter_cell(w, 0), stats
-        self._health_fell_cols = crafter_cell(w, HEALTH_FELL_CELL)[1]
-        self._stats_prev = None
+        cells = 0 if stats is None else len(stats.names)
+        if item_marks and cells < INVENTORY_CELLS:
+            raise ValueError(f"event memory: item marks need a stats reader over all {INVENTORY_CELLS} inventory cells")
+        if 0 < cells < STAT_CELLS:
+            raise ValueError(f"event memory: the stat row needs a stats reader over the first {STAT_CELLS} cells")
+        self.rows, self.wake_row, self.stats = int(rows), bool(wake_row), stats
+        self._marks, self._wake_cols = count_marks(w, item_marks)
+        self._health_cell, self._counts_prev = crafter_cell(w, 0), None
         self.observation_space = gym.spaces.Box(0, 255, (h, w, 3 + MEMORY_CHANNELS), np.uint8)
         self.task_text = getattr(env, "task_text", "")
         self._band_prev, self._asleep_prev, self._hurt_prev = None, False, False
@@ -121,47 +144,31 @@ class EventMemory(gym.Wrapper):
         if self._band_prev is not None:
             delta_hwc = band_hwc - self._band_prev
             memory = self._memory_hwk[-self.rows:]
-            np.maximum(memory[..., 0], delta_hwc.max(-1).clip(0, 255).astype(np.uint8), out=memory[..., 0])
-            np.maximum(memory[..., 1], (-delta_hwc).max(-1).clip(0, 255).astype(np.uint8), out=memory[..., 1])
+            np.maximum(memory[..., RISE], delta_hwc.max(-1).clip(0, 255).astype(np.uint8), out=memory[..., RISE])
+            np.maximum(memory[..., FALL], (-delta_hwc).max(-1).clip(0, 255).astype(np.uint8), out=memory[..., FALL])
             if self.wake_row:
                 hurt = bool(delta_hwc[self._health_cell].any())
                 if self._asleep_prev and not asleep and not (hurt or self._hurt_prev):
                     # woken up, not by harm: lit until the episode ends
-                    memory[-1, self._slots[WAKE_SLOT] if self.item_marks else slice(None), 0] = 255
+                    memory[-1, self._wake_cols, RISE] = 255
                 self._hurt_prev = hurt
         if self.stats is not None:
-            counts = self.stats.read(band_hwc)
-            (self._mark_items if self.item_marks else self._mark_stats)(counts)
-            self._stats_prev = counts
+            self._mark_counts(self.stats.read(band_hwc))
         self._band_prev, self._asleep_prev = band_hwc, asleep
         return np.concatenate([frame_hwc, self._memory_hwk], -1)
 
-    def _mark_stats(self, counts: np.ndarray) -> None:
-        stat_row = self._memory_hwk[-1, :, 1]
-        rose = self._stats_prev is not None and counts[0] > self._stats_prev[0]
-        fell = self._stats_prev is not None and counts[0] < self._stats_prev[0]
-        stat_row[self.stats.cells[0][1]] = 255 * rose          # this frame only: the step into it gained health
-        stat_row[self._health_fell_cols] = 255 * fell           # ... lost health
-        if self._stats_prev is not None:
-            for k in (1, 2):
-                if counts[k] > self._stats_prev[k]:
-                    stat_row[self.stats.cells[k][1]] = 255   # the first meal / drink: lit until the episode ends
-
-    def _mark_items(self, counts: np.ndarray) -> None:
-        rise_row, fall_row = self._memory_hwk[-1, :, 0], self._memory_hwk[-1, :, 1]
-        prev = counts if self._stats_prev is None else self._stats_prev
-        for i in FIRST_RISE_ITEMS:
-            if counts[i] > prev[i]:
-                rise_row[self._slots[i]] = 255      # the item's first rise this episode: lit until it ends
-        for i in FIRST_FALL_ITEMS:
-            if counts[i] < prev[i]:
-                fall_row[self._slots[i]] = 255      # ... its first fall
-        rise_row[self._slots[HEALTH_SLOT]] = 255 * (counts[0] > prev[0])   # this frame only
-        fall_row[self._slots[HEALTH_SLOT]] = 255 * (counts[0] < prev[0])
+    def _mark_counts(self, counts: np.ndarray) -> None:
+        row_wk = self._memory_hwk[-1]
+        prev = counts if self._counts_prev is None else self._counts_prev   # an episode's first frame: no change
+        for item, direction, channel, cols, sticky in self._marks:
+            moved = direction * (int(counts[item]) - int(prev[item])) > 0
+            if moved or not sticky:
+                row_wk[cols, channel] = 255 * moved
+        self._counts_prev = counts
 
     def reset(self, **kwargs):
         frame_hwc, info = self.env.reset(**kwargs)
-        self._band_prev, self._asleep_prev, self._hurt_prev, self._stats_prev = None, False, False, None
+        self._band_prev, self._asleep_prev, self._hurt_prev, self._counts_prev = None, False, False, None
         self._memory_hwk[:] = 0
         return self._with_memory(frame_hwc), info
 
