@@ -64,11 +64,14 @@ class RolloutCore:
     """Steps ``envs`` with ``policy``; call :meth:`collect_chunk` repeatedly."""
 
     def __init__(self, envs, policy, actor_id: str, chunk_len: int, segment_len: int, segment_every: int,
-                 seed: int = 0, deterministic: bool = False):
-        """``envs``: a list of envs (stepped here) or a :mod:`common.envs.pool` pool (LocalEnvs, EnvWorkers)."""
+                 seed: int = 0, deterministic: bool = False, first_segments: int = 0, first_segment_every: int = 0):
+        """``envs``: a list of envs (stepped here) or a :mod:`common.envs.pool` pool (LocalEnvs, EnvWorkers).
+        Each env's first ``first_segments`` segments start ``first_segment_every`` steps apart on average, the
+        rest ``segment_every``."""
         self.envs = envs if isinstance(envs, (LocalEnvs, EnvWorkers)) else LocalEnvs(envs)
         self.policy, self.actor_id = policy, actor_id
         self.chunk_len, self.segment_len, self.segment_every = chunk_len, segment_len, segment_every
+        self.first_segments, self.first_segment_every = first_segments, first_segment_every or segment_every
         self.deterministic = deterministic
         self.record_segments = True   # the shell turns this off while nobody subscribes to segments
         self.policy_version = 0
@@ -87,7 +90,8 @@ class RolloutCore:
         # segment_every) so clips come from every part of an episode, not only from steps that are multiples
         # of segment_every after a reset (which put every clip of short episodes at their start).
         self._segment_rng = np.random.default_rng(seed + 7919)
-        self._steps_to_segment = self._segment_rng.integers(0, max(1, segment_every), size=n)
+        self._segments_by_env = np.zeros(n, int)
+        self._steps_to_segment = self._segment_rng.integers(0, max(1, self._segment_every(0)), size=n)
         self._segments_made = 0
         self._id_salt = os.urandom(8).hex()     # per process: a restarted actor's segment ids never repeat
         self._state = policy.initial_state(n)
@@ -147,6 +151,7 @@ class RolloutCore:
                     recorder.rewards.append(step.reward)
                     if len(recorder.obs) == self.segment_len:
                         segments.append(self._finish_segment(i, recorder))
+                        self._segments_by_env[i] += 1
                         self._recorders[i] = None
                         self._draw_segment_gap(i)
                 else:
@@ -180,10 +185,15 @@ class RolloutCore:
         if self.record_segments and self._recorders[i] is None and self._steps_to_segment[i] <= 0:
             self._recorders[i] = _SegmentRecorder(start_step=int(self._ep_step[i]))
 
+    def _segment_every(self, made: int) -> int:
+        """The mean start-to-start gap after an env's ``made`` segments: faster for its first ones (the labels a
+        reward warm-up waits for sooner; Christiano et al. 2017 also asked for labels faster early on)."""
+        return self.first_segment_every if made < self.first_segments else self.segment_every
+
     def _draw_segment_gap(self, i: int) -> None:
-        """Steps from the end of a segment to the next start: uniform in [0, 2·(segment_every − segment_len)],
-        so starts are segment_every apart on average."""
-        spare = max(0, self.segment_every - self.segment_len)
+        """Steps from the end of a segment to the next start: uniform in [0, 2·(every − segment_len)], so
+        starts are ``every`` (:meth:`_segment_every`) apart on average."""
+        spare = max(0, self._segment_every(int(self._segments_by_env[i])) - self.segment_len)
         self._steps_to_segment[i] = self._segment_rng.integers(0, 2 * spare + 1)
 
     def _finish_segment(self, i: int, rec: _SegmentRecorder) -> SegmentFrames:

@@ -97,7 +97,9 @@ def main(argv: list[str]) -> int:
     envs = make_envs(cfg.env, [seed + i for i in range(cfg.actor.envs_per_actor)], cfg.actor.env_workers)
     policy = make_policy(cfg.policy, envs.action_space).eval()
     core = RolloutCore(envs, policy, args.id, cfg.actor.chunk_len, cfg.actor.segment_len, cfg.actor.segment_every,
-                       seed=seed, deterministic=cfg.actor.deterministic)
+                       seed=seed, deterministic=cfg.actor.deterministic,
+                       first_segments=cfg.actor.first_segments_per_env,
+                       first_segment_every=cfg.actor.first_segment_every)
 
     node = Node(cfg, "actor", args.id, extra_stats=lambda: {
         "env_steps": core.env_steps, "policy_version": core.policy_version, "chunks": core.chunks_made,

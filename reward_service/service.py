@@ -292,7 +292,11 @@ def main(argv: list[str]) -> int:
     save_resolved(cfg, run_dir, "reward")
 
     def new_trainer() -> RewardTrainer:
-        return RewardTrainer(cfg.reward, net_kwargs(cfg.reward, cfg.env.size, cfg.env.obs_channels), seed=cfg.run.seed)
+        trainer = RewardTrainer(cfg.reward, net_kwargs(cfg.reward, cfg.env.size, cfg.env.obs_channels),
+                                seed=cfg.run.seed)
+        if cfg.reward.publish_at_warmup and cfg.learner.reward == "model":
+            trainer.publish_at_seq = cfg.learner.reward_warmup_labels
+        return trainer
 
     try:
         trainer = new_trainer()

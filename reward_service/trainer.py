@@ -68,6 +68,9 @@ class RewardTrainer:
         self.pretrained = 0           # 1 once `--pretrain` finished (a restart does not pretrain again)
         self.published: RewardEnsemble | None = None   # a copy of the weights last published: the gate's rival
         self.steps_at_publish = 0
+        self.seq_at_publish = 0       # last_seq when the published weights went out
+        self.seq_at_step = 0          # last_seq at the newest training step
+        self.publish_at_seq = 0       # a model trained since this label came goes out at once, gate or not (0 = off)
         self.last_eval: dict = {}
 
     # ------------------------------------------------------------------ data
@@ -136,6 +139,7 @@ class RewardTrainer:
         logs = []
         while self.budget > 0 and max_steps > 0 and self.ready:
             log = self.train_step()
+            self.seq_at_step = self.last_seq
             self.budget -= 1
             max_steps -= 1
             if self.step % self.cfg.eval_every == 0:
@@ -306,6 +310,8 @@ class RewardTrainer:
         steps, which on a shared CPU is most of a run."""
         if self.step == 0 or self.step == self.steps_at_publish:
             return False
+        if self.seq_at_publish < self.publish_at_seq <= self.seq_at_step:
+            return True   # the learner's reward warm-up waits for this label: a noisy gate must not hold it
         ev = self.last_eval
         if ev.get("step") == self.step and "val_loss" in ev and (
                 "gate_loss" not in ev or self._gate_passed(ev)):
@@ -321,7 +327,7 @@ class RewardTrainer:
                                   self.cfg.random_response)
         self.refit_normaliser_if_stale()
         self.version += 1
-        self.steps_at_publish = self.step
+        self.steps_at_publish, self.seq_at_publish = self.step, self.last_seq
         return export_weights(self.ensemble, self.normaliser, self.version, self.last_seq, self.cfg.random_response)
 
     def scorer(self) -> RewardScorer:

@@ -339,6 +339,31 @@ def test_the_gate_scores_the_published_weights_on_the_newest_held_out_pairs_besi
         assert torch.equal(restored.published.state_dict()[name], tensor)
 
 
+def test_the_first_model_trained_on_the_learners_warm_up_label_goes_out_at_once_without_a_gate():
+    """reward.publish_at_warmup: the learner passes over every env step until a model that has seen label number
+    learner.reward_warmup_labels arrives, so that model goes out after its first step, with or without a
+    validation to judge it by; once out, the gate and publish_every decide again."""
+    cfg, trainer = _trainer_with_a_published_model(eval_max_pairs=8, preferences=40, steps=2)
+    more = known_reward_preferences(10, segment_len=4, side=16, seed=6, first_seq=1000)
+    trainer.publish_at_seq = more[5].seq
+    for sample in more[:5]:
+        trainer.add(sample)
+    trainer.budget = 1
+    trainer.train_some(1)
+    assert not trainer.should_publish()                         # not yet: no validation this step, no label 6
+    trainer.add(more[5])
+    assert not trainer.should_publish()                         # the label is in, the model not yet trained on it
+    trainer.budget = 1
+    trainer.train_some(1)
+    assert trainer.should_publish()
+    trainer.export_weights()
+    assert trainer.version == 2
+    trainer.add(more[6])
+    trainer.budget = 1
+    trainer.train_some(1)
+    assert not trainer.should_publish()                         # the gate again
+
+
 def test_the_gate_publishes_the_model_that_orders_more_pairs_right_and_the_loss_decides_only_ties():
     """The learner rescales r̂ to a fixed std, so a model's confidence is thrown away: a near-constant published
     model (loss ≈ ln 2 on every pair) must not keep out one that orders more held-out pairs right but is
