@@ -66,12 +66,13 @@ class RolloutCore:
     def __init__(self, envs, policy, actor_id: str, chunk_len: int, segment_len: int, segment_every: int,
                  seed: int = 0, deterministic: bool = False, first_segments: int = 0, first_segment_every: int = 0):
         """``envs``: a list of envs (stepped here) or a :mod:`common.envs.pool` pool (LocalEnvs, EnvWorkers).
-        Each env's first ``first_segments`` segments start ``first_segment_every`` steps apart on average, the
-        rest ``segment_every``."""
+        Each env's first ``first_segments`` segments start ``first_segment_every`` steps apart on average (or
+        ``segment_every``, if that is less), the rest ``segment_every``."""
         self.envs = envs if isinstance(envs, (LocalEnvs, EnvWorkers)) else LocalEnvs(envs)
         self.policy, self.actor_id = policy, actor_id
         self.chunk_len, self.segment_len, self.segment_every = chunk_len, segment_len, segment_every
-        self.first_segments, self.first_segment_every = first_segments, first_segment_every or segment_every
+        self.first_segments = first_segments
+        self.first_segment_every = min(first_segment_every or segment_every, segment_every)   # never slower
         self.deterministic = deterministic
         self.record_segments = True   # the shell turns this off while nobody subscribes to segments
         self.policy_version = 0

@@ -18,9 +18,10 @@ defaults, one after the other:
 - with ``--frozen``, ``<arm>+frozen`` after each labelled arm: PPG from scratch on that arm's final reward model,
   held fixed: how much of the shortfall is the model's, and how much the weak models of a run's first labels.
 
-An arm asks for its N labels over its whole run: segments are cut at a mean gap of 1.5 × steps ÷ N per env,
-so about N/1.5 segments arise, which pair into at most 4/2 × N/1.5 ≈ 1.3 N pairs, and the teacher stops at N
-(``label.max_labels``). Every arm's newest checkpoint plays ``--episodes`` episodes on the same seeds
+An arm asks for its N labels over its whole run: about N/1.5 segments, which pair into at most
+4/2 × N/1.5 ≈ 1.3 N pairs, and the teacher stops at N (``label.max_labels``). Those of the reward warm-up's
+labels (250, at most N/4) are cut at a mean gap of 1.5 × steps ÷ N ÷ 4 per env (``actor.first_segments``), the
+rest evenly over the steps left (``actor.segment_every``; :meth:`Arm.segment_schedule`). Every arm's newest checkpoint plays ``--episodes`` episodes on the same seeds
 (``launch.py eval``): mean and std of the true return, and the Crafter score (geometric mean of achievement
 success rates). One JSON line per arm as it ends, then the result line; ``--keep DIR`` also writes
 ``DIR/arms.jsonl`` (every arm done there) and ``DIR/return_vs_steps.png`` (training return against env steps,
@@ -49,7 +50,11 @@ import numpy as np
 
 import _common  # noqa: F401  (repo importable)
 from _common import evaluate, launch, report
+from common.config import Config
 from reward_service.service import CHECKPOINT_FILE, PUBLISHED_FILE
+
+
+FRONT_SPEEDUP = 4   # a labelled arm's warm-up segments come this many times faster than its others
 
 
 @dataclass(frozen=True)
@@ -65,10 +70,22 @@ class Arm:
         if not self.teacher:
             return ["--labeller", "none", "--set", f"learner.reward={self.reward}",
                     "--set", "actor.segment_every=1000000"]
-        gap = max(1, round(1.5 * steps / self.labels))
         return ["--labeller", "synthetic", "--set", f"label.synthetic={self.teacher}",
                 "--set", f"label.max_labels={self.labels}", "--set", f"preference.selection={self.selection}",
-                "--set", f"actor.segment_every={gap}"]
+                *self.segment_schedule(steps)]
+
+    def segment_schedule(self, steps: int) -> list[str]:
+        """About 1.5 labels a segment: N/1.5 segments spread over the run, the warm-up's share of them
+        (``learner.reward_warmup_labels``, at most a quarter of N) FRONT_SPEEDUP times faster at the start."""
+        defaults = Config()
+        envs = defaults.actor.num_actors * defaults.actor.envs_per_actor
+        warm = min(defaults.learner.reward_warmup_labels, self.labels // 4)
+        first = round(warm / 1.5)
+        first_every = max(1, round(1.5 * steps / self.labels / FRONT_SPEEDUP))
+        rest_steps_per_env = steps / envs - math.ceil(first / envs) * first_every
+        every = max(1, round(rest_steps_per_env / ((self.labels - warm) / 1.5 / envs)))
+        return ["--set", f"actor.first_segments={first}", "--set", f"actor.first_segment_every={first_every}",
+                "--set", f"actor.segment_every={every}"]
 
 
 def plan(labels: list[int], noisy: list[str]) -> list[Arm]:

@@ -70,7 +70,7 @@ class RewardTrainer:
         self.steps_at_publish = 0
         self.seq_at_publish = 0       # last_seq when the published weights went out
         self.seq_at_step = 0          # last_seq at the newest training step
-        self.publish_at_seq = 0       # a model trained since this label came goes out at once, gate or not (0 = off)
+        self.publish_at_seq = 0       # a model trained since this label came goes out at once, gate or not (0 off)
         self.last_eval: dict = {}
 
     # ------------------------------------------------------------------ data

@@ -172,7 +172,9 @@ def test_label_efficiency_plans_the_claims_arms_first_and_spreads_each_budget_ov
     assert "learner.reward=survival" in arms[4].overrides(100_000)
     argv = arms[6].overrides(100_000)
     assert "label.max_labels=250" in argv and "preference.selection=disagreement" in argv
-    assert "actor.segment_every=600" in argv            # 1.5 × 100k / 250: about 167 segments, up to 333 pairs
+    # 250 labels over 100k steps: 1.5 × 100k / 250 = 600 steps a segment per env on average; a quarter of the
+    # labels (62, in 41 segments, 3 an env) 4 × as fast, the other 188 (7.8 segments an env) over what is left
+    assert ["actor.first_segments=41", "actor.first_segment_every=150", "actor.segment_every=740"] == argv[-5::2]
     assert "learner.reward=env" in arms[0].overrides(100_000) and "none" in arms[0].overrides(100_000)
 
 
