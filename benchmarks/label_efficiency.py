@@ -72,7 +72,7 @@ class Arm:
                     "--set", "actor.segment_every=1000000"]
         return ["--labeller", "synthetic", "--set", f"label.synthetic={self.teacher}",
                 "--set", f"label.max_labels={self.labels}", "--set", f"preference.selection={self.selection}",
-                *self.segment_schedule(steps)]
+                "--set", "reward.publish_at_warmup=true", *self.segment_schedule(steps)]
 
     def segment_schedule(self, steps: int) -> list[str]:
         """About 1.5 labels a segment: N/1.5 segments spread over the run, the warm-up's share of them
