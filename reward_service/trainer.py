@@ -359,3 +359,4 @@ class RewardTrainer:
         for key, value in state["counters"].items():
             setattr(self, key, int(value))
         self.published = None   # a restarted service re-serves these weights (export_weights(new_version=False))
+        self.seq_at_publish = self.last_seq   # ... which have seen every label it holds: no warm-up publish again

@@ -362,6 +362,11 @@ def test_the_first_model_trained_on_the_learners_warm_up_label_goes_out_at_once_
     trainer.budget = 1
     trainer.train_some(1)
     assert not trainer.should_publish()                         # the gate again
+    restored = RewardTrainer(cfg, net_kwargs(cfg), seed=0)
+    restored.load_state_dict(trainer.state_dict())
+    restored.publish_at_seq, restored.budget = more[5].seq, 1
+    restored.train_some(1)
+    assert not restored.should_publish()                        # a restart past the label re-serves, no bypass
 
 
 def test_the_gate_publishes_the_model_that_orders_more_pairs_right_and_the_loss_decides_only_ties():
