@@ -58,6 +58,7 @@ def small_config(run_dir: Path, run_name: str) -> Config:
     lc = cfg.learner
     lc.batch_chunks, lc.minibatch_chunks, lc.aux_every, lc.aux_epochs, lc.threads = 4, 2, 2, 1, 1
     lc.checkpoint_every, lc.checkpoint_every_s = 5, 10.0
+    lc.reward_warmup_labels = 10     # a fault run tests recovery, not the reward warm-up (250 labels: ~250 s here)
     rc = cfg.reward
     rc.arch, rc.arch_kwargs = "small", json.dumps({"input_hw": 64, "channels": [8, 16], "hidden": 32, "dropout": 0.0})
     rc.min_prefs, rc.batch_size, rc.publish_every, rc.checkpoint_every_s, rc.threads = 4, 8, 20, 5.0, 1

@@ -167,10 +167,10 @@ class ActorConfig:
     segment_len: int = 25        # steps per clip offered for labelling
     segment_every: int = 400     # mean steps between segment starts per env, at random gaps: the label budget
                                  # (2.5 clips per 1k env steps, ≤ 5 pairs with reuse: ~1000 labels per 200k steps)
-    first_segments: int = 0      # the fleet's first N segments start first_segment_every steps apart per env
+    first_segments: int = 167    # the fleet's first N segments start first_segment_every steps apart per env
     first_segment_every: int = 100  # instead (each env's share: N / all envs, rounded up; never slower than
-                                 # segment_every): 167 (deploy/crafter.toml, the label-efficiency benchmark) asks
-                                 # for the warm-up's 250 labels (about 1.5 a segment) 4 × sooner; 0 = off
+                                 # segment_every): 167 asks for the learner's reward warm-up's 250 labels (about
+                                 # 1.5 a segment) 4 × sooner (docs/label-efficiency.md); 0 = off
     deterministic: bool = False  # argmax actions (evaluation)
     max_env_steps: int = 0       # stop after this many steps (0 = until told to stop)
     # flow control (actors/flow.py): an actor's share of each learner batch, in chunk rounds per policy version.
@@ -358,7 +358,7 @@ class RewardConfig:
     eval_max_pairs: int = 64     # validate on at most this many of the newest validation pairs (and train pairs)
     publish_every: int = 200     # publish weights at least every N steps, else when they beat the published
                                  # weights on the newest held-out pairs (both scored at each validation)
-    publish_at_warmup: bool = False  # publish at once after the first step since label number
+    publish_at_warmup: bool = True  # publish at once after the first step since label number
                                  # learner.reward_warmup_labels came, gate or not: the learner passes over env steps
                                  # until a model that has seen it arrives
     norm_segments: int = 200     # rewards are normalised over frames of the most recent N segments
