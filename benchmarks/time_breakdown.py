@@ -52,11 +52,12 @@ def breakdown(summary: dict) -> dict:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--quick", action="store_true", help="6k env steps instead of 20k")
+    parser.add_argument("--steps", type=int, default=0, help="env steps to run (overrides --quick's and the 20k)")
     parser.add_argument("--true-reward", action="store_true", help="no labeller, learner.reward=env")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE")
     parser.add_argument("--keep", type=Path, default=None, help="keep the run directory here")
     args = parser.parse_args()
-    steps = 6000 if args.quick else 20000
+    steps = args.steps or (6000 if args.quick else 20000)
     with tempfile.TemporaryDirectory() as tmp:
         run_dir = args.keep or Path(tmp) / "run"
         mode = ["--labeller", "none", "--set", "learner.reward=env"] if args.true_reward else ["--labeller", "synthetic"]
