@@ -46,8 +46,9 @@ log = logging.getLogger(__name__)
 # μ = P(left ≻ right) (thesis §3.3.2, eq. 3.11): all mass on the chosen clip, uniform for "equal"
 CHOICE_MU = {"left": 1.0, "right": 0.0, "equal": 0.5, "incomparable": None}
 
-# ranker(candidates as (obs_left_thwc, obs_right_thwc)) -> candidate indices, most disagreement first
-PairRanker = Callable[[Sequence[tuple[np.ndarray, np.ndarray]]], Sequence[int]]
+# ranker(candidates as (left_id, right_id), frames_of(segment_id) -> obs_thwc) -> candidate indices, most
+# disagreement first (reward_service.selection.DisagreementRanker)
+PairRanker = Callable[[Sequence[tuple[str, str]], Callable[[str], np.ndarray]], Sequence[int]]
 
 
 def _by_length(rows: list[tuple[str, int]]) -> list[list[str]]:
@@ -262,8 +263,7 @@ class PreferenceCore:
         want = self.cfg.pairs_per_batch
         n_random = int(self.rng.binomial(want, self.cfg.random_share)) if self.cfg.random_share else 0
         try:
-            frames = [(self.clips.read_obs(files[a]), self.clips.read_obs(files[b])) for a, b in candidates]
-            order = [int(i) for i in ranker(frames)]
+            order = [int(i) for i in ranker(candidates, lambda segment_id: self.clips.read_obs(files[segment_id]))]
         except Exception as exc:   # a bad scorer (or an evicted file) must not stop labelling
             with self._lock:
                 self.counters["ranker_errors"] += 1

@@ -111,7 +111,7 @@ class PreferenceShell:
         if self.reward_weights is None:
             return
         from reward_service.scoring import RewardScorer
-        from reward_service.selection import rank_pairs_by_disagreement
+        from reward_service.selection import DisagreementRanker
 
         def load(blob) -> RewardScorer:   # RewardWeightsError: refused by the follower, counted
             scorer = RewardScorer.from_weights(blob.blob)
@@ -120,7 +120,7 @@ class PreferenceShell:
         scorer = self.reward_weights.poll(force_query=force, timeout=2.0, load=load)
         if scorer is None:
             return
-        self.core.ranker = lambda candidates: rank_pairs_by_disagreement(scorer, list(candidates))
+        self.core.ranker = DisagreementRanker(scorer)   # scores each segment once for these weights
         self.node.counters.set("reward_version", scorer.version)
         log.info("ranking pairs by disagreement with reward weights v%d", scorer.version)
 

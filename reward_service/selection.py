@@ -7,9 +7,24 @@ it needs and serves the top of this ranking (``preference.selection = disagreeme
 """
 from __future__ import annotations
 
+from typing import Callable, Sequence
+
 import numpy as np
 
 from reward_service.reward_form import FRAME_CHANNELS
+
+
+def _check_segment(what: str, seg) -> np.ndarray:
+    if not isinstance(seg, np.ndarray) or seg.dtype != np.uint8 or seg.ndim != 4 or seg.shape[-1] not in FRAME_CHANNELS:
+        raise ValueError(f"{what}: segments must be uint8 [L,H,W,3 or 5], got "
+                         f"{getattr(seg, 'dtype', type(seg))} {getattr(seg, 'shape', '')}")
+    return seg
+
+
+def disagreement(returns_a_mk: np.ndarray, returns_b_mk: np.ndarray) -> np.ndarray:
+    """Variance across members m of P_m(σ1 ≻ σ2) = sigmoid(R1_m − R2_m) (eq. 3.10) -> float64 [K]."""
+    p_mk = 0.5 * (1.0 + np.tanh(0.5 * (returns_a_mk - returns_b_mk)))  # sigmoid, without overflow for large |diff|
+    return p_mk.var(axis=0)
 
 
 def pair_disagreement(scorer, candidates: list[tuple[np.ndarray, np.ndarray]]) -> np.ndarray:
@@ -24,17 +39,34 @@ def pair_disagreement(scorer, candidates: list[tuple[np.ndarray, np.ndarray]]) -
     for k, pair in enumerate(candidates):
         if len(pair) != 2:
             raise ValueError(f"candidate {k}: expected a pair of segments, got {len(pair)} items")
-        for seg in pair:
-            if not isinstance(seg, np.ndarray) or seg.dtype != np.uint8 or seg.ndim != 4 or seg.shape[-1] not in FRAME_CHANNELS:
-                raise ValueError(f"candidate {k}: segments must be uint8 [L,H,W,3 or 5], got "
-                                 f"{getattr(seg, 'dtype', type(seg))} {getattr(seg, 'shape', '')}")
-            segments.append(seg)
+        segments += [_check_segment(f"candidate {k}", seg) for seg in pair]
     returns_ms = scorer.member_segment_returns(segments)   # R in the ensemble's form (reward_service.reward_form)
-    diff_mk = returns_ms[:, 0::2] - returns_ms[:, 1::2]
-    p_mk = 0.5 * (1.0 + np.tanh(0.5 * diff_mk))  # sigmoid, without overflow for large |diff|
-    return p_mk.var(axis=0)
+    return disagreement(returns_ms[:, 0::2], returns_ms[:, 1::2])
 
 
-def rank_pairs_by_disagreement(scorer, candidates: list[tuple[np.ndarray, np.ndarray]]) -> list[int]:
-    """Candidate indices, most disagreement first (ties keep candidate order)."""
-    return np.argsort(-pair_disagreement(scorer, candidates), kind="stable").tolist()
+class DisagreementRanker:
+    """The preference service's ranker for one set of reward weights: candidate pairs of segment ids, most
+    disagreement first. Each segment is read and scored once: its member returns are kept by id while these
+    weights are in use (the service makes a new ranker when new weights arrive), so the segments that wait
+    unpaired across rankings, and one drawn into several candidates, are not scored again."""
+
+    def __init__(self, scorer):
+        self.scorer = scorer
+        self.returns_by_id: dict[str, np.ndarray] = {}   # segment id -> member returns [M]
+        self.segments_scored = 0
+
+    def __call__(self, candidates: Sequence[tuple[str, str]], frames_of: Callable[[str], np.ndarray]) -> list[int]:
+        """Candidate indices, most disagreement first (ties keep candidate order); ``frames_of(id)``: a
+        segment's uint8 frames [L,H,W,C], read only for ids not scored before."""
+        if not candidates:
+            return []
+        new_ids = list(dict.fromkeys(sid for pair in candidates for sid in pair if sid not in self.returns_by_id))
+        if new_ids:
+            segments = [_check_segment(f"segment {sid}", frames_of(sid)) for sid in new_ids]
+            returns_ms = self.scorer.member_segment_returns(segments)
+            for k, sid in enumerate(new_ids):
+                self.returns_by_id[sid] = returns_ms[:, k]
+            self.segments_scored += len(new_ids)
+        returns_a_mk = np.stack([self.returns_by_id[a] for a, _ in candidates], 1)
+        returns_b_mk = np.stack([self.returns_by_id[b] for _, b in candidates], 1)
+        return np.argsort(-disagreement(returns_a_mk, returns_b_mk), kind="stable").tolist()

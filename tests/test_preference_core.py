@@ -231,7 +231,8 @@ def test_disagreement_uses_the_ranker_and_falls_back_to_random(tmp_path):
         core.add_segment(make_segment(f"s{i}", fill=i * 30))
     calls = []
 
-    def ranker(frames):   # stands in for ensemble disagreement: most different brightness first
+    def ranker(candidates, frames_of):   # stands in for ensemble disagreement: most different brightness first
+        frames = [(frames_of(a), frames_of(b)) for a, b in candidates]
         calls.append(len(frames))
         gaps = [abs(float(a.mean()) - float(b.mean())) for a, b in frames]
         return list(np.argsort(gaps)[::-1])
@@ -243,7 +244,7 @@ def test_disagreement_uses_the_ranker_and_falls_back_to_random(tmp_path):
     assert pair.method == "disagreement"
     core.submit_label(label_for(offer, "ann"))
 
-    def broken(frames):
+    def broken(candidates, frames_of):
         raise RuntimeError("scorer exploded")
 
     core.ranker = broken
@@ -258,7 +259,8 @@ def test_disagreement_picks_the_top_ranked_candidate(tmp_path):
         core.add_segment(make_segment(f"s{i}", fill=i * 25))
     seen = []
 
-    def ranker(frames):
+    def ranker(candidates, frames_of):
+        frames = [(frames_of(a), frames_of(b)) for a, b in candidates]
         gaps = [abs(float(a.mean()) - float(b.mean())) for a, b in frames]
         seen.append(sorted(gaps, reverse=True))
         return list(np.argsort(gaps)[::-1])
@@ -276,7 +278,8 @@ def test_random_share_makes_that_share_of_pairs_at_random_and_the_rest_by_the_ra
         core.add_segment(make_segment(f"s{i}", fill=(i * 4) % 250))
     top_gaps = []
 
-    def ranker(frames):   # most different brightness first
+    def ranker(candidates, frames_of):   # most different brightness first
+        frames = [(frames_of(a), frames_of(b)) for a, b in candidates]
         gaps = [abs(float(a.mean()) - float(b.mean())) for a, b in frames]
         order = list(np.argsort(gaps)[::-1])
         top_gaps.append({round(gaps[i], 3) for i in order[:4]})
@@ -319,7 +322,7 @@ def test_eight_concurrent_labellers_never_share_a_lease(tmp_path, selection):
     core = PreferenceCore(tmp_path, PreferenceConfig(double_label_fraction=0.5, selection=selection), clock=time.time,
                           rng=np.random.default_rng(0))
     # disagreement: ranking runs outside the core's lock, so threads interleave there too
-    core.ranker = lambda frames: (time.sleep(0.003), list(range(len(frames)))[::-1])[1]
+    core.ranker = lambda candidates, frames_of: (time.sleep(0.003), list(range(len(candidates)))[::-1])[1]
     for i in range(40):
         core.add_segment(make_segment(f"s{i}", fill=i))
     holder: dict[str, str] = {}

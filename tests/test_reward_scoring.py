@@ -11,7 +11,7 @@ from common.weights_blob import pack_state, read_metadata
 from reward_service.ensemble import RewardEnsemble
 from reward_service.normalise import RewardNormaliser
 from reward_service.scoring import RewardScorer, RewardWeightsError, export_weights
-from reward_service.selection import pair_disagreement, rank_pairs_by_disagreement
+from reward_service.selection import DisagreementRanker, pair_disagreement
 from reward_service.synthetic import known_reward_frames, known_reward_preferences
 from reward_service.trainer import RewardTrainer, net_kwargs
 
@@ -134,7 +134,19 @@ def test_disagreement_ranking_prefers_pairs_members_disagree_on():
     expected_1 = np.var([sig(-2), 0.5, sig(2)])   # L1 − L2 = 2: members predict σ(−2), ½, σ(2)
     assert var[1] == pytest.approx(expected_1) and var[0] == 0.0 and var[3] == 0.0
     assert var[2] == pytest.approx(np.var([sig(1), 0.5, sig(-1)]))
-    assert rank_pairs_by_disagreement(scorer, candidates) == [1, 2, 0, 3]
+    # the service's ranker, on segment ids: the same order, each segment read and scored once per weights
+    frames = {"a3": seg(3), "b3": seg(3), "c5": seg(5), "d4": seg(4), "e2": seg(2), "f2": seg(2)}
+    reads = []
+
+    def frames_of(segment_id):
+        reads.append(segment_id)
+        return frames[segment_id]
+    ranker = DisagreementRanker(scorer)
+    by_id = [("a3", "b3"), ("c5", "a3"), ("b3", "d4"), ("e2", "f2")]
+    assert ranker(by_id, frames_of) == [1, 2, 0, 3]
+    assert sorted(reads) == sorted(frames) and ranker.segments_scored == 6   # a3, b3 in two candidates: read once
+    assert ranker([("d4", "c5"), ("e2", "a3")], frames_of) == [0, 1] and len(reads) == 6   # none read again
+    assert ranker([], frames_of) == []
 
 
 def test_members_that_agree_give_no_disagreement():
@@ -144,7 +156,9 @@ def test_members_that_agree_give_no_disagreement():
                    rng.integers(0, 255, (2, 8, 8, 3), dtype=np.uint8)) for _ in range(5)]
     assert np.allclose(pair_disagreement(scorer, candidates), 0.0)
     with pytest.raises(ValueError, match="uint8"):
-        rank_pairs_by_disagreement(scorer, [(np.zeros((2, 8, 8, 3)), np.zeros((2, 8, 8, 3)))])
+        pair_disagreement(scorer, [(np.zeros((2, 8, 8, 3)), np.zeros((2, 8, 8, 3)))])
+    with pytest.raises(ValueError, match="segment s1: segments must be uint8"):
+        DisagreementRanker(scorer)([("s1", "s2")], lambda segment_id: np.zeros((2, 8, 8, 3)))
 
 
 def test_thesis_net_trains_and_travels_with_its_batchnorm_statistics():
