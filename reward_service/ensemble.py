@@ -61,11 +61,38 @@ class RewardEnsemble(nn.Module):
     def member_rewards(self, frames_nhwc: torch.Tensor, lengths: list[int] | None = None) -> torch.Tensor:
         """Raw per-frame rewards of every member -> [M, N]; ``lengths`` cut the frames into runs of consecutive
         frames (the transition form pairs each frame with the next one of its run; None = one run)."""
-        return self.member_outputs(net_input(frames_nhwc, lengths, self.form))
+        return self.member_outputs(net_input(self.rows_read(frames_nhwc), lengths, self.form))
+
+    def rows_read(self, frames_nhwc):
+        """The frames (numpy or torch [N,H,W,C]) cut to the bottom rows the nets read where they read no others
+        (the inventory net: Crafter's inventory band): pairing and scoring then move a quarter of the bytes."""
+        rows, side = getattr(self.members[0], "rows_read", 0), getattr(self.members[0], "input_hw", 0)
+        return frames_nhwc[:, -rows:] if rows and len(frames_nhwc.shape) == 4 and \
+            tuple(frames_nhwc.shape[1:3]) == (side, side) else frames_nhwc
 
     def member_outputs(self, inputs_nhwc: torch.Tensor) -> torch.Tensor:
-        """Every member's output on net inputs (frames, or :func:`net_input`'s pairs) -> [M, N]."""
-        return torch.stack([member(inputs_nhwc) for member in self.members])
+        """Every member's output on net inputs (frames, or :func:`net_input`'s pairs) -> [M, N].
+
+        Nets that read only the bottom rows with ``still_zero`` (r̂ = w·(h(o_t, o_{t+1}) − h(o_t, o_t)), the
+        inventory net in the transition form) pay exactly 0 for a pair whose rows are equal in both frames, and
+        such a pair adds nothing to any gradient: only the pairs whose rows changed are run (in Crafter about one
+        step in eight changes an inventory cell)."""
+        member = self.members[0]
+        rows, channels = getattr(member, "rows_read", 0), getattr(member, "in_channels", 0)
+        if not (rows and getattr(member, "still_zero", False) and inputs_nhwc.dim() == 4
+                and inputs_nhwc.shape[-1] == channels):
+            return torch.stack([member(inputs_nhwc) for member in self.members])
+        seen = inputs_nhwc[:, -rows:]
+        changed_n = (seen[..., :channels // 2] != seen[..., channels // 2:]).flatten(1).any(1)
+        if bool(changed_n.all()):
+            return torch.stack([member(inputs_nhwc) for member in self.members])
+        index = changed_n.nonzero().view(-1)
+        rewards_mn = torch.zeros((self.n_members, len(inputs_nhwc)), device=inputs_nhwc.device,
+                                 dtype=member.head[-1].weight.dtype)
+        if len(index):
+            changed = inputs_nhwc[index]
+            rewards_mn = rewards_mn.index_copy(1, index, torch.stack([member(changed) for member in self.members]))
+        return rewards_mn
 
     def l2_penalty(self, member: int) -> torch.Tensor:
         """Σ w² over the member's weight matrices/kernels (biases and norm scales are not decayed)."""

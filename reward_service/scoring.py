@@ -95,7 +95,7 @@ class RewardScorer:
     def member_rewards(self, frames_nhwc: np.ndarray, lengths: list[int] | None = None) -> np.ndarray:
         """Raw per-frame rewards of every member -> float32 [M, N] (what the Bradley–Terry model was fit on);
         ``lengths``: runs of consecutive frames (segments, sequences; None = one run), see ``net_input``."""
-        inputs_nhwc = net_input(_check_frames(frames_nhwc), lengths, self.form)
+        inputs_nhwc = net_input(self.ensemble.rows_read(_check_frames(frames_nhwc)), lengths, self.form)
         out = np.empty((self.n_members, len(inputs_nhwc)), np.float32)
         for start in range(0, len(inputs_nhwc), self.batch_size):
             chunk = torch.from_numpy(inputs_nhwc[start:start + self.batch_size]).to(self.device)

@@ -66,6 +66,7 @@ def test_bad_frames_rejected():
 
 def test_small_net_strides_keep_a_first_layer_at_full_resolution_and_bad_strides_are_refused():
     from common.models.reward_net import SmallRewardNet
+    torch.manual_seed(0)   # the one pixel must survive a random initialisation's ReLUs
     full = SmallRewardNet(input_hw=16, channels=[4, 8, 8], strides=[1, 2, 2], in_channels=6).eval()
     assert full(torch.zeros(3, 16, 16, 6, dtype=torch.uint8)).shape == (3,)
     assert full.head[1].in_features == 8 * 4 * 4           # 16 -> 16 -> 8 -> 4
@@ -146,6 +147,39 @@ def test_inventory_net_reads_crafters_inventory_band_and_pays_a_still_step_nothi
         assert net(torch.cat([before, world_moved], -1)).abs().max() < 1e-6
         assert net(torch.cat([before, item_gained], -1)).abs().min() > 0
     assert build_reward_net("inventory", input_hw=128).hud_rows == 128 - 7 * 14
+
+
+def test_inventory_ensemble_runs_only_the_steps_whose_band_changed_and_gives_what_running_all_gives():
+    """The inventory net in the transition form (still_zero, the HUD band alone): a pair with equal bands pays
+    exactly 0 and adds no gradient, so the ensemble runs only the changed pairs, on the band's rows alone;
+    outputs and every parameter's gradient equal each member run on every whole pair (dropout off: one mask draw
+    would differ in which rows it covers)."""
+    from reward_service.ensemble import RewardEnsemble
+    from reward_service.reward_form import net_input
+    ensemble = RewardEnsemble("inventory", {"input_hw": 64, "dropout": 0.0}, 2, seed=0, form="transition").train()
+    torch.manual_seed(0)
+    frames = torch.randint(0, 256, (7, 64, 64, 3), dtype=torch.uint8)
+    frames[3] = frames[2]
+    frames[3, 10, 10] = 255 - frames[3, 10, 10]            # 2 -> 3: the view changes, the band does not: pays 0
+    frames[5, 49:] = frames[4, 49:]                         # 4 -> 5: nothing in the band changes
+    lengths = [4, 3]                                        # 3 and 6 end their runs: paired with themselves
+    ran = []
+    hooks = [m.hud.register_forward_hook(lambda module, args, out: ran.append(tuple(args[0].shape)))
+             for m in ensemble.members]
+    rewards_mn = ensemble.member_rewards(frames, lengths)
+    for hook in hooks:
+        hook.remove()
+    assert [n for n, *_ in ran] == [6, 6] and all(shape[2] == 15 for shape in ran)   # 0, 1, 5 beside their twins
+    assert torch.equal(rewards_mn[:, [2, 3, 4, 6]], torch.zeros(2, 4)) and rewards_mn[:, [0, 1, 5]].abs().min() > 0
+    pairs = net_input(frames, lengths, "transition")
+    full_mn = torch.stack([member(pairs) for member in ensemble.members])   # whole frames, every pair
+    assert torch.allclose(rewards_mn, full_mn, atol=1e-6)
+    params = list(ensemble.parameters())
+    grads = torch.autograd.grad(rewards_mn.square().sum() + rewards_mn.sum(), params, allow_unused=True)
+    full_grads = torch.autograd.grad(full_mn.square().sum() + full_mn.sum(), params, allow_unused=True)
+    for g, g_full in zip(grads, full_grads):
+        assert (g is None and g_full is None) or torch.allclose(g, g_full, atol=1e-6)
+    assert torch.equal(ensemble.member_rewards(frames[[0, 0, 0]], [3]), torch.zeros(2, 3))   # nothing changed
 
 
 def test_inventory_arch_is_a_reward_arch_and_still_zero_only_where_both_frames_are_seen():

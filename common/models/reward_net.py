@@ -108,6 +108,9 @@ class SmallRewardNet(nn.Module):
         # view_saturation: one number per frame beside them, the mean colour saturation of the rows above the HUD
         # band. Crafter greys its view while the player sleeps, so waking up (an achievement) is a jump in it
         self.view_saturation = bool(view_saturation)
+        # the bottom rows alone are read (no trunk, no saturation): callers may pass just those rows; and with
+        # still_zero a pair whose rows are equal pays exactly 0 and adds no gradient (RewardEnsemble skips it)
+        self.rows_read = self.hud_rows if self.features is None and not self.view_saturation else 0
         self.head = nn.Sequential(nn.Flatten(), nn.Linear(trunk_features + hud_features + self.view_saturation
                                                           * self.n_frames, hidden), nn.ReLU(),
                                   nn.Dropout(dropout), nn.Linear(hidden, 1))
@@ -136,7 +139,9 @@ class SmallRewardNet(nn.Module):
         saturation_nf = None
         if self.view_saturation and frames_nhwc.dim() == 4 and frames_nhwc.shape[-1] == self.in_channels:
             saturation_nf = self._saturation(frames_nhwc)
-        if self.features is None and frames_nhwc.dim() == 4 and frames_nhwc.shape[1:3] == (self.input_hw,) * 2:
+        if self.features is None and frames_nhwc.dim() == 4 and (frames_nhwc.shape[1:3] == (self.input_hw,) * 2 or
+                                                                  self.rows_read and frames_nhwc.shape[1:3] == (
+                                                                      self.rows_read, self.input_hw)):
             frames_nhwc = frames_nhwc[:, -self.hud_rows:]   # no trunk: the rest of the frame is never read
             x = _frames_to_input(frames_nhwc, self.hud_rows, self.in_channels, width=self.input_hw) - 0.5
         else:
