@@ -180,6 +180,9 @@ def test_inventory_ensemble_runs_only_the_steps_whose_band_changed_and_gives_wha
     for g, g_full in zip(grads, full_grads):
         assert (g is None and g_full is None) or torch.allclose(g, g_full, atol=1e-6)
     assert torch.equal(ensemble.member_rewards(frames[[0, 0, 0]], [3]), torch.zeros(2, 3))   # nothing changed
+    state_form = RewardEnsemble("inventory", {"input_hw": 64}, 2, seed=0, form="frame").eval()   # no still twin:
+    assert torch.allclose(state_form.member_rewards(frames),                          # every frame, its band's rows
+                          torch.stack([member(frames) for member in state_form.members]), atol=1e-6)
 
 
 def test_inventory_arch_is_a_reward_arch_and_still_zero_only_where_both_frames_are_seen():
