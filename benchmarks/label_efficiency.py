@@ -6,13 +6,13 @@ Arms, each ``launch.py all`` from the same randomly initialised default policy u
 defaults, one after the other:
 
 - ``true-reward``: PPG on the env's reward (``learner.reward=env``, no labels);
-- ``sign-reward``: PPG on the sign of the env's reward (``learner.reward=env-sign``): all that a teacher's order
+- with ``--baselines`` (or named in ``--arms``), ``sign-reward``: PPG on the sign of the env's reward (``learner.reward=env-sign``): all that a teacher's order
   of clips with one event each conveys, the best a labelled arm can expect;
 - ``oracle-<N>-<selection>``: the synthetic oracle teacher answering at most N pairs, picked by
   ``disagreement`` (ensemble variance, Christiano et al.) or ``random``; for every N in ``--labels``;
 - ``<noise>-<N>-disagreement``: B-Pref's noisy teachers (``mistake``: 10 % flipped; ``equal``: "equal" below
   10 % of a segment's mean |return|) at the largest N;
-- ``survival-reward``: PPG on +1 per step alive (``learner.reward=survival``): what a reward that knows only that
+- and ``survival-reward``: PPG on +1 per step alive (``learner.reward=survival``): what a reward that knows only that
   living is good teaches, the bar a reward model has to clear to have taught anything of the task;
 - ``random``: uniformly random actions (evaluated only);
 - with ``--frozen``, ``<arm>+frozen`` after each labelled arm: PPG from scratch on that arm's final reward model,
@@ -29,8 +29,9 @@ each arm averaged over its seeds: the arms ``--arms`` names, else every arm done
 
 An arm whose run and evaluation are already in ``--keep DIR`` is read, not run again, so a stopped run goes on
 where it stopped; one evaluated on fewer than ``--episodes`` episodes (and random actions) plays them again from
-the same checkpoint, so a keep dir can be measured more closely without training anew (``--arms`` picks arms by name; ``--summarise`` reports the arms done so far and runs nothing). Full run: 102 400 env steps (100 learner iterations) per arm,
-10 training arms, about 2 hours on 2 CPU cores. ``--quick``: 12k steps, 60 labels, no noisy arms, 5 episodes, a
+the same checkpoint, so a keep dir can be measured more closely without training anew (``--arms`` picks arms by name; ``--summarise`` reports the arms done so far and runs nothing). Full run: 204 800 env steps (200 learner iterations) per arm,
+9 training arms (true reward 12 min, a labelled arm 15, each with its 100 evaluation episodes), about 2.2 hours on
+2 CPU cores. ``--quick``: 12k steps, 60 labels, no noisy arms, 5 episodes, a
 pipeline check where nothing has learned much.
 """
 from __future__ import annotations
@@ -88,13 +89,17 @@ class Arm:
                 "--set", f"actor.segment_every={every}"]
 
 
-def plan(labels: list[int], noisy: list[str]) -> list[Arm]:
+BASELINES = ("sign-reward", "survival-reward")   # run with --baselines, or where --arms names them
+
+
+def plan(labels: list[int], noisy: list[str], baselines: bool = True) -> list[Arm]:
     """The arms in the order they run: the claim's arms first, so a run stopped early still answers it."""
     top = max(labels)
     arms = [Arm("true-reward"), Arm(f"oracle-{top}-disagreement", "oracle", top, "disagreement"),
-            Arm(f"oracle-{top}-random", "oracle", top, "random"),
-            Arm("sign-reward", reward="env-sign"),   # what ordered one-event clips can convey, at best
-            Arm("survival-reward", reward="survival")]   # staying alive alone, the bar for a reward model
+            Arm(f"oracle-{top}-random", "oracle", top, "random")]
+    if baselines:
+        arms += [Arm("sign-reward", reward="env-sign"),   # what ordered one-event clips can convey, at best
+                 Arm("survival-reward", reward="survival")]   # staying alive alone, the bar for a reward model
     arms += [Arm(f"oracle-{n}-disagreement", "oracle", n, "disagreement") for n in sorted(labels, reverse=True)[1:]]
     arms += [Arm(f"{kind}-{top}-disagreement", kind, top, "disagreement") for kind in noisy]
     arms += [Arm(f"oracle-{n}-random", "oracle", n, "random") for n in sorted(labels, reverse=True)[1:]]
@@ -287,7 +292,9 @@ def _ints(parser: argparse.ArgumentParser, text: str, setting: str) -> list[int]
 def parse(argv: list[str] | None = None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--quick", action="store_true", help="12k env steps per arm, 60 labels, 5 eval episodes")
-    parser.add_argument("--steps", type=int, default=None, help="env steps per arm (default 102400; quick 12000)")
+    parser.add_argument("--steps", type=int, default=None, help="env steps per arm (default 204800; quick 12000)")
+    parser.add_argument("--baselines", action="store_true",
+                        help="also the sign-reward and survival-reward arms (about 13 min each at 204800 steps)")
     parser.add_argument("--labels", default=None, help="label budgets, comma-separated (default 250,500,1000)")
     parser.add_argument("--noisy", default=None, help="noisy teachers at the largest budget (default mistake,equal)")
     parser.add_argument("--seeds", default="", help="run seeds, comma-separated (each arm runs once per seed; "
@@ -307,7 +314,7 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
                         help="after each labelled arm, an <arm>+frozen arm: PPG from scratch on that arm's final "
                              "reward model, held fixed (is the model good enough, if it had been there from the start?)")
     args = parser.parse_args(argv)
-    args.steps = args.steps or (12_000 if args.quick else 102_400)
+    args.steps = args.steps or (12_000 if args.quick else 204_800)
     args.labels = _ints(parser, args.labels or ("60" if args.quick else "250,500,1000"), "--labels")
     args.seeds = _ints(parser, args.seeds, "--seeds") if args.seeds else ([] if args.summarise else [0])
     args.noisy = [x for x in (args.noisy if args.noisy is not None else ("" if args.quick else "mistake,equal"))
@@ -320,6 +327,8 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
     if set(args.noisy) - set(TEACHERS):
         parser.error(f"--noisy must name teachers among {','.join(TEACHERS)}, got {','.join(args.noisy)}")
     arms = plan(args.labels, args.noisy)
+    if not args.baselines and not args.arms:
+        arms = [a for a in arms if a.name not in BASELINES]
     if args.arms:
         wanted = set(args.arms.split(","))
         if wanted - {a.name for a in arms}:

@@ -163,6 +163,9 @@ def test_bad_fleet_settings_fail_at_start_naming_the_setting(argv, setting, caps
 def test_label_efficiency_plans_the_claims_arms_first_and_spreads_each_budget_over_the_run():
     import label_efficiency as le
     arms = le.plan([250, 500, 1000], ["mistake", "equal"])
+    assert [a.name for a in le.parse([]).plan] == [a.name for a in arms if a.name not in le.BASELINES]   # opt-in
+    assert "sign-reward" in [a.name for a in le.parse(["--baselines"]).plan] and le.parse([]).steps == 204_800
+    assert [a.name for a in le.parse(["--arms", "survival-reward"]).plan] == ["true-reward", "survival-reward"]
     assert [a.name for a in arms] == ["true-reward", "oracle-1000-disagreement", "oracle-1000-random",
                                       "sign-reward", "survival-reward", "oracle-500-disagreement",
                                       "oracle-250-disagreement",
