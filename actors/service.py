@@ -19,7 +19,7 @@ import time
 import torch
 
 from actors.core import RolloutCore, RolloutInterrupted, SegmentFrames
-from common.config import build_arg_parser, parse_config, save_resolved
+from common.config import build_arg_parser, first_segments_per_env, parse_config, save_resolved
 from common.envs.pool import make_envs
 from common.models.factory import make_policy
 from actors.flow import ChunkCredit
@@ -98,7 +98,7 @@ def main(argv: list[str]) -> int:
     policy = make_policy(cfg.policy, envs.action_space).eval()
     core = RolloutCore(envs, policy, args.id, cfg.actor.chunk_len, cfg.actor.segment_len, cfg.actor.segment_every,
                        seed=seed, deterministic=cfg.actor.deterministic,
-                       first_segments=cfg.actor.first_segments_per_env,
+                       first_segments=first_segments_per_env(cfg),
                        first_segment_every=cfg.actor.first_segment_every)
 
     node = Node(cfg, "actor", args.id, extra_stats=lambda: {

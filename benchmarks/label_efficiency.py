@@ -51,7 +51,7 @@ import numpy as np
 
 import _common  # noqa: F401  (repo importable)
 from _common import evaluate, launch, report
-from common.config import Config
+from common.config import LABELS_PER_SEGMENT, Config
 from reward_service.service import CHECKPOINT_FILE, PUBLISHED_FILE
 
 
@@ -81,10 +81,10 @@ class Arm:
         defaults = Config()
         envs = defaults.actor.num_actors * defaults.actor.envs_per_actor
         warm = min(defaults.learner.reward_warmup_labels, self.labels // 4)
-        first = round(warm / 1.5)
-        first_every = max(1, round(1.5 * steps / self.labels / FRONT_SPEEDUP))
+        first = round(warm / LABELS_PER_SEGMENT)
+        first_every = max(1, round(LABELS_PER_SEGMENT * steps / self.labels / FRONT_SPEEDUP))
         rest_steps_per_env = steps / envs - math.ceil(first / envs) * first_every
-        every = max(1, round(rest_steps_per_env / ((self.labels - warm) / 1.5 / envs)))
+        every = max(1, round(rest_steps_per_env / ((self.labels - warm) / LABELS_PER_SEGMENT / envs)))
         return ["--set", f"actor.first_segments={first}", "--set", f"actor.first_segment_every={first_every}",
                 "--set", f"actor.segment_every={every}"]
 

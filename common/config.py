@@ -10,6 +10,7 @@ import argparse
 import copy
 import dataclasses
 import json
+import math
 import os
 import tomllib
 import typing
@@ -167,10 +168,11 @@ class ActorConfig:
     segment_len: int = 25        # steps per clip offered for labelling
     segment_every: int = 400     # mean steps between segment starts per env, at random gaps: the label budget
                                  # (2.5 clips per 1k env steps, ≤ 5 pairs with reuse: ~1000 labels per 200k steps)
-    first_segments: int = 167    # the fleet's first N segments start first_segment_every steps apart per env
+    first_segments: int = -1     # the fleet's first N segments start first_segment_every steps apart per env
     first_segment_every: int = 100  # instead (each env's share: N / all envs, rounded up; never slower than
-                                 # segment_every): 167 asks for the learner's reward warm-up's 250 labels (about
-                                 # 1.5 a segment) 4 × sooner (docs/label-efficiency.md); 0 = off
+                                 # segment_every): -1 = the learner's reward warm-up's labels at LABELS_PER_SEGMENT
+                                 # (167 for 250, where learner.reward = model, else none), 4 × sooner than
+                                 # segment_every asks (docs/label-efficiency.md); 0 = off
     deterministic: bool = False  # argmax actions (evaluation)
     max_env_steps: int = 0       # stop after this many steps (0 = until told to stop)
     # flow control (actors/flow.py): an actor's share of each learner batch, in chunk rounds per policy version.
@@ -182,15 +184,11 @@ class ActorConfig:
     nice: int = 0                # raise the actor processes' niceness by this much (0-19): where the reward
                                  # service shares the cores, it then trains more per env step (the envs wait)
 
-    @property
-    def first_segments_per_env(self) -> int:
-        return -(-self.first_segments // (self.num_actors * self.envs_per_actor))
-
     def validate(self) -> None:
         if not 0 <= self.nice <= 19:
             raise ConfigError(f"actor.nice must be in 0..19, got {self.nice}")
-        if self.first_segments < 0:
-            raise ConfigError(f"actor.first_segments must be >= 0, got {self.first_segments}")
+        if self.first_segments < -1:
+            raise ConfigError(f"actor.first_segments must be >= 0 or -1 (auto), got {self.first_segments}")
         for name in ("num_actors", "envs_per_actor", "chunk_len", "segment_len", "segment_every", "first_segment_every"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"actor.{name} must be >= 1, got {getattr(self, name)}")
@@ -533,6 +531,19 @@ class Config:
             if hasattr(section, "validate"):
                 section.validate()
         critic_policy_config(self)
+
+
+LABELS_PER_SEGMENT = 1.5   # labels a segment yields: each goes into up to 4 pairs (reuse), 2 segments a pair,
+                           # the teacher stops at its budget (docs/label-efficiency.md)
+
+
+def first_segments_per_env(cfg: Config) -> int:
+    """Each env's share of ``actor.first_segments`` (rounded up); -1: the segments for the learner's reward
+    warm-up's labels where it trains on the reward model, else none (nothing waits for those labels)."""
+    first = cfg.actor.first_segments
+    if first < 0:
+        first = math.ceil(cfg.learner.reward_warmup_labels / LABELS_PER_SEGMENT) if cfg.learner.reward == "model" else 0
+    return -(-first // (cfg.actor.num_actors * cfg.actor.envs_per_actor))
 
 
 def critic_policy_config(cfg: Config) -> PolicyConfig:

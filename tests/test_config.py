@@ -47,7 +47,7 @@ def test_resolved_config_saved_and_reloadable(tmp_path):
     (["--set", "actor.chunks_ahead=-1"], "actor.chunks_ahead"),
     (["--set", "actor.nice=20"], "actor.nice"),
     (["--set", "actor.env_workers=-1"], "actor.env_workers"),
-    (["--set", "actor.first_segments=-1"], "actor.first_segments"),
+    (["--set", "actor.first_segments=-2"], "actor.first_segments"),
     (["--set", "actor.first_segment_every=0"], "actor.first_segment_every"),
     (["--set", "reward.publish_at_warmup=soon"], "reward.publish_at_warmup"),
     (["--set", "reward.pretrain=perhaps"], "reward.pretrain"),
@@ -72,6 +72,18 @@ def test_resolved_config_saved_and_reloadable(tmp_path):
 def test_bad_settings_name_the_setting(argv, needle):
     with pytest.raises(ConfigError, match=needle.replace(".", r"\.")):
         _load(*argv)
+
+
+def test_first_segments_auto_asks_for_the_reward_warm_ups_labels_only_where_a_warm_up_waits():
+    from common.config import Config, first_segments_per_env
+    cfg = Config()
+    assert cfg.actor.first_segments == -1 and first_segments_per_env(cfg) == 11   # 250 labels: 167 of 16 envs
+    cfg.learner.reward_warmup_labels = 0
+    assert first_segments_per_env(cfg) == 0                  # no warm-up: the steady rate from the start
+    cfg.learner.reward_warmup_labels, cfg.learner.reward = 250, "env"
+    assert first_segments_per_env(cfg) == 0                  # the true reward: no labels wait
+    cfg.actor.first_segments, cfg.actor.num_actors = 40, 1
+    assert first_segments_per_env(cfg) == 5                  # 40 over 8 envs
 
 
 def test_bad_file_value_names_the_setting(tmp_path):
