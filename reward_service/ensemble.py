@@ -79,8 +79,9 @@ class RewardEnsemble(nn.Module):
         step in eight changes an inventory cell)."""
         member = self.members[0]
         rows, channels = getattr(member, "rows_read", 0), getattr(member, "in_channels", 0)
+        side = getattr(member, "input_hw", 0)   # frames of another size are resized first: rows are not pixels
         if not (rows and getattr(member, "still_zero", False) and inputs_nhwc.dim() == 4
-                and inputs_nhwc.shape[-1] == channels):
+                and inputs_nhwc.shape[-1] == channels and tuple(inputs_nhwc.shape[1:3]) in ((side, side), (rows, side))):
             return torch.stack([member(inputs_nhwc) for member in self.members])
         seen = inputs_nhwc[:, -rows:]
         changed_n = (seen[..., :channels // 2] != seen[..., channels // 2:]).flatten(1).any(1)

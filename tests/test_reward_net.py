@@ -180,6 +180,12 @@ def test_inventory_ensemble_runs_only_the_steps_whose_band_changed_and_gives_wha
     for g, g_full in zip(grads, full_grads):
         assert (g is None and g_full is None) or torch.allclose(g, g_full, atol=1e-6)
     assert torch.equal(ensemble.member_rewards(frames[[0, 0, 0]], [3]), torch.zeros(2, 3))   # nothing changed
+    big = torch.nn.functional.interpolate(frames.permute(0, 3, 1, 2).float(), scale_factor=2).round().to(
+        torch.uint8).permute(0, 2, 3, 1)                    # 128² frames: resized to 64² first, every pair is run
+    big[5, 100] = 255 - big[5, 100]                         # a change above the bottom 15 of 128 rows, in the band
+    big_mn = ensemble.member_rewards(big, lengths)
+    assert torch.allclose(big_mn, torch.stack([m(net_input(big, lengths, "transition")) for m in ensemble.members]),
+                          atol=1e-6) and big_mn[:, 4].abs().min() > 0
     state_form = RewardEnsemble("inventory", {"input_hw": 64}, 2, seed=0, form="frame").eval()   # no still twin:
     assert torch.allclose(state_form.member_rewards(frames),                          # every frame, its band's rows
                           torch.stack([member(frames) for member in state_form.members]), atol=1e-6)
