@@ -57,6 +57,8 @@ def main() -> None:
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE")
     parser.add_argument("--keep", type=Path, default=None, help="keep the run directory here")
     args = parser.parse_args()
+    if args.steps < 0:
+        parser.error(f"--steps must be >= 0 (0: --quick's 6k or 20k), got {args.steps}")
     steps = args.steps or (6000 if args.quick else 20000)
     with tempfile.TemporaryDirectory() as tmp:
         run_dir = args.keep or Path(tmp) / "run"

@@ -142,6 +142,14 @@ def test_time_breakdown_reports_each_part_per_1k_steps_and_share_of_wall():
     assert got["process_cpu_s_per_1k_steps"] == {"actor/actor-0": 17.5, "actor/actor-1": 7.5, "learner/learner": 30.0}
 
 
+def test_time_breakdown_refuses_negative_steps_at_start(capsys, monkeypatch):
+    import time_breakdown
+    monkeypatch.setattr(sys, "argv", ["time_breakdown.py", "--steps", "-5"])
+    with pytest.raises(SystemExit) as exit_info:
+        time_breakdown.main()
+    assert exit_info.value.code == 2 and "--steps must be >= 0" in capsys.readouterr().err
+
+
 @pytest.mark.parametrize("argv", [["--steps", "10"], ["--episodes", "0", "--quick"]])
 def test_bad_vs_sb3_settings_fail_at_start_naming_the_setting(argv, capsys, monkeypatch):
     import vs_sb3
