@@ -92,14 +92,14 @@ class Arm:
 BASELINES = ("sign-reward", "survival-reward")   # run with --baselines, or where --arms names them
 
 
-def plan(labels: list[int], noisy: list[str], baselines: bool = True) -> list[Arm]:
-    """The arms in the order they run: the claim's arms first, so a run stopped early still answers it."""
+def plan(labels: list[int], noisy: list[str]) -> list[Arm]:
+    """The arms in the order they run: the claim's arms first, so a run stopped early still answers it (every
+    arm; ``parse`` leaves out the BASELINES unless asked for)."""
     top = max(labels)
     arms = [Arm("true-reward"), Arm(f"oracle-{top}-disagreement", "oracle", top, "disagreement"),
-            Arm(f"oracle-{top}-random", "oracle", top, "random")]
-    if baselines:
-        arms += [Arm("sign-reward", reward="env-sign"),   # what ordered one-event clips can convey, at best
-                 Arm("survival-reward", reward="survival")]   # staying alive alone, the bar for a reward model
+            Arm(f"oracle-{top}-random", "oracle", top, "random"),
+            Arm("sign-reward", reward="env-sign"),   # what ordered one-event clips can convey, at best
+            Arm("survival-reward", reward="survival")]   # staying alive alone, the bar for a reward model
     arms += [Arm(f"oracle-{n}-disagreement", "oracle", n, "disagreement") for n in sorted(labels, reverse=True)[1:]]
     arms += [Arm(f"{kind}-{top}-disagreement", kind, top, "disagreement") for kind in noisy]
     arms += [Arm(f"oracle-{n}-random", "oracle", n, "random") for n in sorted(labels, reverse=True)[1:]]

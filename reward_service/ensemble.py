@@ -63,12 +63,29 @@ class RewardEnsemble(nn.Module):
         frames (the transition form pairs each frame with the next one of its run; None = one run)."""
         return self.member_outputs(net_input(self.rows_read(frames_nhwc), lengths, self.form))
 
+    def _rows_read(self) -> tuple[int, int]:
+        """(bottom rows the nets read where they read no others, 0 if they read more; the nets' frame side)."""
+        member = self.members[0]
+        return getattr(member, "rows_read", 0), getattr(member, "input_hw", 0)
+
     def rows_read(self, frames_nhwc):
         """The frames (numpy or torch [N,H,W,C]) cut to the bottom rows the nets read where they read no others
-        (the inventory net: Crafter's inventory band): pairing and scoring then move a quarter of the bytes."""
-        rows, side = getattr(self.members[0], "rows_read", 0), getattr(self.members[0], "input_hw", 0)
+        (the inventory net: Crafter's inventory band): pairing and scoring then move a quarter of the bytes.
+        Frames of another size are left whole: the nets resize them first, so their rows are not the band's."""
+        rows, side = self._rows_read()
         return frames_nhwc[:, -rows:] if rows and len(frames_nhwc.shape) == 4 and \
             tuple(frames_nhwc.shape[1:3]) == (side, side) else frames_nhwc
+
+    def _changed_pairs(self, inputs_nhwc: torch.Tensor) -> torch.Tensor | None:
+        """bool [N]: which pairs' read rows differ between their two frames; None where the nets do not pay a pair
+        with equal rows exactly 0 (no ``still_zero``, more than the bottom rows read, frames to be resized)."""
+        rows, side = self._rows_read()
+        channels = getattr(self.members[0], "in_channels", 0)
+        if not (rows and getattr(self.members[0], "still_zero", False) and inputs_nhwc.dim() == 4
+                and inputs_nhwc.shape[-1] == channels and tuple(inputs_nhwc.shape[1:3]) in ((side, side), (rows, side))):
+            return None
+        seen = inputs_nhwc[:, -rows:]
+        return (seen[..., :channels // 2] != seen[..., channels // 2:]).flatten(1).any(1)
 
     def member_outputs(self, inputs_nhwc: torch.Tensor) -> torch.Tensor:
         """Every member's output on net inputs (frames, or :func:`net_input`'s pairs) -> [M, N].
@@ -77,19 +94,12 @@ class RewardEnsemble(nn.Module):
         inventory net in the transition form) pay exactly 0 for a pair whose rows are equal in both frames, and
         such a pair adds nothing to any gradient: only the pairs whose rows changed are run (in Crafter about one
         step in eight changes an inventory cell)."""
-        member = self.members[0]
-        rows, channels = getattr(member, "rows_read", 0), getattr(member, "in_channels", 0)
-        side = getattr(member, "input_hw", 0)   # frames of another size are resized first: rows are not pixels
-        if not (rows and getattr(member, "still_zero", False) and inputs_nhwc.dim() == 4
-                and inputs_nhwc.shape[-1] == channels and tuple(inputs_nhwc.shape[1:3]) in ((side, side), (rows, side))):
-            return torch.stack([member(inputs_nhwc) for member in self.members])
-        seen = inputs_nhwc[:, -rows:]
-        changed_n = (seen[..., :channels // 2] != seen[..., channels // 2:]).flatten(1).any(1)
-        if bool(changed_n.all()):
+        changed_n = self._changed_pairs(inputs_nhwc)
+        if changed_n is None or bool(changed_n.all()):
             return torch.stack([member(inputs_nhwc) for member in self.members])
         index = changed_n.nonzero().view(-1)
         rewards_mn = torch.zeros((self.n_members, len(inputs_nhwc)), device=inputs_nhwc.device,
-                                 dtype=member.head[-1].weight.dtype)
+                                 dtype=self.members[0].head[-1].weight.dtype)
         if len(index):
             changed = inputs_nhwc[index]
             rewards_mn = rewards_mn.index_copy(1, index, torch.stack([member(changed) for member in self.members]))

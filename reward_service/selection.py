@@ -27,23 +27,6 @@ def disagreement(returns_a_mk: np.ndarray, returns_b_mk: np.ndarray) -> np.ndarr
     return p_mk.var(axis=0)
 
 
-def pair_disagreement(scorer, candidates: list[tuple[np.ndarray, np.ndarray]]) -> np.ndarray:
-    """Variance across members of P(σ1 ≻ σ2) for each candidate -> float64 [K].
-
-    ``scorer`` is a :class:`reward_service.scoring.RewardScorer`; each candidate is two uint8 segment arrays
-    [L,H,W,3] (lengths may differ).  All frames go through the networks in one batched pass.
-    """
-    if not candidates:
-        return np.zeros(0)
-    segments = []
-    for k, pair in enumerate(candidates):
-        if len(pair) != 2:
-            raise ValueError(f"candidate {k}: expected a pair of segments, got {len(pair)} items")
-        segments += [_check_segment(f"candidate {k}", seg) for seg in pair]
-    returns_ms = scorer.member_segment_returns(segments)   # R in the ensemble's form (reward_service.reward_form)
-    return disagreement(returns_ms[:, 0::2], returns_ms[:, 1::2])
-
-
 class DisagreementRanker:
     """The preference service's ranker for one set of reward weights: candidate pairs of segment ids, most
     disagreement first. Each segment is read and scored once: its member returns are kept by id while these
@@ -51,22 +34,28 @@ class DisagreementRanker:
     unpaired across rankings, and one drawn into several candidates, are not scored again."""
 
     def __init__(self, scorer):
-        self.scorer = scorer
+        self.scorer = scorer   # reward_service.scoring.RewardScorer
         self.returns_by_id: dict[str, np.ndarray] = {}   # segment id -> member returns [M]
         self.segments_scored = 0
 
-    def __call__(self, candidates: Sequence[tuple[str, str]], frames_of: Callable[[str], np.ndarray]) -> list[int]:
-        """Candidate indices, most disagreement first (ties keep candidate order); ``frames_of(id)``: a
-        segment's uint8 frames [L,H,W,C], read only for ids not scored before."""
+    def pair_disagreement(self, candidates: Sequence[tuple[str, str]],
+                          frames_of: Callable[[str], np.ndarray]) -> np.ndarray:
+        """Variance across members of P(σ1 ≻ σ2) for each candidate -> float64 [K]; ``frames_of(id)``: a
+        segment's uint8 frames [L,H,W,C] (lengths may differ), read only for ids not scored before, all of them
+        through the networks in one batched pass."""
         if not candidates:
-            return []
+            return np.zeros(0)
         new_ids = list(dict.fromkeys(sid for pair in candidates for sid in pair if sid not in self.returns_by_id))
         if new_ids:
             segments = [_check_segment(f"segment {sid}", frames_of(sid)) for sid in new_ids]
-            returns_ms = self.scorer.member_segment_returns(segments)
+            returns_ms = self.scorer.member_segment_returns(segments)   # R in the ensemble's form (reward_form)
             for k, sid in enumerate(new_ids):
                 self.returns_by_id[sid] = returns_ms[:, k]
             self.segments_scored += len(new_ids)
         returns_a_mk = np.stack([self.returns_by_id[a] for a, _ in candidates], 1)
         returns_b_mk = np.stack([self.returns_by_id[b] for _, b in candidates], 1)
-        return np.argsort(-disagreement(returns_a_mk, returns_b_mk), kind="stable").tolist()
+        return disagreement(returns_a_mk, returns_b_mk)
+
+    def __call__(self, candidates: Sequence[tuple[str, str]], frames_of: Callable[[str], np.ndarray]) -> list[int]:
+        """Candidate indices, most disagreement first (ties keep candidate order)."""
+        return np.argsort(-self.pair_disagreement(candidates, frames_of), kind="stable").tolist()

@@ -11,7 +11,7 @@ from common.weights_blob import pack_state, read_metadata
 from reward_service.ensemble import RewardEnsemble
 from reward_service.normalise import RewardNormaliser
 from reward_service.scoring import RewardScorer, RewardWeightsError, export_weights
-from reward_service.selection import DisagreementRanker, pair_disagreement
+from reward_service.selection import DisagreementRanker
 from reward_service.synthetic import known_reward_frames, known_reward_preferences
 from reward_service.trainer import RewardTrainer, net_kwargs
 
@@ -128,21 +128,20 @@ def _bias_only_scorer(biases):
 def test_disagreement_ranking_prefers_pairs_members_disagree_on():
     scorer = _bias_only_scorer([-1.0, 0.0, 1.0])
     seg = lambda n: np.zeros((n, 8, 8, 3), np.uint8)  # noqa: E731
-    candidates = [(seg(3), seg(3)), (seg(5), seg(3)), (seg(3), seg(4)), (seg(2), seg(2))]
-    var = pair_disagreement(scorer, candidates)
+    frames = {"a3": seg(3), "b3": seg(3), "c5": seg(5), "d4": seg(4), "e2": seg(2), "f2": seg(2)}
+    by_id = [("a3", "b3"), ("c5", "a3"), ("b3", "d4"), ("e2", "f2")]
+    var = DisagreementRanker(scorer).pair_disagreement(by_id, frames.__getitem__)
     sig = lambda x: 1 / (1 + np.exp(-x))  # noqa: E731
     expected_1 = np.var([sig(-2), 0.5, sig(2)])   # L1 − L2 = 2: members predict σ(−2), ½, σ(2)
     assert var[1] == pytest.approx(expected_1) and var[0] == 0.0 and var[3] == 0.0
     assert var[2] == pytest.approx(np.var([sig(1), 0.5, sig(-1)]))
-    # the service's ranker, on segment ids: the same order, each segment read and scored once per weights
-    frames = {"a3": seg(3), "b3": seg(3), "c5": seg(5), "d4": seg(4), "e2": seg(2), "f2": seg(2)}
+    # ranked on segment ids, each segment read and scored once per weights
     reads = []
 
     def frames_of(segment_id):
         reads.append(segment_id)
         return frames[segment_id]
     ranker = DisagreementRanker(scorer)
-    by_id = [("a3", "b3"), ("c5", "a3"), ("b3", "d4"), ("e2", "f2")]
     assert ranker(by_id, frames_of) == [1, 2, 0, 3]
     assert sorted(reads) == sorted(frames) and ranker.segments_scored == 6   # a3, b3 in two candidates: read once
     assert ranker([("d4", "c5"), ("e2", "a3")], frames_of) == [0, 1] and len(reads) == 6   # none read again
@@ -152,11 +151,10 @@ def test_disagreement_ranking_prefers_pairs_members_disagree_on():
 def test_members_that_agree_give_no_disagreement():
     scorer = _bias_only_scorer([0.7, 0.7, 0.7])
     rng = np.random.default_rng(0)
-    candidates = [(rng.integers(0, 255, (4, 8, 8, 3), dtype=np.uint8),
-                   rng.integers(0, 255, (2, 8, 8, 3), dtype=np.uint8)) for _ in range(5)]
-    assert np.allclose(pair_disagreement(scorer, candidates), 0.0)
-    with pytest.raises(ValueError, match="uint8"):
-        pair_disagreement(scorer, [(np.zeros((2, 8, 8, 3)), np.zeros((2, 8, 8, 3)))])
+    frames = {f"{side}{k}": rng.integers(0, 255, (4 if side == "a" else 2, 8, 8, 3), dtype=np.uint8)
+              for k in range(5) for side in "ab"}
+    candidates = [(f"a{k}", f"b{k}") for k in range(5)]
+    assert np.allclose(DisagreementRanker(scorer).pair_disagreement(candidates, frames.__getitem__), 0.0)
     with pytest.raises(ValueError, match="segment s1: segments must be uint8"):
         DisagreementRanker(scorer)([("s1", "s2")], lambda segment_id: np.zeros((2, 8, 8, 3)))
 

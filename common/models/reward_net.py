@@ -139,9 +139,8 @@ class SmallRewardNet(nn.Module):
         saturation_nf = None
         if self.view_saturation and frames_nhwc.dim() == 4 and frames_nhwc.shape[-1] == self.in_channels:
             saturation_nf = self._saturation(frames_nhwc)
-        if self.features is None and frames_nhwc.dim() == 4 and (frames_nhwc.shape[1:3] == (self.input_hw,) * 2 or
-                                                                  self.rows_read and frames_nhwc.shape[1:3] == (
-                                                                      self.rows_read, self.input_hw)):
+        whole_or_band = ((self.input_hw, self.input_hw), (self.rows_read, self.input_hw))   # rows_read 0: whole only
+        if self.features is None and frames_nhwc.dim() == 4 and tuple(frames_nhwc.shape[1:3]) in whole_or_band:
             frames_nhwc = frames_nhwc[:, -self.hud_rows:]   # no trunk: the rest of the frame is never read
             x = _frames_to_input(frames_nhwc, self.hud_rows, self.in_channels, width=self.input_hw) - 0.5
         else:
