@@ -136,6 +136,13 @@ def training_curve(run_dir: Path, bins: int = 20) -> list[tuple[int, float]]:
     return curve
 
 
+def final_training_return(run_dir: Path, share: float = 0.1) -> float | None:
+    """Mean true return of the training episodes that ended in the run's last ``share`` of env steps (about 120
+    episodes over 20 policy versions at 204 800 steps): the end of training measured past one checkpoint's luck."""
+    curve = training_curve(run_dir, bins=round(1 / share))
+    return round(curve[-1][1], 3) if curve else None
+
+
 # Crafter's reward per step: +1 for an achievement unlocked, ±0.1 per health point gained or lost, else 0
 EVENT_KINDS = {"achievement": lambda r: r >= 0.5, "health_gain": lambda r: (r > 0) & (r < 0.5),
                "health_loss": lambda r: (r < 0) & (r > -0.5), "nothing": lambda r: r == 0}
@@ -172,7 +179,7 @@ def run_diagnostics(run_dir: Path) -> dict:
     """How far the reward model trained (its steps, the last validation accuracy on held-out labels), how well
     its final version tracks the task (the correlation of predicted and true episode returns in the evaluation,
     its mean step reward by kind of event: :func:`r_hat_by_event`), and the achievements the evaluated policy
-    unlocked (% of episodes, those above 0)."""
+    unlocked (% of episodes, those above 0); the training return at the run's end (:func:`final_training_return`)."""
     path = run_dir / "metrics" / "reward.jsonl"
     rows = [json.loads(line) for line in path.read_text().splitlines()] if path.is_file() else []
     evals = [r for r in rows if r.get("kind") == "eval"]
@@ -183,7 +190,8 @@ def run_diagnostics(run_dir: Path) -> dict:
             "reward_val_acc": round(evals[-1]["val_acc"], 3) if evals else None,
             "r_hat_return_corr": round(corr, 3) if corr is not None else None,
             "r_hat_by_event": r_hat_by_event(evaluation.get("per_episode", [])),
-            "success_rates": {k: v for k, v in evaluation.get("success_rates", {}).items() if v}}
+            "success_rates": {k: v for k, v in evaluation.get("success_rates", {}).items() if v},
+            "train_return_end": final_training_return(run_dir)}
 
 
 def run_arm(arm: Arm, base: Path, steps: int, seed: int, episodes: str, extra: list[str]) -> dict:
@@ -383,11 +391,11 @@ def _seeds(results: list[dict], name: str) -> set:
     return {r.get("seed") for r in results if r["arm"] == name}
 
 
-def _mean_at_seeds(results: list[dict], name: str, seeds: set) -> float:
+def _mean_at_seeds(results: list[dict], name: str, seeds: set, key: str = "mean_return") -> float:
     """``name``'s mean over the runs at ``seeds``, each seed it lacks standing in at its mean over all its runs:
     an arm is judged against true-reward PPG at the seeds it ran at, not at seeds only PPG ran at."""
-    everywhere = _mean(results, name)
-    values = [_mean([r for r in results if r.get("seed") == seed], name) for seed in seeds]
+    everywhere = _mean(results, name, key)
+    values = [_mean([r for r in results if r.get("seed") == seed], name, key) for seed in seeds]
     values = [everywhere if math.isnan(v) else v for v in values]
     return sum(values) / len(values) if values else everywhere
 
@@ -435,21 +443,28 @@ def mean_success_rates(runs: list[dict]) -> dict[str, float]:
 def summarise(results: list[dict], random_score: dict, labels: list[int], tag: str = "") -> dict:
     """The result line's fields: per arm its means over seeds and its normalised ratio (arm − random) ÷
     (true-reward − random), per seed and with its standard error (``by_seed``); the headline ratio (oracle,
-    largest budget, disagreement); disagreement ≥ random."""
+    largest budget, disagreement); disagreement ≥ random. ``normalised_train_end`` is the same ratio of the
+    training return at the runs' end (:func:`final_training_return`; random actions' evaluated return below)."""
     low = random_score["mean_return"]
+    normalise = lambda arm, ppg: round((arm - low) / (ppg - low), 3) if ppg != low and not math.isnan(arm) else None
     names = sorted({r["arm"] for r in results}, key=[r["arm"] for r in results].index)
     table = {}
     for name in names:
         ratios, se = by_seed(results, name, random_score)
-        high = _mean_at_seeds(results, "true-reward", _seeds(results, name))   # PPG at the arm's own seeds
+        seeds = _seeds(results, name)   # PPG at the arm's own seeds
+        high = _mean_at_seeds(results, "true-reward", seeds)
+        train_end = _mean(results, name, "train_return_end")
         table[name] = {"mean_return": _round(_mean(results, name), 3),
                        "crafter_score": _round(_mean(results, name, "crafter_score"), 3),
                        "labels_stored": _round(_mean(results, name, "labels_stored"), None),
                        "reward_train_steps": _round(_mean(results, name, "reward_train_steps"), None),
                        "r_hat_return_corr": _round(_mean(results, name, "r_hat_return_corr"), 3),
                        "success_rates": mean_success_rates([r for r in results if r["arm"] == name]),
-                       "normalised": round((_mean(results, name) - low) / (high - low), 3) if high != low else None,
-                       "normalised_by_seed": ratios, "normalised_se": se}
+                       "normalised": normalise(_mean(results, name), high),
+                       "normalised_by_seed": ratios, "normalised_se": se,
+                       "train_return_end": _round(train_end, 3),
+                       "normalised_train_end": normalise(train_end, _mean_at_seeds(results, "true-reward", seeds,
+                                                                                   "train_return_end"))}
     top, suffix = max(labels), f"+{tag}" if tag else ""
     headline = table.get(f"oracle-{top}-disagreement{suffix}", {}).get("normalised")
     dis_vs_random = {}

@@ -202,7 +202,8 @@ def test_label_efficiency_normalises_each_arm_between_random_and_true_reward():
                                                        "reward_train_steps": None, "r_hat_return_corr": None,
                                                        "success_rates": {"wake_up": 30.0, "place_plant": 50.0},
                                                        "normalised": 0.625,    # (3.5 − 1) / (5 − 1), seeds averaged
-                                                       "normalised_by_seed": {None: 0.5}, "normalised_se": None}
+                                                       "normalised_by_seed": {None: 0.5}, "normalised_se": None,
+                                                       "train_return_end": None, "normalised_train_end": None}
     assert got["ratio"] == 0.625 and got["disagreement_ge_random"] == {100: False}
     assert got["table"]["true-reward"]["normalised"] == 1.0
 
@@ -265,6 +266,22 @@ def test_label_efficiency_curve_weights_each_iteration_by_its_episodes(tmp_path)
             {"env_steps": 4000, "episodes": 2, "episode_return_mean": 5.0}]
     (tmp_path / "metrics" / "learner.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
     assert le.training_curve(tmp_path, bins=2) == [(2000, 2.5), (4000, 5.0)]
+
+
+def test_label_efficiency_normalises_the_training_return_at_the_runs_end_against_true_rewards(tmp_path):
+    """Besides the evaluation of one checkpoint, the training episodes of the last tenth of each run: true-reward
+    PPG's 4.0 there, the arm's 2.5, random actions 1.0: (2.5 − 1) / (4 − 1)."""
+    import json
+    import label_efficiency as le
+    (tmp_path / "metrics").mkdir()
+    rows = [{"env_steps": 100 * k, "episodes": 1, "episode_return_mean": 9.0 if k < 10 else 2.0 + k - 10}
+            for k in range(1, 12)]   # the last tenth (after 990 of 1100 steps): the episodes at 1000 and 1100
+    (tmp_path / "metrics" / "learner.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    assert le.final_training_return(tmp_path) == 2.5 and le.run_diagnostics(tmp_path)["train_return_end"] == 2.5
+    results = [{"arm": "true-reward", "seed": 0, "mean_return": 3.0, "train_return_end": 4.0},
+               {"arm": "oracle-100-disagreement", "seed": 0, "mean_return": 2.0, "train_return_end": 2.5}]
+    row = le.summarise(results, {"mean_return": 1.0}, [100])["table"]["oracle-100-disagreement"]
+    assert row["train_return_end"] == 2.5 and row["normalised_train_end"] == 0.5 and row["normalised"] == 0.5
 
 
 def test_label_efficiency_reports_the_reward_models_mean_step_reward_by_kind_of_event():
