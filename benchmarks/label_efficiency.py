@@ -19,8 +19,8 @@ defaults, one after the other:
   held fixed: how much of the shortfall is the model's, and how much the weak models of a run's first labels.
 
 An arm asks for its N labels over its whole run: about N/1.5 segments, which pair into at most
-4/2 × N/1.5 ≈ 1.3 N pairs, and the teacher stops at N (``label.max_labels``). Those of the reward warm-up's
-labels (250, at most N/4) are cut at a mean gap of 1.5 × steps ÷ N ÷ 4 per env (``actor.first_segments``), the
+4/2 × N/1.5 ≈ 1.3 N pairs, and the teacher stops at N (``label.max_labels``). The reward warm-up's labels
+(``learner.reward_warmup_labels``: 250, at most N/4, which the policy waits for) are cut at a mean gap of 1.5 × steps ÷ N ÷ 4 per env (``actor.first_segments``), the
 rest evenly over the steps left (``actor.segment_every``; :meth:`Arm.segment_schedule`). Every arm's newest checkpoint plays ``--episodes`` episodes on the same seeds
 (``launch.py eval``): mean and std of the true return, and the Crafter score (geometric mean of achievement
 success rates). One JSON line per arm as it ends, then the result line; ``--keep DIR`` also writes
@@ -73,14 +73,20 @@ class Arm:
                     "--set", "actor.segment_every=1000000"]
         return ["--labeller", "synthetic", "--set", f"label.synthetic={self.teacher}",
                 "--set", f"label.max_labels={self.labels}", "--set", f"preference.selection={self.selection}",
-                "--set", "reward.publish_at_warmup=true", *self.segment_schedule(steps)]
+                "--set", "reward.publish_at_warmup=true", "--set", f"learner.reward_warmup_labels={self.warmup_labels()}",
+                *self.segment_schedule(steps)]
+
+    def warmup_labels(self) -> int:
+        """The labels the policy waits for (``learner.reward_warmup_labels``, 250), at most a quarter of the arm's N:
+        a budget of 250 waiting for all 250 trained only the half of its run after the warm-up's cap (seed 5)."""
+        return min(Config().learner.reward_warmup_labels, self.labels // 4)
 
     def segment_schedule(self, steps: int) -> list[str]:
         """About 1.5 labels a segment: N/1.5 segments spread over the run, the warm-up's share of them
-        (``learner.reward_warmup_labels``, at most a quarter of N) FRONT_SPEEDUP times faster at the start."""
+        (:meth:`warmup_labels`) FRONT_SPEEDUP times faster at the start."""
         defaults = Config()
         envs = defaults.actor.num_actors * defaults.actor.envs_per_actor
-        warm = min(defaults.learner.reward_warmup_labels, self.labels // 4)
+        warm = self.warmup_labels()
         first = round(warm / LABELS_PER_SEGMENT)
         first_every = max(1, round(LABELS_PER_SEGMENT * steps / self.labels / FRONT_SPEEDUP))
         rest_steps_per_env = steps / envs - math.ceil(first / envs) * first_every

@@ -186,6 +186,8 @@ def test_label_efficiency_plans_the_claims_arms_first_and_spreads_each_budget_ov
     # 250 labels over 100k steps: 1.5 × 100k / 250 = 600 steps a segment per env on average; a quarter of the
     # labels (62, in 41 segments, 3 an env) 4 × as fast, the other 188 (7.8 segments an env) over what is left
     assert ["actor.first_segments=41", "actor.first_segment_every=150", "actor.segment_every=740"] == argv[-5::2]
+    assert "learner.reward_warmup_labels=62" in argv   # the policy waits for those 62, not for 250 of its 250
+    assert "learner.reward_warmup_labels=250" in arms[1].overrides(100_000)   # 1000 labels: the default's 250
     assert "learner.reward=env" in arms[0].overrides(100_000) and "none" in arms[0].overrides(100_000)
 
 
