@@ -63,26 +63,26 @@ class RewardEnsemble(nn.Module):
         frames (the transition form pairs each frame with the next one of its run; None = one run)."""
         return self.member_outputs(net_input(self.rows_read(frames_nhwc), lengths, self.form))
 
-    def _rows_read(self) -> tuple[int, int]:
-        """(bottom rows the nets read where they read no others, 0 if they read more; the nets' frame side)."""
+    def _band_rows(self, frames_nhwc) -> int:
+        """The bottom rows the nets read where they read no others (the inventory net: Crafter's inventory band),
+        for frames (numpy or torch [N,H,W,C]) at the nets' size or already cut to those rows; 0 otherwise: the
+        nets read more, or resize frames of another size first, so their rows are not the band's."""
         member = self.members[0]
-        return getattr(member, "rows_read", 0), getattr(member, "input_hw", 0)
+        rows, side = getattr(member, "rows_read", 0), getattr(member, "input_hw", 0)
+        at_net_size = len(frames_nhwc.shape) == 4 and tuple(frames_nhwc.shape[1:3]) in ((side, side), (rows, side))
+        return rows if rows and at_net_size else 0
 
     def rows_read(self, frames_nhwc):
-        """The frames (numpy or torch [N,H,W,C]) cut to the bottom rows the nets read where they read no others
-        (the inventory net: Crafter's inventory band): pairing and scoring then move a quarter of the bytes.
-        Frames of another size are left whole: the nets resize them first, so their rows are not the band's."""
-        rows, side = self._rows_read()
-        return frames_nhwc[:, -rows:] if rows and len(frames_nhwc.shape) == 4 and \
-            tuple(frames_nhwc.shape[1:3]) == (side, side) else frames_nhwc
+        """The frames cut to the bottom rows the nets read where they read no others (:meth:`_band_rows`):
+        pairing and scoring then move a quarter of the bytes. Other frames are left whole."""
+        rows = self._band_rows(frames_nhwc)
+        return frames_nhwc[:, -rows:] if rows else frames_nhwc
 
     def _changed_pairs(self, inputs_nhwc: torch.Tensor) -> torch.Tensor | None:
         """bool [N]: which pairs' read rows differ between their two frames; None where the nets do not pay a pair
         with equal rows exactly 0 (no ``still_zero``, more than the bottom rows read, frames to be resized)."""
-        rows, side = self._rows_read()
-        channels = getattr(self.members[0], "in_channels", 0)
-        if not (rows and getattr(self.members[0], "still_zero", False) and inputs_nhwc.dim() == 4
-                and inputs_nhwc.shape[-1] == channels and tuple(inputs_nhwc.shape[1:3]) in ((side, side), (rows, side))):
+        rows, channels = self._band_rows(inputs_nhwc), getattr(self.members[0], "in_channels", 0)
+        if not (rows and getattr(self.members[0], "still_zero", False) and inputs_nhwc.shape[-1] == channels):
             return None
         seen = inputs_nhwc[:, -rows:]
         return (seen[..., :channels // 2] != seen[..., channels // 2:]).flatten(1).any(1)
