@@ -1,8 +1,8 @@
 """The stable-baselines3 arm of ``vs_sb3``: PPO on Crafter with the settings a user would pick, then evaluation.
 
 Run by ``benchmarks/vs_sb3.py`` as its own process (so it can be given its own CPU share). Writes
-``progress.jsonl`` ({"time", "steps", "return_last100"} after every rollout; the mean training return of the
-last 100 episodes, once one has ended) and prints one JSON line with the evaluation.
+``progress.jsonl`` ({"time", "steps", "return_last100", "length_last100"} after every rollout; the mean training
+return and length of the last 100 episodes, once one has ended) and prints one JSON line with the evaluation.
 Needs the optional extra: ``pip install -e '.[peers]'``.
 """
 from __future__ import annotations
@@ -50,6 +50,7 @@ def main() -> None:
             episodes = list(self.model.ep_info_buffer)   # SB3's Monitor: the last 100 episodes' returns
             if episodes:
                 point["return_last100"] = round(sum(e["r"] for e in episodes) / len(episodes), 3)
+                point["length_last100"] = round(sum(e["l"] for e in episodes) / len(episodes), 1)
             progress.write(json.dumps(point) + "\n")
             progress.flush()
 
@@ -73,6 +74,7 @@ def main() -> None:
     rates = success_rates([ep.unlocked for ep in episodes])
     print(json.dumps({"arm": "sb3", "train_seconds": round(time.time() - started, 1),
                       "env_steps": int(model.num_timesteps), "returns": [round(ep.total, 2) for ep in episodes],
+                      "lengths": [ep.length for ep in episodes], "success_rates": rates,
                       "crafter_score": round(crafter_score(rates), 4)}), flush=True)
 
 if __name__ == "__main__":

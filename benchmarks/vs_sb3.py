@@ -14,7 +14,9 @@ env-step budget each, with equal CPU in one of two placements:
 
 The ratio is HPPG's speed ÷ SB3's. Afterwards each arm's final policy plays
 ``--episodes`` episodes on the same seeds (stochastic actions; HPPG through ``launch.py eval``). Prints one JSON
-line per arm and the result line. Needs ``pip install -e '.[peers]'``.
+line per arm (speed, mean ± std return, mean episode length, Crafter score, success rates) and the result line.
+SB3's arm is seeded and single-threaded, so on one machine it trains and scores the same in every run; the
+noise between runs is HPPG's (asynchronous actors and learner). Needs ``pip install -e '.[peers]'``.
 
     python benchmarks/vs_sb3.py                 # 200k env steps each (about an hour on 2 cores)
     python benchmarks/vs_sb3.py --quick         # 15k steps, 5 episodes: a pipeline check (< 10 min)
@@ -68,9 +70,18 @@ def sb3_progress(out: Path) -> list[tuple[float, float]]:
 
 
 def summarise(evaluation: dict) -> dict:
-    returns = evaluation["returns"]
+    """An arm's evaluation line: mean ± std return, mean episode length, Crafter score and success rates (%)."""
+    returns, lengths = evaluation["returns"], evaluation["lengths"]
     return {"mean_return": round(float(np.mean(returns)), 3), "std_return": round(float(np.std(returns)), 3),
-            "episodes": len(returns), "crafter_score": evaluation.get("crafter_score")}
+            "episodes": len(returns), "mean_length": round(float(np.mean(lengths)), 1),
+            "crafter_score": evaluation.get("crafter_score"), "success_rates": evaluation.get("success_rates", {})}
+
+
+def hppg_evaluation(line: dict) -> dict:
+    """``launch.py eval``'s printed line, with the lengths and success rates of its eval.json."""
+    report = json.loads((Path(line["out"]) / "eval.json").read_text())
+    return {**line, "lengths": [e["length"] for e in report["per_episode"]],
+            "success_rates": report.get("success_rates", {})}
 
 
 def alone_rates(progress: dict[str, list[tuple[float, float]]]) -> tuple[dict[str, float], float]:
@@ -167,7 +178,7 @@ def main() -> None:
     for run in runs:
         if run.proc.returncode != 0:
             sys.exit(f"the {run.name} arm failed (exit {run.proc.returncode}); see {base / (run.name + '.log')}")
-    sb3_eval, hppg_eval = json.loads(runs[0].output.strip().splitlines()[-1]), runs[1].evaluation
+    sb3_eval, hppg_eval = json.loads(runs[0].output.strip().splitlines()[-1]), hppg_evaluation(runs[1].evaluation)
     progress = {"hppg": hppg_progress(hppg_dir), "sb3": sb3_progress(sb3_dir)}
     rates, window = alone_rates(progress) if alone else window_rates(progress)
     arms = {"hppg": summarise(hppg_eval), "sb3": summarise(sb3_eval)}

@@ -126,6 +126,9 @@ class PolicyConfig:
     impala_chans: list[int] = field(default_factory=lambda: [8, 16, 16])  # vpt_small: ImpalaCNN stack widths (2.5× cheaper to train than 16,32,32 on a CPU)
     impala_blocks: int = 1      # vpt_small: residual blocks per ImpalaCNN stack (VPT: 2; each costs 2 convs)
     cnn_outsize: int = 128      # vpt_small: ImpalaCNN output features (VPT: 256)
+    hud_rows: int = 0           # vpt_small: the frame's bottom rows also read at full resolution, one feature vector
+                                # per item slot (Crafter's inventory band: 15 of 64 rows; 0 = off)
+    hud_channels: int = 4       # vpt_small: channels of that HUD stream
     hidsize: int = 128          # vpt_small: transformer width (VPT 1x: 1024; 256 learned no more on Crafter)
     n_blocks: int = 1           # vpt_small: recurrent transformer blocks (VPT: 4)
     heads: int = 4              # vpt_small: attention heads (hidsize / heads = head dim)
@@ -146,6 +149,9 @@ class PolicyConfig:
         for name in ("img_size", "space_to_depth", "impala_width", "impala_blocks", "cnn_outsize", "hidsize", "n_blocks", "heads", "memory_len"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"policy.{name} must be >= 1, got {getattr(self, name)}")
+        if not 0 <= self.hud_rows <= self.img_size or self.hud_channels < 1:
+            raise ConfigError(f"policy.hud_rows must be in 0..policy.img_size ({self.img_size}) and policy.hud_channels "
+                              f">= 1, got {self.hud_rows} and {self.hud_channels}")
         if self.img_size % self.space_to_depth:
             raise ConfigError(f"policy.space_to_depth ({self.space_to_depth}) must divide policy.img_size "
                               f"({self.img_size})")
@@ -214,6 +220,9 @@ class LearnerConfig:
     lr: float = 3e-4             # policy Adam lr (from scratch; fine-tuning VPT: 2e-5, deploy/vpt-finetune.toml;
                                  # 1e-3 learned faster early but its entropy fell sooner, docs/architecture.md)
     critic_lr: float = 3e-4      # disjoint critic's Adam lr
+    lr_schedule: str = "auto"    # constant | linear: all three lrs fall linearly to 0 at learner.max_env_steps, over
+                                 # the steps trained (from the reward warm-up's end on) | auto: linear where
+                                 # max_env_steps is set, else constant (docs/architecture.md "Presets")
     # the disjoint critic's size: policy.* settings (JSON) that differ from the policy's; "{}" = the same model.
     # Predicting the value needs less width than acting (vpt_small only; arch=vpt's critic is the .model's).
     critic_policy: str = '{"heads": 2, "impala_chans": [4, 8, 8]}'
@@ -273,6 +282,11 @@ class LearnerConfig:
             raise ConfigError(f"learner.reward: expected model|env|env-sign|survival, got {self.reward!r}")
         if not 0.0 < self.aux_fraction <= 1.0:
             raise ConfigError(f"learner.aux_fraction must be in (0, 1], got {self.aux_fraction}")
+        if self.lr_schedule not in ("auto", "constant", "linear"):
+            raise ConfigError(f"learner.lr_schedule: expected auto|constant|linear, got {self.lr_schedule!r}")
+        if self.lr_schedule == "linear" and not self.max_env_steps:
+            raise ConfigError("learner.lr_schedule=linear needs learner.max_env_steps (or --max-env-steps): the lr "
+                              "falls to 0 there")
         if self.clip_centre not in ("proximal", "behaviour"):
             raise ConfigError(f"learner.clip_centre: expected proximal|behaviour, got {self.clip_centre!r}")
         for name in ("batch_chunks", "minibatch_chunks", "policy_epochs", "aux_every", "checkpoint_every",

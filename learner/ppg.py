@@ -28,7 +28,7 @@ from torch import nn
 
 from common.models.policy_api import action_logp, cat_states, entropy, state_from_arrays
 from learner import losses
-from learner.gae import dones_from_first, gae_advantages
+from learner.gae import dones_from_first, gae_advantages, successors
 from learner.replay import Chunk, ChunkBatch, ReplayBuffer, StateCarry, minibatch_indices
 
 ADAM_BETAS = (0.9, 0.999)  # table 3.2
@@ -164,8 +164,10 @@ class PPGLearner:
                 self.prior, self.prior_carry, chunks, obs, first, next_obs, next_first, want_value=False)
 
         done = dones_from_first(first, next_first)
+        # consecutive chunks of one stream in this batch: the λ-recursion runs across their boundary
+        successor = successors([c.actor_id for c in chunks], [c.seq for c in chunks])
         advantage, value_target = gae_advantages(tensors["reward"], value_old, value_next, done,
-                                                 self.cfg.gamma, self.cfg.gae_lambda)
+                                                 self.cfg.gamma, self.cfg.gae_lambda, successor)
         # value_old_head: V_old as the critic's head output it (normalised for VPT), the centre of the clip window
         tensors.update(critic_first=critic_first, value_old=value_old, value_old_head=value_old_head,
                        value_target=value_target, advantage_raw=advantage)
@@ -174,8 +176,26 @@ class PPGLearner:
         tensors["advantage"] = advantage
         for head, lp in prior_logp.items():
             tensors[f"prior_logp/{head}"] = lp
+        # per chunk, so data-parallel ranks (which never see the warm-up's passed-over steps) train at rank 0's lr
+        tensors["lr_factor"] = torch.full((len(chunks),), self.lr_factor())
         return ChunkBatch({k: v.cpu() for k, v in tensors.items()},
                           {"policy": policy_state, "critic": critic_state})
+
+    def lr_factor(self) -> float:
+        """The lrs' multiplier now: 1, or with ``learner.lr_schedule=linear`` (``auto`` with a budget) the share of the
+        trained span (from the first step trained, after the reward warm-up, to ``learner.max_env_steps``) still
+        ahead."""
+        if self.cfg.lr_schedule == "constant" or not self.cfg.max_env_steps:
+            return 1.0
+        c = self.counters
+        span = self.cfg.max_env_steps - c.env_steps_passed_over
+        return float(min(1.0, max(0.0, 1.0 - (c.env_steps - c.env_steps_passed_over) / max(1, span))))
+
+    def _set_lrs(self, factor: float) -> None:
+        for optim, lr in ((self.policy_optim, self.cfg.lr), (self.critic_optim, self.cfg.critic_lr),
+                          (self.aux_optim, self.cfg.aux_lr)):
+            for group in optim.param_groups:
+                group["lr"] = lr * factor
 
     def _carry_forward(self, model, carry: StateCarry, chunks, obs, first, next_obs, next_first, want_value):
         """Run ``model`` over each actor's chunks in order, carrying its state (see learner.replay).
@@ -230,6 +250,7 @@ class PPGLearner:
         batch) and each step is weighted by π_old/π_behaviour (losses.clipped_surrogate_loss), so chunks acted
         by an older version start at ratio 1 like on-policy ones."""
         cfg, stats = self.cfg, collections.defaultdict(list)
+        self._set_lrs(float(batch.tensors["lr_factor"][0]))   # the aux phase after it trains at this lr too
         proximal = cfg.clip_centre == "proximal"
         if proximal:   # π_old = the policy now, before this phase's first step
             logp_prox, stale = self._proximal_logp(batch)
@@ -292,7 +313,7 @@ class PPGLearner:
         self.counters.iterations += 1
         self.counters.env_steps += batch.n_steps
         result = {k: float(np.mean(v)) for k, v in stats.items()}
-        result.update(kl_prior_coef=self.counters.kl_prior_coef,
+        result.update(kl_prior_coef=self.counters.kl_prior_coef, lr=self.policy_optim.param_groups[0]["lr"],
                       reward_mean=float(batch.tensors["reward"].mean()),
                       advantage_raw_std=float(batch.tensors["advantage_raw"].std()),
                       value_target_mean=float(batch.tensors["value_target"].mean()),

@@ -68,7 +68,7 @@ class ChunkPool:
         self._lock = threading.Condition()
         self.lock = self._lock        # hold it to read the selector's counters/histograms consistently
         self._pending: list = []
-        self._episode_returns: list[float] = []
+        self._episodes: list[tuple[float, int | None]] = []   # (true return, length) of episodes ended
         self.order = ChunkOrder()
         self._thread = threading.Thread(target=self._drain_loop, name="traj-drain", daemon=True)
         self._thread.start()
@@ -78,7 +78,7 @@ class ChunkPool:
             got = self.inbox.get(timeout=0.5)
             if got is None:
                 continue
-            accepted, returns = [], []
+            accepted, ended = [], []
             for key, msg in [got] + self.inbox.drain():
                 order = self.order.check(stream_id(msg), msg.chunk_index)
                 if order == "repeat":
@@ -91,17 +91,19 @@ class ChunkPool:
                 except ChunkRejected as exc:
                     self.node.reject(key, "chunk_unfit", f"rejected chunk from {key}: {exc}")
                     continue
-                returns += list(msg.episode_returns)
+                returns = list(msg.episode_returns)   # lengths that do not pair up with the returns are not used
+                paired = len(msg.episode_lengths) == len(returns)
+                ended += list(zip(returns, msg.episode_lengths if paired else [None] * len(returns)))
             started = time.perf_counter()
             self.rewards.score_on_arrival(accepted)
             self.node.counters.inc("seconds/score_on_arrival", time.perf_counter() - started)
             with self._lock:
                 self._pending = self.selector.trim(self._pending + accepted, self.version(), self.max_pending)
-                self._episode_returns += returns
+                self._episodes += ended
                 self._lock.notify_all()
 
     def take(self, n: int, timeout: float = 0.5):
-        """(n freshest chunks or None, true episode returns reported since the last take)."""
+        """(n freshest chunks or None, [(true return, length)] of the episodes reported since the last take)."""
         with self._lock:
             batch, self._pending = self.selector.select(self._pending, n, self.version(), self.max_pending)
             if batch is None:
@@ -111,8 +113,8 @@ class ChunkPool:
                 batch, self._pending = self.selector.select(self._pending, n, self.version(), self.max_pending)
             if batch is None:
                 return None, []
-            returns, self._episode_returns = self._episode_returns, []
-            return batch, returns
+            episodes, self._episodes = self._episodes, []
+            return batch, episodes
 
 
 def policy_blob(policy: torch.nn.Module, version: int, dtype: str = "float32") -> bytes:
@@ -256,11 +258,11 @@ class LearnerShell:
         if self.node.stop.is_set():
             return False
         self.rewards.refresh()                 # before take: chunks arriving from now on are scored by it
-        chunks, episode_returns = self.pool.take(self.lc.batch_chunks)
+        chunks, episodes = self.pool.take(self.lc.batch_chunks)
         if chunks is None:
             return True
         if self.warming_up():
-            return self.pass_over(chunks, episode_returns)
+            return self.pass_over(chunks, episodes)
         lags = [self.learner.counters.policy_version - c.policy_version for c in chunks]
         t0, cpu0 = time.monotonic(), time.thread_time()
         self._label_wait = []
@@ -278,21 +280,21 @@ class LearnerShell:
         result.update({"seconds/reward_scoring": scored, "seconds/publish": time.perf_counter() - published})
         for part in ("prepare", "policy_phase", "aux_phase", "reward_scoring", "publish"):
             self.node.counters.inc(f"seconds/{part}", result[f"seconds/{part}"])
-        self.record(result, chunks, episode_returns, lags, t0, cpu0)
+        self.record(result, chunks, episodes, lags, t0, cpu0)
         c = self.learner.counters
         if c.iterations % self.lc.checkpoint_every == 0 or \
                 (self.lc.checkpoint_every_s and time.monotonic() - self._last_save >= self.lc.checkpoint_every_s):
             self.save()                        # by iterations, or by time: a kill -9 loses minutes at most
         return not self.reached_max_env_steps()
 
-    def pass_over(self, chunks, episode_returns: list[float]) -> bool:
+    def pass_over(self, chunks, episodes: list[tuple[float, int | None]]) -> bool:
         """Warm-up: count the batch's env steps without training on them; the same weights go out as a new
         version, so actors that wait for one roll out on."""
         lags = [self.learner.counters.policy_version - c.policy_version for c in chunks]
         t0, cpu0 = time.monotonic(), time.thread_time()
         self.learner.pass_over(chunks)
         self.publish()
-        self.record({"warmup": 1}, chunks, episode_returns, lags, t0, cpu0)
+        self.record({"warmup": 1}, chunks, episodes, lags, t0, cpu0)
         return not self.reached_max_env_steps()
 
     def reached_max_env_steps(self) -> bool:
@@ -302,7 +304,7 @@ class LearnerShell:
             return True
         return False
 
-    def record(self, result: dict, chunks, episode_returns: list[float], lags: list[int], t0: float,
+    def record(self, result: dict, chunks, episodes: list[tuple[float, int | None]], lags: list[int], t0: float,
                cpu0: float) -> None:
         now = time.monotonic()
         with self.pool.lock:
@@ -319,9 +321,12 @@ class LearnerShell:
                   "train_cpu_seconds": time.thread_time() - cpu0,   # this thread's CPU: < train_seconds = contention
                   "label_wait_seconds": float(sum(self._label_wait)),
                   "env_reward_mean": float(np.mean([ch.env_reward_t.mean() for ch in chunks]))}
-        if episode_returns:
-            record["episode_return_mean"] = float(np.mean(episode_returns))
-            record["episodes"] = len(episode_returns)
+        if episodes:
+            record["episode_return_mean"] = float(np.mean([r for r, _ in episodes]))
+            record["episodes"] = len(episodes)
+            lengths = [n for _, n in episodes if n is not None]
+            if lengths:
+                record["episode_length_mean"] = float(np.mean(lengths))
         self._last_iteration_end = now
         if c.iterations % self.lc.log_every == 0:
             self.metrics.write(c.env_steps, record)

@@ -55,8 +55,14 @@ def test_two_rank_iteration_equals_single_process(tmp_path):
             moved = max(float((want[k].float() - v.float()).abs().max()) for k, v in
                         build_models()[0 if name == "policy" else 1].state_dict().items())
             assert moved > 1e-3, "the iteration must have changed the parameters"
-            for key, value in got[name].items():
-                torch.testing.assert_close(value, want[key], atol=1e-5, rtol=0, msg=f"rank {r} {name}.{key}")
+            # Adam divides each step by the gradient's own size, so where a gradient is a near-cancelling sum of
+            # the two chunks' parts (~1e-6 of ±1e-2 each) float rounding of that sum, which differs with how the
+            # minibatch is split, moves a weight by a few % of lr. A wrong split or a missing average moves most
+            # weights differently, by up to 2·lr: so nearly every weight must agree to 1e-5, and none be off by
+            # more than 5 % of one step
+            diffs = torch.cat([(value.float() - want[key].float()).abs().flatten() for key, value in got[name].items()])
+            assert float(diffs.max()) <= 0.05 * learner_config().lr, f"rank {r} {name}: {float(diffs.max())}"
+            assert float((diffs > 1e-5).float().mean()) < 1e-3, f"rank {r} {name}: {(diffs > 1e-5).sum()} differ"
     for name in ("policy", "critic"):   # the two ranks are bitwise equal
         assert all(torch.equal(ranks[0][name][k], ranks[1][name][k]) for k in ranks[0][name])
 

@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 import torch
 
-from learner.gae import dones_from_first, gae_advantages
+from learner.gae import dones_from_first, gae_advantages, successors
 
 
 def reference_gae(rewards, values, next_value, first, next_first, gamma, lam):
@@ -77,3 +77,50 @@ def test_lambda_one_gives_discounted_return_minus_value():
     returns = [1 + 0.5 * 2 + 0.25 * 3 + 0.125 * 4, 2 + 0.5 * 3 + 0.25 * 4, 3 + 0.5 * 4, 4.0]
     assert target[0].tolist() == pytest.approx(returns, abs=1e-6)
     assert adv[0].tolist() == pytest.approx([r - v for r, v in zip(returns, value[0].tolist())], abs=1e-6)
+
+
+@pytest.mark.parametrize("gamma,lam", [(0.99, 0.95), (0.9, 1.0)])
+def test_consecutive_chunks_of_a_stream_get_the_advantages_of_the_one_long_chunk_they_were_cut_from(gamma, lam):
+    """A stream cut into chunks of 5 (shuffled, with another stream's and a gap between) gets the same advantages
+    as its 15 steps in one chunk: the λ-recursion carries over each chunk end unless an episode ends there; a
+    chunk whose successor is missing bootstraps as before."""
+    rng = np.random.default_rng(1)
+    T, K = 5, 3
+    reward = rng.normal(size=(1, T * K)).astype(np.float32)
+    value = rng.normal(size=(1, T * K + 1)).astype(np.float32)
+    first = rng.random((1, T * K)) < 0.15
+    first[0, T] = True                      # an episode starts exactly at the second chunk's first step...
+    first[0, 2 * T] = False                 # ...and not at the third's
+    whole_done = dones_from_first(torch.from_numpy(first), torch.tensor([False]))
+    whole_adv, whole_target = gae_advantages(torch.from_numpy(reward), torch.from_numpy(value[:, :-1]),
+                                             torch.from_numpy(value[:, -1]), whole_done, gamma, lam)
+    # chunks (stream, seq): a0 a1 a2 from the long one, b7 and b9 of another stream (b8 missing), shuffled
+    pieces = {("a", k): k for k in range(K)}
+    order = [("b", 9), ("a", 2), ("b", 7), ("a", 0), ("a", 1)]
+    other_r, other_v = rng.normal(size=(2, T)).astype(np.float32), rng.normal(size=(2, T + 1)).astype(np.float32)
+    rows_r, rows_v, rows_next, rows_first, rows_next_first = [], [], [], [], []
+    for stream, seq in order:
+        if stream == "a":
+            k = pieces[(stream, seq)]
+            sl = slice(k * T, (k + 1) * T)
+            rows_r.append(reward[0, sl]); rows_v.append(value[0, sl]); rows_next.append(value[0, (k + 1) * T])
+            rows_first.append(first[0, sl])
+            rows_next_first.append(bool(first[0, (k + 1) * T]) if k + 1 < K else False)
+        else:
+            j = 0 if seq == 7 else 1
+            rows_r.append(other_r[j]); rows_v.append(other_v[j, :T]); rows_next.append(other_v[j, T])
+            rows_first.append(np.zeros(T, bool)); rows_next_first.append(False)
+    first_bt = torch.from_numpy(np.stack(rows_first))
+    done = dones_from_first(first_bt, torch.tensor(rows_next_first))
+    succ = successors([s for s, _ in order], [q for _, q in order])
+    assert succ.tolist() == [-1, -1, -1, 4, 1]
+    adv, target = gae_advantages(torch.from_numpy(np.stack(rows_r)), torch.from_numpy(np.stack(rows_v)),
+                                 torch.tensor(rows_next), done, gamma, lam, succ)
+    for k, row in ((0, 3), (1, 4), (2, 1)):
+        np.testing.assert_allclose(adv[row].numpy(), whole_adv[0, k * T:(k + 1) * T].numpy(), atol=1e-5)
+        np.testing.assert_allclose(target[row].numpy(), whole_target[0, k * T:(k + 1) * T].numpy(), atol=1e-5)
+    alone, _ = gae_advantages(torch.from_numpy(np.stack(rows_r)), torch.from_numpy(np.stack(rows_v)),
+                              torch.tensor(rows_next), done, gamma, lam)
+    np.testing.assert_allclose(adv[[0, 2]].numpy(), alone[[0, 2]].numpy(), atol=1e-6)   # b7 → b9: not linked
+    np.testing.assert_allclose(adv[3].numpy(), alone[3].numpy(), atol=1e-6)   # a0 → a1: its episode ended there
+    assert not torch.allclose(adv[4], alone[4])     # a1 → a2: a1 gains a2's advantages (no episode end between)

@@ -56,6 +56,31 @@ def test_recomputed_logp_equals_behaviour_logp_before_any_update(kind):
     assert metrics["ratio_max_abs_dev_first"] < 1e-5
 
 
+def test_a_stream_cut_into_consecutive_chunks_gets_the_advantages_of_the_uncut_chunk():
+    """actor.chunk_len shorter than a batch's span: a stream's consecutive chunks in one batch get the critic
+    values and the GAE of one long chunk (the critic's state and the λ-recursion both carried across the cut)."""
+    import dataclasses
+    # rewards unnormalised: the normaliser's running std would differ over its first few steps, not the GAE
+    whole_learner, _ = make_learner("gru", normalize_rewards=False)
+    cut_learner, _ = make_learner("gru", normalize_rewards=False)
+    long_chunks, _ = rollout(whole_learner, n_streams=2, rounds=1, length=12)
+    cut = []
+    for c in long_chunks:
+        for k, sl in enumerate((slice(0, 6), slice(6, 12))):
+            cut.append(dataclasses.replace(
+                c, seq=c.seq * 2 + k, obs_thwc=c.obs_thwc[sl], first_t=c.first_t[sl],
+                actions={h: a[sl] for h, a in c.actions.items()}, behaviour_logp_t=c.behaviour_logp_t[sl],
+                env_reward_t=c.env_reward_t[sl],
+                next_obs_hwc=c.obs_thwc[6] if k == 0 else c.next_obs_hwc,
+                next_first=bool(c.first_t[6]) if k == 0 else c.next_first))
+    assert not any(c.first_t[6] for c in long_chunks), "the cut must fall inside an episode to test the carry"
+    whole = whole_learner.prepare(long_chunks, [c.env_reward_t for c in long_chunks])
+    parts = cut_learner.prepare(cut[::-1], [c.env_reward_t for c in cut[::-1]])   # arrival order does not matter
+    for key in ("value_old", "advantage_raw", "value_target"):
+        rejoined = parts.tensors[key].reshape(2, 12)   # prepared in (stream, seq) order: a0 s0, a0 s1, a1 s0, a1 s1
+        torch.testing.assert_close(rejoined, whole.tensors[key], atol=1e-5, rtol=0)
+
+
 @pytest.mark.parametrize("centre", ["proximal", "behaviour"])
 def test_lagged_chunks_start_at_ratio_one_only_with_the_proximal_centre(centre):
     """Chunks acted by an older version (actors run a batch ahead): with clip_centre=proximal the ratio
@@ -385,3 +410,35 @@ def test_adam_eps_reaches_all_three_optimisers():
     learner, _ = make_learner(adam_eps=1e-5)
     for optim in (learner.policy_optim, learner.aux_optim, learner.critic_optim):
         assert all(group["eps"] == 1e-5 for group in optim.param_groups)
+
+
+def test_linear_lr_schedule_falls_to_zero_at_max_env_steps_from_the_first_trained_step():
+    """learner.lr_schedule=linear: every optimiser's lr is its base × the share of the trained span still ahead —
+    1 at the first step trained (after a warm-up's passed-over steps), 0 at learner.max_env_steps; auto (the
+    default) is linear with a budget and constant without; linear without max_env_steps fails at start naming the
+    setting."""
+    from common.config import ConfigError
+    learner, _ = make_learner("gru", lr_schedule="linear", max_env_steps=24 * 4 * 4)
+    chunks, _ = rollout(learner, n_streams=4, rounds=1, length=24)          # 96 steps a batch
+    learner.pass_over(chunks)                                               # a warm-up batch: 96 of 384 passed over
+    seen = []
+    for _ in range(3):
+        metrics = learner.iteration(chunks, [c.env_reward_t for c in chunks])
+        seen.append((metrics["lr"], learner.critic_optim.param_groups[0]["lr"], learner.aux_optim.param_groups[0]["lr"]))
+    base = (learner.cfg.lr, learner.cfg.critic_lr, learner.cfg.aux_lr)
+    for k, lrs in enumerate(seen):                                          # trained span 288: 0, 96, 192 done
+        assert lrs == pytest.approx(tuple(b * (1 - k * 96 / 288) for b in base))
+    assert learner.lr_factor() == 0.0                                       # 384 of 384: the end
+    constant, _ = make_learner("gru", lr_schedule="constant", max_env_steps=384)
+    constant.iteration(chunks, [c.env_reward_t for c in chunks])
+    assert constant.policy_optim.param_groups[0]["lr"] == constant.cfg.lr and constant.lr_factor() == 1.0
+    auto, _ = make_learner("gru", max_env_steps=192)                       # the default: linear with a budget...
+    auto.iteration(chunks, [c.env_reward_t for c in chunks])
+    assert auto.cfg.lr_schedule == "auto" and auto.lr_factor() == pytest.approx(0.5)
+    unbounded, _ = make_learner("gru")                                      # ...constant without one
+    unbounded.iteration(chunks, [c.env_reward_t for c in chunks])
+    assert unbounded.lr_factor() == 1.0
+    with pytest.raises(ConfigError, match="learner.lr_schedule"):
+        LearnerConfig(lr_schedule="linear").validate()
+    with pytest.raises(ConfigError, match="learner.lr_schedule"):
+        LearnerConfig(lr_schedule="cosine", max_env_steps=10).validate()

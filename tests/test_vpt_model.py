@@ -337,6 +337,46 @@ def test_nature_encoder_policy_replays_a_sequence_as_it_stepped_and_reads_every_
         PolicyConfig(image_encoder="resnet").validate()
 
 
+def test_hud_stream_reads_each_item_slot_of_the_bottom_rows_on_its_own_and_replays_as_it_stepped():
+    """policy.hud_rows=15: Crafter's inventory band (the bottom 15 of 64 rows) also goes through the HUD stream, one
+    feature vector per item slot (2 × 9), beside the ImpalaCNN. A pixel changed in one slot changes that slot's
+    features only; a change above the band none of them; the batched forward equals stepping; bad sizes fail."""
+    from common.config import ConfigError
+    torch.manual_seed(0)
+    policy = make_policy(PolicyConfig(hud_rows=15, hud_channels=4, hidsize=32, heads=4, cnn_outsize=32,
+                                      memory_len=4), gym.spaces.Discrete(17)).eval()
+    process = policy.net.img_process
+    assert process.linear.layer.in_features == 32 + 4 * 2 * 9
+    plain = make_policy(PolicyConfig(hidsize=32, heads=4, cnn_outsize=32, memory_len=4), gym.spaces.Discrete(17))
+    assert plain.net.img_process.hud is None and plain.net.img_process.linear.layer.in_features == 32
+    frames = torch.randint(0, 256, (2, 5, 64, 64, 3), dtype=torch.uint8)
+
+    def slot_features(x_bthwc):
+        band = x_bthwc[:, :, -15:].reshape(-1, 15, 64, 3).permute(0, 3, 1, 2).float() / 255.0
+        return process.hud(band)                                      # [N, 4, 2, 9]
+
+    base = slot_features(frames)
+    edited = frames.clone()
+    edited[:, :, 64 - 3, 40] = 255 - edited[:, :, 64 - 3, 40]         # lower row of the band, column 40 of 64
+    moved = (slot_features(edited) - base).abs().amax(dim=(0, 1))     # [2, 9]
+    assert moved[1, 40 * 9 // 64] > 0
+    moved[1, 40 * 9 // 64] = 0
+    moved[1, max(0, 40 * 9 // 64 - 1):40 * 9 // 64 + 2] = 0           # a 3×3 conv pair reaches a neighbour slot's edge
+    assert moved.max() == 0
+    above = frames.clone()
+    above[:, :, :49] = 255 - above[:, :, :49]
+    assert torch.equal(slot_features(above), base)
+    first = torch.zeros(2, 5, dtype=torch.bool)
+    first[0, 2] = True
+    out, _ = policy(frames, first, policy.initial_state(2))
+    logp_s, _, _ = run_steps(policy, frames, first, policy.initial_state(2))
+    assert max_diff(out.logp, logp_s) < 1e-5
+    with pytest.raises(ConfigError, match="policy.hud_rows"):
+        PolicyConfig(hud_rows=65).validate()
+    with pytest.raises(ConfigError, match="policy.hud_channels"):
+        PolicyConfig(hud_rows=15, hud_channels=0).validate()
+
+
 def test_orthogonal_init_gives_sb3_gains_and_keeps_near_uniform_heads():
     from common.config import ConfigError
     torch.manual_seed(0)

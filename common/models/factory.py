@@ -1,8 +1,8 @@
 """``make_policy(policy_cfg, action_space)``: the one place actors, learner and BC get a policy from.
 
 * ``arch = "vpt_small"`` (default): a small member of the VPT family for Crafter — same modules, sized by
-  ``policy.{img_size, space_to_depth, impala_width, impala_chans, impala_blocks, cnn_outsize, hidsize, n_blocks,
-  heads, memory_len}``,
+  ``policy.{img_size, space_to_depth, impala_width, impala_chans, impala_blocks, cnn_outsize, hud_rows, hud_channels,
+  hidsize, n_blocks, heads, memory_len}``,
   fresh init (heads scaled down so the initial policy is near uniform).
 * ``arch = "vpt"``: sized by an OpenAI ``.model`` file (``policy.model_file``), optionally starting from
   ``policy.weights_file``.
@@ -46,6 +46,7 @@ def small_policy_kwargs(cfg) -> dict:
         impala_kwargs={"post_pool_groups": 1}, impala_nblock=int(getattr(cfg, "impala_blocks", 2)),
         space_to_depth=int(getattr(cfg, "space_to_depth", 1)),
         image_encoder=str(getattr(cfg, "image_encoder", "impala")),
+        hud_rows=int(getattr(cfg, "hud_rows", 0)), hud_channels=int(getattr(cfg, "hud_channels", 4)),
         init_norm_kwargs={"batch_norm": False, "group_norm_groups": 1},
         cnn_outsize=int(getattr(cfg, "cnn_outsize", 256)),
         hidsize=int(getattr(cfg, "hidsize", 256)),

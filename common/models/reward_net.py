@@ -22,6 +22,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from common.models.hud import crafter_hud_rows, hud_stream
+
 
 def _frames_to_input(frames_nhwc: torch.Tensor, input_hw: int, channels: int = 3,
                      width: int | None = None) -> torch.Tensor:
@@ -81,17 +83,11 @@ class SmallRewardNet(nn.Module):
             raise ValueError("still_zero needs the two stacked frames of reward.form=transition (6 or 10 channels)")
         # still_zero: g(o_t, o_{t+1}) − g(o_t, o_t), so a step that changes nothing the net sees pays 0
         self.still_zero = bool(still_zero)
-        if not 0 <= hud_rows <= input_hw or len(hud_cells) != 2 or min(hud_cells) < 1 or hud_channels < 1:
-            raise ValueError(f"hud_rows {hud_rows} (0..{input_hw}), hud_cells {list(hud_cells)} (rows, columns >= 1), "
-                             f"hud_channels {hud_channels} (>= 1)")
         # the HUD stream: the frame's bottom hud_rows rows (Crafter's inventory, Minecraft's hotbar) at full
         # resolution, max-pooled to one feature vector per cell (an item slot), so a few-pixel icon or digit that
         # changes is not averaged away by the stride-2 trunk
         self.hud_rows, self.hud_cells = int(hud_rows), tuple(int(c) for c in hud_cells)
-        self.hud = nn.Sequential(nn.Conv2d(in_channels, hud_channels, 3, padding=1), nn.ReLU(),
-                                 nn.Conv2d(hud_channels, hud_channels, 3, padding=1), nn.ReLU(),
-                                 nn.AdaptiveMaxPool2d(self.hud_cells)) if hud_rows else None
-        hud_features = hud_channels * self.hud_cells[0] * self.hud_cells[1] if hud_rows else 0
+        self.hud, hud_features = hud_stream(in_channels, hud_channels, self.hud_cells, self.hud_rows, input_hw)
         if not channels and not hud_rows:
             raise ValueError("channels [] (no trunk) needs hud_rows > 0: the net would see nothing")
         strides = [2] * len(channels) if strides is None else list(strides)
@@ -169,7 +165,7 @@ class InventoryRewardNet(SmallRewardNet):
     def __init__(self, input_hw: int = 64, in_channels: int = 3, hud_rows: int | None = None,
                  hud_channels: int = 4, hidden: int = 64, still_zero: bool | None = None, **kwargs):
         if hud_rows is None:
-            hud_rows = input_hw - 7 * (input_hw // 9)    # below Crafter's 9 × 7-unit local view
+            hud_rows = crafter_hud_rows(input_hw)
         if still_zero is None:                            # where the form shows the net both frames of a step
             still_zero = stacked_frames(in_channels) == 2
         super().__init__(input_hw=input_hw, channels=[], in_channels=in_channels, hud_rows=hud_rows,

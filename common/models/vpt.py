@@ -40,6 +40,7 @@ DEFAULT_POLICY_KWARGS = dict(
     impala_nblock=2,  # residual blocks per ImpalaCNN stack (OpenAI: always 2; small Crafter policies may use 1)
     space_to_depth=1,  # f×f pixel blocks to channels before the ImpalaCNN (OpenAI: 1; the Crafter default: 2)
     image_encoder="impala",  # impala (OpenAI) | nature (NatureCNN, SB3's CnnPolicy's; small policies only)
+    hud_rows=0, hud_channels=4, hud_cells=(2, 9),  # the HUD stream beside the encoder (OpenAI: none; vpt_layers)
 )
 
 # The three released foundation sizes (vpt-notes §1.1); the 2x kwargs are agent.py's POLICY_KWARGS.
@@ -93,7 +94,8 @@ class VPTNet(nn.Module):
             cnn_outsize=int(kw["cnn_outsize"]), output_size=hid, dense_init_norm_kwargs=dense_norm,
             img_shape=self.img_shape, chans=chans, nblock=int(kw["impala_nblock"]), init_norm_kwargs=init_norm,
             first_conv_norm=bool(kw["first_conv_norm"]), space_to_depth=int(kw["space_to_depth"]),
-            encoder=str(kw["image_encoder"]), **dict(kw["impala_kwargs"]))
+            encoder=str(kw["image_encoder"]), hud_rows=int(kw["hud_rows"]), hud_channels=int(kw["hud_channels"]),
+            hud_cells=tuple(int(c) for c in kw["hud_cells"]), **dict(kw["impala_kwargs"]))
         self.pre_lstm_ln = nn.LayerNorm(hid) if kw["use_pre_lstm_ln"] else None
         self.recurrent_layer = ResidualRecurrentBlocks(
             n_block=int(kw["n_recurrence_layers"]), hidsize=hid, heads=int(kw["attention_heads"]),

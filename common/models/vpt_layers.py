@@ -18,6 +18,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from common.models.hud import hud_stream
+
 
 class FanInInitReLULayer(nn.Module):
     """norm(x) -> conv/linear -> ReLU, with fan-in init (each output row scaled to norm ``init_scale``)."""
@@ -163,9 +165,12 @@ class NatureCNN(nn.Module):
 
 class ImgObsProcess(nn.Module):
     """The image encoder (ImpalaCNN, or ``encoder="nature"``: NatureCNN) followed by a pre-normed linear layer to
-    the transformer width."""
+    the transformer width. With ``hud_rows`` > 0 the frame's bottom rows also go through the HUD stream
+    (:mod:`common.models.hud`: Crafter's inventory at full resolution, one feature vector per item slot), whose
+    features join the encoder's before that layer (OpenAI's VPT: none)."""
 
     def __init__(self, cnn_outsize: int, output_size: int, dense_init_norm_kwargs: dict, encoder: str = "impala",
+                 hud_rows: int = 0, hud_channels: int = 4, hud_cells: tuple[int, int] | list[int] = (2, 9),
                  **cnn_kwargs):
         super().__init__()
         if encoder == "nature":
@@ -174,8 +179,17 @@ class ImgObsProcess(nn.Module):
             self.cnn = ImpalaCNN(outsize=cnn_outsize, dense_init_norm_kwargs=dense_init_norm_kwargs, **cnn_kwargs)
         else:
             raise ValueError(f"image encoder: expected impala|nature, got {encoder!r}")
-        self.linear = FanInInitReLULayer(cnn_outsize, output_size, layer_type="linear",
+        h, _, c = cnn_kwargs["img_shape"]
+        self.hud_rows = int(hud_rows)
+        self.hud, hud_features = hud_stream(c, int(hud_channels), hud_cells, self.hud_rows, h)
+        self.linear = FanInInitReLULayer(cnn_outsize + hud_features, output_size, layer_type="linear",
                                          **_conv_norm_kwargs(dense_init_norm_kwargs))
 
     def forward(self, x_bthwc: torch.Tensor) -> torch.Tensor:
-        return self.linear(self.cnn(x_bthwc))
+        features = self.cnn(x_bthwc)
+        if self.hud is not None:
+            b, t, _, w, c = x_bthwc.shape
+            band = x_bthwc[:, :, -self.hud_rows:].reshape(b * t, self.hud_rows, w, c).permute(0, 3, 1, 2)
+            hud = self.hud(frames_to_unit(band)).reshape(b, t, -1)
+            features = torch.cat([features, hud], -1)
+        return self.linear(features)
