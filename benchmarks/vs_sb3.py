@@ -12,13 +12,18 @@ env-step budget each, with equal CPU in one of two placements:
   as a user trying both would run them; each speed is over its own training. Drift between the two is not
   cancelled.
 
+In the shared placement HPPG's arm runs one actor × 16 envs (``actor.num_actors=1``, ``actor.envs_per_actor=16``,
+the config's choice where a run gets one core; ``--set`` overrides it), as SB3's runs one torch thread.
+``--seed N`` seeds both arms' training (SB3's ``seed``, HPPG's ``run.seed``); the evaluation seeds stay the same.
+
 The ratio is HPPG's speed ÷ SB3's. Afterwards each arm's final policy plays
 ``--episodes`` episodes on the same seeds (stochastic actions; HPPG through ``launch.py eval``). Prints one JSON
 line per arm (speed, mean ± std return, mean episode length, Crafter score, success rates) and the result line.
 SB3's arm is seeded and single-threaded, so on one machine it trains and scores the same in every run; the
 noise between runs is HPPG's (asynchronous actors and learner). Needs ``pip install -e '.[peers]'``.
 
-    python benchmarks/vs_sb3.py                 # 200k env steps each (about an hour on 2 cores)
+    python benchmarks/vs_sb3.py                 # 200k env steps each, 50 episodes (about 35 min on 2 cores)
+    python benchmarks/vs_sb3.py --seed 1        # the same at another training seed of both arms
     python benchmarks/vs_sb3.py --quick         # 15k steps, 5 episodes: a pipeline check (< 10 min)
 """
 from __future__ import annotations
@@ -38,6 +43,8 @@ from _common import ROOT, report
 from _systems import CpuGroups
 
 EVAL_SEED = 12345
+MIN_STEPS = 10240      # ten SB3 rollouts: fewer leave too few progress points inside the window both arms train
+ONE_CORE_FLEET = ["actor.num_actors=1", "actor.envs_per_actor=16"]   # HPPG's arm in the shared placement
 
 
 def interpolate(points: list[tuple[float, float]], t: float) -> float:
@@ -54,6 +61,8 @@ def window_rates(progress: dict[str, list[tuple[float, float]]]) -> tuple[dict[s
     if end <= start:
         raise ValueError("the arms never trained at the same time")
     rates = {arm: (interpolate(pts, end) - interpolate(pts, start)) / (end - start) for arm, pts in progress.items()}
+    if min(rates.values()) <= 0:
+        raise ValueError(f"an arm reported no progress inside the {end - start:.1f} s both trained: give more --steps")
     return rates, end - start
 
 
@@ -129,7 +138,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--quick", action="store_true", help="15k steps and 5 episodes per arm (pipeline check)")
     parser.add_argument("--steps", type=int, default=None, help="env steps per arm (default 200000; quick 15000)")
-    parser.add_argument("--episodes", type=int, default=None, help="evaluation episodes (default 20; quick 5)")
+    parser.add_argument("--episodes", type=int, default=None,
+                        help="evaluation episodes (default 50: a return's std is ~1.5, so 20 leave ±0.35; quick 5)")
+    parser.add_argument("--seed", type=int, default=0, help="training seed of both arms (SB3 seed, HPPG run.seed)")
     parser.add_argument("--config", default=None, help="HPPG config file (default: the built-in Crafter defaults)")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE",
                         help="HPPG setting, passed to launch.py all (e.g. --set learner.device=cuda)")
@@ -143,20 +154,22 @@ def main() -> None:
     args = parser.parse_args()
     sb3_threads = args.sb3_threads or (1 if args.placement == "shared" else (os.cpu_count() or 1))
     steps = args.steps if args.steps is not None else (15000 if args.quick else 200000)
-    episodes = args.episodes if args.episodes is not None else (5 if args.quick else 20)
-    if steps < 2048 or episodes < 1:
-        parser.error("--steps must be >= 2048 and --episodes >= 1")
+    episodes = args.episodes if args.episodes is not None else (5 if args.quick else 50)
+    if steps < MIN_STEPS or episodes < 1:
+        parser.error(f"--steps must be >= {MIN_STEPS} and --episodes >= 1")
     tmp = None if args.keep else tempfile.TemporaryDirectory()
     base = args.keep or Path(tmp.name)
     base.mkdir(parents=True, exist_ok=True)
     hppg_dir, sb3_dir = base / "hppg", base / "sb3"
     groups = CpuGroups(["hppg", "sb3"])
     hppg_argv = [sys.executable, str(ROOT / "launch.py"), "all", "--run-dir", str(hppg_dir), "--labeller", "none",
-                 "--max-env-steps", str(steps), "--set", "learner.reward=env"]
-    hppg_argv += (["--config", args.config] if args.config else []) + [x for o in args.overrides for x in ("--set", o)]
+                 "--max-env-steps", str(steps), "--set", "learner.reward=env", "--set", f"run.seed={args.seed}"]
+    fleet = ONE_CORE_FLEET if args.placement == "shared" else []     # --set after them wins
+    hppg_argv += (["--config", args.config] if args.config else []) + [x for o in fleet + args.overrides
+                                                                        for x in ("--set", o)]
     sb3_argv = [sys.executable, str(ROOT / "benchmarks" / "_sb3_arm.py"), "--steps", str(steps),
                 "--episodes", str(episodes), "--eval-seed", str(EVAL_SEED), "--out", str(sb3_dir),
-                "--threads", str(sb3_threads)]
+                "--threads", str(sb3_threads), "--seed", str(args.seed)]
     started = time.time()
     alone = args.placement == "alone"
     with open(base / "hppg.log", "wb") as hppg_log, open(base / "sb3.log", "wb") as sb3_log:
@@ -190,7 +203,8 @@ def main() -> None:
            crafter_score={arm: a["crafter_score"] for arm, a in arms.items()},
            steps_per_s={arm: round(r, 1) for arm, r in rates.items()}, window_s=round(window, 1),
            env_steps=steps, episodes=episodes, cpu_groups=groups.available, wall_s=round(time.time() - started),
-           placement=args.placement, hppg_config=args.config or "defaults", overrides=args.overrides,
+           placement=args.placement, seed=args.seed, hppg_config=args.config or "defaults",
+           overrides=fleet + args.overrides,
            sb3_threads=sb3_threads,
            quick=args.quick)
     if tmp is not None:

@@ -118,6 +118,8 @@ def test_vs_sb3_shared_rates_are_taken_over_the_window_both_arms_train():
     assert rates["sb3"] == pytest.approx((3000 - 1500) / 15.0)
     with pytest.raises(ValueError):
         vs_sb3.window_rates({"a": [(0.0, 0), (1.0, 10)], "b": [(2.0, 0), (3.0, 10)]})   # never at once
+    with pytest.raises(ValueError, match="no progress"):     # SB3 done with its rollouts before HPPG's first point
+        vs_sb3.window_rates({"hppg": [(10.0, 1024), (20.0, 2048)], "sb3": [(2.0, 1024), (4.0, 2048), (25.0, 2048)]})
 
 
 def test_vs_sb3_alone_rates_time_each_arm_over_its_own_training():
@@ -156,7 +158,7 @@ def test_bad_vs_sb3_settings_fail_at_start_naming_the_setting(argv, capsys, monk
     monkeypatch.setattr(sys, "argv", ["vs_sb3.py", *argv])
     with pytest.raises(SystemExit) as exit_info:
         vs_sb3.main()
-    assert exit_info.value.code == 2 and "--steps must be >= 2048 and --episodes >= 1" in capsys.readouterr().err
+    assert exit_info.value.code == 2 and "--steps must be >= 10240 and --episodes >= 1" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("argv, setting", [(["--actors", "0"], "--actors"), (["--levels", "5000,-1"], "--levels"),
