@@ -218,7 +218,7 @@ class LearnerConfig:
     minibatch_chunks: int = 2    # whole chunks per minibatch (never flattened steps); with E_π = 2, 16 policy steps
                                  # per batch, as SB3 PPO's 4 epochs of 4 (docs/architecture.md "Presets")
     lr: float = 3e-4             # policy Adam lr (from scratch; fine-tuning VPT: 2e-5, deploy/vpt-finetune.toml;
-                                 # 1e-3 learned faster early but its entropy fell sooner, docs/architecture.md)
+                                 # 1e-3 learned faster early but its entropy fell sooner, docs/crafter-tuning.md)
     critic_lr: float = 3e-4      # disjoint critic's Adam lr
     lr_schedule: str = "auto"    # constant | linear: all three lrs fall linearly to 0 at learner.max_env_steps, over
                                  # the steps trained (from the reward warm-up's end on) | auto: linear where
@@ -242,7 +242,7 @@ class LearnerConfig:
                                     # head trained with its features as PPO's shared loss does (0 = PPG: aux phase only)
     beta_clone: float = 1.0      # β_clone of the aux phase's KL(π_before_aux ‖ π) (PPG: 1)
     policy_epochs: int = 2       # E_π (table 3.2 and official PPG: 1, deploy/vpt-finetune.toml; on Crafter 2 learned
-                                 # more per CPU-second: docs/architecture.md "Presets")
+                                 # more per CPU-second: docs/crafter-tuning.md)
     value_epochs: int = 1        # E_V
     aux_epochs: int = 1          # E_aux (table 3.2: 5; an aux phase costs E_aux × (policy + critic) passes per batch)
     aux_every: int = 4           # N_π: policy iterations per aux phase (table 3.2 "wake cycles pr. auxiliary": 2)
