@@ -337,12 +337,15 @@ def test_label_efficiency_summarise_reports_only_the_seeds_asked_for(tmp_path, c
                             ("oracle-1000-disagreement", 4, 5.0)):
         (tmp_path / f"{name}-s{seed}").mkdir()
         (tmp_path / f"{name}-s{seed}" / "arm.json").write_text(json.dumps(
-            {"arm": name, "seed": seed, "teacher": "oracle", "mean_return": ret, "curve": [[1000, ret]]}))
+            {"arm": name, "seed": seed, "teacher": "oracle", "mean_return": ret, "env_steps": 51200,
+             "curve": [[1000, ret]]}))
     le.main(["--summarise", "--keep", str(tmp_path), "--seeds", "3"])
     line = json.loads(capsys.readouterr().out.splitlines()[-1])
     assert line["ratio"] == 0.5 and line["seeds"] == [3]       # (2 − 1) / (3 − 1): seed 4's arms left out
+    assert line["env_steps"] == 51200                           # the arms' steps, not --steps' default
     le.main(["--summarise", "--keep", str(tmp_path)])
-    assert json.loads(capsys.readouterr().out.splitlines()[-1])["ratio"] == 0.833   # (3.5 − 1) / (4 − 1)
+    line = json.loads(capsys.readouterr().out.splitlines()[-1])
+    assert line["ratio"] == 0.833 and line["seeds"] == [3, 4]   # (3.5 − 1) / (4 − 1)
     assert (tmp_path / "return_vs_steps.png").is_file()
 
 
