@@ -19,10 +19,14 @@ the config's choice where a run gets one core; ``--set`` overrides it), as SB3's
 The ratio is HPPG's speed ÷ SB3's. Afterwards each arm's final policy plays
 ``--episodes`` episodes on the same seeds (stochastic actions; HPPG through ``launch.py eval``). Prints one JSON
 line per arm (speed, mean ± std return, mean episode length, Crafter score, success rates) and the result line.
-SB3's arm is seeded and single-threaded, so on one machine it trains and scores the same in every run; the
-noise between runs is HPPG's (asynchronous actors and learner). Needs ``pip install -e '.[peers]'``.
+Both arms repeat at a given ``--seed``: SB3's is seeded and single-threaded, and HPPG's one actor steps its
+16 envs in lockstep and fills each learner batch alone, always with the weights one version back
+(``actor.chunks_ahead = 1``: it waits for them where it is ahead), so on one machine a run's returns come out the
+same every time and only the speeds move with the machine's load. With several actors
+(``--set actor.num_actors=2``) the order in which their chunks reach the learner varies, and so do the returns. The spread across training seeds is what ``--seed`` measures.
+Needs ``pip install -e '.[peers]'``.
 
-    python benchmarks/vs_sb3.py                 # 200k env steps each, 50 episodes (about 35 min on 2 cores)
+    python benchmarks/vs_sb3.py                 # 200k env steps each, 50 episodes (about 25-35 min on 2 cores)
     python benchmarks/vs_sb3.py --seed 1        # the same at another training seed of both arms
     python benchmarks/vs_sb3.py --quick         # 15k steps, 5 episodes: a pipeline check (< 10 min)
 """
