@@ -487,7 +487,7 @@ def finish(results: list[dict], random_score: dict, args) -> None:
     fields = summarise(results, random_score, args.labels, args.tag)
     # the arms' own env steps and seeds (--summarise reads runs made with other --steps)
     steps = sorted({r["env_steps"] for r in results if r.get("env_steps") is not None}) or [args.steps]
-    seeds = sorted({r["seed"] for r in results}) or args.seeds
+    seeds = sorted({r["seed"] for r in results if r.get("seed") is not None}) or args.seeds
     report("label_efficiency", fields.pop("ratio"), 0.8, **fields, env_steps=steps[0] if len(steps) == 1 else steps,
            seeds=seeds,
            episodes=args.episodes, overrides=args.overrides, tag=args.tag, quick=args.quick)

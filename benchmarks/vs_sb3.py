@@ -23,8 +23,8 @@ Both arms repeat at a given ``--seed``: SB3's is seeded and single-threaded, and
 16 envs in lockstep and fills each learner batch alone, always with the weights one version back
 (``actor.chunks_ahead = 1``: it waits for them where it is ahead), so on one machine a run's returns come out the
 same every time and only the speeds move with the machine's load. With several actors
-(``--set actor.num_actors=2``) the order in which their chunks reach the learner varies, and so do the returns. The spread across training seeds is what ``--seed`` measures.
-Needs ``pip install -e '.[peers]'``.
+(``--set actor.num_actors=2``) the order in which their chunks reach the learner varies, and so do the returns.
+The spread across training seeds is what ``--seed`` measures. Needs ``pip install -e '.[peers]'``.
 
     python benchmarks/vs_sb3.py                 # 200k env steps each, 50 episodes (about 25-35 min on 2 cores)
     python benchmarks/vs_sb3.py --seed 1        # the same at another training seed of both arms
