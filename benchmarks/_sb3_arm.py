@@ -14,10 +14,20 @@ import time
 from pathlib import Path
 
 import _common  # noqa: F401  (makes the repo importable)
+from common.config import EnvConfig
+from common.envs import make_env
 
 # SB3 PPO as issue 13 gives it: CnnPolicy, 2 envs, n_steps 512, batch 256, 4 epochs, lr 3e-4, ent 0.01
 PPO_SETTINGS = dict(n_steps=512, batch_size=256, n_epochs=4, learning_rate=3e-4, ent_coef=0.01)
 N_ENVS = 2
+
+
+def policy_frames_env(seed: int | None = None):
+    """Crafter as HPPG's policy sees it: the RGB frame only. ``env.event_memory``'s two channels (on for Crafter by
+    default) are the reward net's and the policy drops them, so SB3's CnnPolicy, which reads every channel it is
+    given, gets none either: with them it would play with a memory of the episode's inventory changes that HPPG's
+    arm has not."""
+    return make_env(EnvConfig(spec="crafter", event_memory="off"), seed=seed)
 
 
 def main() -> None:
@@ -37,7 +47,6 @@ def main() -> None:
         from stable_baselines3.common.env_util import make_vec_env
     except ImportError:
         sys.exit("vs_sb3 needs stable-baselines3: pip install -e '.[peers]'")
-    from common.envs import make_env
     from learner.eval_metrics import crafter_score, success_rates
     from learner.eval_rollout import Agent, rollout
 
@@ -59,14 +68,14 @@ def main() -> None:
 
     started = time.time()
     progress.write(json.dumps({"time": started, "steps": 0}) + "\n")
-    vec = make_vec_env(lambda: make_env("crafter"), n_envs=N_ENVS, seed=args.seed)
+    vec = make_vec_env(policy_frames_env, n_envs=N_ENVS, seed=args.seed)
     model = PPO("CnnPolicy", vec, seed=args.seed, verbose=0, **PPO_SETTINGS)
     model.learn(total_timesteps=args.steps, callback=Progress())
     progress.write(json.dumps({"time": time.time(), "steps": int(model.num_timesteps), "done": True}) + "\n")
     progress.close()
     model.save(args.out / "ppo_crafter")
 
-    env = make_env("crafter", seed=args.eval_seed)
+    env = policy_frames_env(seed=args.eval_seed)
     # stochastic actions, like launch.py eval; SB3's CNN policy is memoryless, so reset does nothing
     agent = Agent("sb3", str(args.out / "ppo_crafter.zip"),
                   lambda obs, first: int(model.predict(obs, deterministic=False)[0]), lambda: None)

@@ -122,6 +122,25 @@ def test_vs_sb3_shared_rates_are_taken_over_the_window_both_arms_train():
         vs_sb3.window_rates({"hppg": [(10.0, 1024), (20.0, 2048)], "sb3": [(2.0, 1024), (4.0, 2048), (25.0, 2048)]})
 
 
+def test_sb3_arm_plays_on_the_frames_hppgs_policy_reads():
+    """SB3's CnnPolicy reads every channel it gets: it must get the RGB frame HPPG's policy reads, not the
+    reward net's event-memory channels that the default Crafter env appends."""
+    import _sb3_arm
+    from common.config import PolicyConfig
+    from common.envs import make_env
+    from common.models.factory import make_policy
+    sb3_env, default_env = _sb3_arm.policy_frames_env(seed=3), make_env("crafter", seed=3)
+    policy = make_policy(PolicyConfig(), default_env.action_space)
+    assert default_env.observation_space.shape[-1] > 3                  # the default does carry the memory
+    assert sb3_env.observation_space.shape == tuple(policy.img_shape) == (64, 64, 3)
+    sb3_obs, _ = sb3_env.reset(seed=3)
+    default_obs, _ = default_env.reset(seed=3)
+    for action in [1, 2, 3, 4, 5, 5, 1, 3]:
+        assert np.array_equal(sb3_obs, default_obs[..., :3])
+        sb3_obs, *_ = sb3_env.step(action)
+        default_obs, *_ = default_env.step(action)
+
+
 def test_vs_sb3_alone_rates_time_each_arm_over_its_own_training():
     import vs_sb3
     rates, window = vs_sb3.alone_rates({"hppg": [(100.0, 1024), (110.0, 3072)], "sb3": [(0.0, 0), (40.0, 4096)]})
