@@ -15,6 +15,8 @@ env-step budget each, with equal CPU in one of two placements:
 In the shared placement HPPG's arm runs one actor × 16 envs (``actor.num_actors=1``, ``actor.envs_per_actor=16``,
 the config's choice where a run gets one core; ``--set`` overrides it), as SB3's runs one torch thread.
 ``--seed N`` seeds both arms' training (SB3's ``seed``, HPPG's ``run.seed``); the evaluation seeds stay the same.
+Both arms see the same observations: SB3 plays on the RGB frames HPPG's policy reads (``_sb3_arm.policy_frames_env``),
+not the reward net's event-memory channels that Crafter's frames carry by default.
 
 The ratio is HPPG's speed ÷ SB3's. Afterwards each arm's final policy plays
 ``--episodes`` episodes on the same seeds (stochastic actions; HPPG through ``launch.py eval``). Prints one JSON
