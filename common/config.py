@@ -130,7 +130,8 @@ class PolicyConfig:
                                 # per item slot (Crafter's inventory band: 15 of 64 rows; 0 = off)
     hud_channels: int = 4       # vpt_small: channels of that HUD stream
     hidsize: int = 128          # vpt_small: transformer width (VPT 1x: 1024; 256 learned no more on Crafter)
-    n_blocks: int = 1           # vpt_small: recurrent transformer blocks (VPT: 4)
+    n_blocks: int = 1           # vpt_small: recurrent transformer blocks (VPT: 4; 0 = none: a feed-forward policy,
+                                # each action from its own frame, no state)
     heads: int = 4              # vpt_small: attention heads (hidsize / heads = head dim)
     memory_len: int = 32        # vpt_small: frames each step attends to, itself included (VPT: 128)
     temperature: float = 0.0    # logits divisor at sampling and training; 0 = the .model file's (vpt_small: 1)
@@ -146,9 +147,11 @@ class PolicyConfig:
             raise ConfigError(f"policy.image_encoder: expected impala|nature, got {self.image_encoder!r}")
         if self.arch == "vpt" and not self.model_file:
             raise ConfigError("policy.model_file is required with policy.arch=vpt")
-        for name in ("img_size", "space_to_depth", "impala_width", "impala_blocks", "cnn_outsize", "hidsize", "n_blocks", "heads", "memory_len"):
+        for name in ("img_size", "space_to_depth", "impala_width", "impala_blocks", "cnn_outsize", "hidsize", "heads", "memory_len"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"policy.{name} must be >= 1, got {getattr(self, name)}")
+        if self.n_blocks < 0:
+            raise ConfigError(f"policy.n_blocks must be >= 0 (0 = a feed-forward policy), got {self.n_blocks}")
         if not 0 <= self.hud_rows <= self.img_size or self.hud_channels < 1:
             raise ConfigError(f"policy.hud_rows must be in 0..policy.img_size ({self.img_size}) and policy.hud_channels "
                               f">= 1, got {self.hud_rows} and {self.hud_channels}")

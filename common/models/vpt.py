@@ -106,7 +106,9 @@ class VPTNet(nn.Module):
 
     @property
     def memory_len(self) -> int:
-        return self.recurrent_layer.blocks[0].r.maxlen
+        """Frames each step attends to (0 without recurrent blocks: each step sees its own frame only)."""
+        blocks = self.recurrent_layer.blocks
+        return blocks[0].r.maxlen if len(blocks) else 0
 
     def forward(self, frames_bthwc: torch.Tensor, first_bt: torch.Tensor, state):
         x = self.img_process(frames_bthwc)   # uint8 frames: the ImpalaCNN scales them to [0, 1]

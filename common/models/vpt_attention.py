@@ -176,7 +176,7 @@ class ResidualRecurrentBlock(nn.Module):
 class ResidualRecurrentBlocks(nn.Module):
     def __init__(self, n_block: int, **block_kwargs):
         super().__init__()
-        init_scale = n_block ** -0.5
+        init_scale = n_block ** -0.5 if n_block else 1.0   # n_block = 0: no blocks, a feed-forward policy (state ())
         self.blocks = nn.ModuleList(ResidualRecurrentBlock(init_scale=init_scale, **block_kwargs)
                                     for _ in range(n_block))
 
