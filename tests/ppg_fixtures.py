@@ -13,15 +13,16 @@ from learner.replay import Chunk
 
 
 
-def small_vpt_policy(n_actions: int = 4, size: int = 16, seed: int = 0) -> nn.Module:
-    """The real VPT-family policy (common.models.factory, arch vpt_small), sized down for tests."""
+def small_vpt_policy(n_actions: int = 4, size: int = 16, seed: int = 0, n_blocks: int = 1) -> nn.Module:
+    """The real VPT-family policy (common.models.factory, arch vpt_small), sized down for tests; ``n_blocks=0``
+    is its feed-forward member (no transformer, state ())."""
     import gymnasium as gym
     from types import SimpleNamespace
 
     from common.models.factory import make_policy
     torch.manual_seed(seed)
     cfg = SimpleNamespace(arch="vpt_small", img_size=size, impala_chans=[8, 8, 8], cnn_outsize=32, hidsize=32,
-                          n_blocks=1, heads=2, memory_len=8, weights_file="")
+                          n_blocks=n_blocks, heads=2, memory_len=8, weights_file="")
     return make_policy(cfg, gym.spaces.Discrete(n_actions))
 
 

@@ -12,7 +12,9 @@ from learner.ppg import PPGLearner, RewardNormalizer
 from learner.replay import ChunkBatch, minibatch_indices
 from tests.ppg_fixtures import GRUPolicy, collect_round, make_streams, small_vpt_policy
 
-POLICIES = {"gru": GRUPolicy, "vpt": small_vpt_policy}   # a plain GRU and the real (small) VPT policy
+# a plain GRU, the real (small) VPT policy, and its feed-forward member (policy.n_blocks=0: no state at all)
+POLICIES = {"gru": GRUPolicy, "vpt": small_vpt_policy,
+            "feedforward": lambda seed: small_vpt_policy(seed=seed, n_blocks=0)}
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -45,8 +47,11 @@ def test_recomputed_logp_equals_behaviour_logp_before_any_update(kind):
     learner, policy = make_learner(kind)
     chunks, _ = rollout(learner, rounds=3)
     assert any(c.first_t[1:].any() for c in chunks), "need episode starts inside chunks"
-    assert any(np.abs(np.concatenate([a.ravel() for a in c.policy_state])).sum() > 0 for c in chunks), \
-        "later chunks must start from a non-zero carried state"
+    if kind == "feedforward":
+        assert all(c.policy_state == [] for c in chunks), "a feed-forward policy ships no state"
+    else:
+        assert any(np.abs(np.concatenate([a.ravel() for a in c.policy_state])).sum() > 0 for c in chunks), \
+            "later chunks must start from a non-zero carried state"
     batch = learner.prepare(chunks, [c.env_reward_t for c in chunks])
     with torch.no_grad():
         out, _ = policy(batch.tensors["obs"], batch.tensors["first"], batch.states["policy"])

@@ -284,6 +284,31 @@ def test_factory_trains_with_gradients():
         assert policy.value_head.normalizer.running_mean.grad is None
 
 
+def test_feed_forward_policy_acts_on_each_frame_alone_and_has_no_state():
+    """policy.n_blocks=0: no transformer blocks, so step t's output is a function of frame t only (whatever the
+    frames before it and the episode-start flags), the state is empty, and it ships as no arrays."""
+    torch.manual_seed(0)
+    policy = make_policy(PolicyConfig(n_blocks=0, hidsize=32, cnn_outsize=32), gym.spaces.Discrete(5)).eval()
+    assert len(policy.net.recurrent_layer.blocks) == 0 and policy.net.memory_len == 0
+    state = policy.initial_state(2)
+    assert policy_api.flatten_state(state) == [] and policy.state_to_arrays(state) == []
+    assert policy.state_from_arrays([]) == ()
+    frames = torch.randint(0, 256, (2, 6, 64, 64, 3), dtype=torch.uint8)
+    first = torch.zeros(2, 6, dtype=torch.bool)
+    whole, end_state = policy(frames, first, state)
+    assert end_state == ()
+    edited, flags = frames.clone(), first.clone()
+    edited[:, :3] = 255 - edited[:, :3]
+    flags[:, 2] = True
+    changed, _ = policy(edited, flags, state)
+    assert (changed.logp["action"][:, :3] - whole.logp["action"][:, :3]).abs().max() > 1e-4   # it reads the frame
+    torch.testing.assert_close(changed.logp["action"][:, 3:], whole.logp["action"][:, 3:], atol=1e-6, rtol=0)
+    torch.testing.assert_close(changed.value[:, 3:], whole.value[:, 3:], atol=1e-6, rtol=0)
+    PolicyConfig(n_blocks=0).validate()
+    with pytest.raises(Exception, match="policy.n_blocks"):
+        PolicyConfig(n_blocks=-1).validate()
+
+
 def test_space_to_depth_feeds_each_pixel_block_to_the_first_conv_as_channels():
     """policy.space_to_depth=2: a 64×64×3 frame enters the ImpalaCNN as 32×32×12, channel (c, dy, dx) of block
     (y, x) being pixel (2y+dy, 2x+dx, c) — so moving one pixel inside a block changes only that block's input."""
