@@ -123,9 +123,22 @@ class Stream:
         return chunk
 
 
-def make_streams(policy: nn.Module, n: int = 2, seed: int = 0) -> list[Stream]:
-    return [Stream(f"a{i}", ColourEnv(seed=seed + i), policy, seed=seed + i) for i in range(n)]
+def make_streams(policy: nn.Module, n: int = 2, seed: int = 0, size: int = 16) -> list[Stream]:
+    return [Stream(f"a{i}", ColourEnv(size=size, seed=seed + i), policy, seed=seed + i) for i in range(n)]
 
 
 def collect_round(streams: list[Stream], length: int, policy_version: int = 0) -> list[Chunk]:
     return [s.collect(length, policy_version) for s in streams]
+
+
+def train_on_colour_task(learner, streams: list[Stream], iterations: int,
+                         length: int = 16) -> tuple[list[float], list[dict]]:
+    """``iterations`` learner iterations, each on two rounds of chunks from every stream acted by the current
+    version; returns each iteration's mean reward per step (before it trained) and its metrics."""
+    means, metrics = [], []
+    for _ in range(iterations):
+        chunks = collect_round(streams, length, learner.counters.policy_version)
+        chunks += collect_round(streams, length, learner.counters.policy_version)
+        means.append(float(np.mean([c.env_reward_t.mean() for c in chunks])))
+        metrics.append(learner.iteration(chunks, [c.env_reward_t for c in chunks]))
+    return means, metrics

@@ -10,7 +10,7 @@ from common.models.policy_api import action_logp, flatten_state
 from learner.intake import BatchSelector
 from learner.ppg import PPGLearner, RewardNormalizer
 from learner.replay import ChunkBatch, minibatch_indices
-from tests.ppg_fixtures import GRUPolicy, collect_round, make_streams, small_vpt_policy
+from tests.ppg_fixtures import GRUPolicy, collect_round, make_streams, small_vpt_policy, train_on_colour_task
 
 # a plain GRU, the real (small) VPT policy, and its feed-forward member (policy.n_blocks=0: no state at all)
 POLICIES = {"gru": GRUPolicy, "vpt": small_vpt_policy,
@@ -350,13 +350,7 @@ def test_reward_normalizer_scales_by_return_std():
 def test_learns_the_colour_task():
     torch.manual_seed(0)
     learner, policy = make_learner(kl_prior_coef=0.0, batch_chunks=8, minibatch_chunks=4)
-    streams = make_streams(policy, 4)
-    means = []
-    for _ in range(30):
-        chunks = collect_round(streams, 16, learner.counters.policy_version)
-        chunks += collect_round(streams, 16, learner.counters.policy_version)
-        means.append(float(np.mean([c.env_reward_t.mean() for c in chunks])))
-        learner.iteration(chunks, [c.env_reward_t for c in chunks])
+    means, _ = train_on_colour_task(learner, make_streams(policy, 4), 30)
     assert np.mean(means[:5]) < 0.35 and np.mean(means[-5:]) > 0.45, means
 
 

@@ -12,7 +12,7 @@ import torch
 from common.config import build_arg_parser, critic_policy_config, load_config
 from common.models.factory import make_policy
 from learner.ppg import PPGLearner
-from tests.ppg_fixtures import collect_round, make_streams
+from tests.ppg_fixtures import make_streams, train_on_colour_task
 
 ROOT = Path(__file__).resolve().parent.parent
 PRESETS = sorted((ROOT / "deploy").glob("*.toml"))
@@ -55,15 +55,6 @@ def test_a_learner_with_the_ppo_presets_settings_learns_the_colour_task():
     policy = make_policy(cfg.policy, gymnasium.spaces.Discrete(4))
     critic = make_policy(critic_policy_config(cfg), gymnasium.spaces.Discrete(4))
     learner = PPGLearner(policy, critic, learner_cfg)
-    streams = make_streams(policy, 4)
-    for stream in streams:
-        stream.env.size = 64
-        stream.obs = stream.env.reset()
-    means = []
-    for _ in range(30):
-        chunks = collect_round(streams, 16, learner.counters.policy_version)
-        chunks += collect_round(streams, 16, learner.counters.policy_version)
-        means.append(float(np.mean([c.env_reward_t.mean() for c in chunks])))
-        metrics = learner.iteration(chunks, [c.env_reward_t for c in chunks])
-        assert "policy_value_loss" in metrics and len(learner.buffer) == 0   # shared value loss, no aux buffer
+    means, metrics = train_on_colour_task(learner, make_streams(policy, 4, size=cfg.policy.img_size), 30)
+    assert all("policy_value_loss" in m for m in metrics) and len(learner.buffer) == 0   # shared value loss, no aux B
     assert np.mean(means[:4]) < 0.35 and np.mean(means[-4:]) > 0.45, means
